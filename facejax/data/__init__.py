@@ -1,0 +1,1 @@
+"""Datasets: the procedural SynthFaceDB and loaders for real face datasets."""

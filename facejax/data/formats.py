@@ -1,0 +1,569 @@
+"""Host-side (numpy) loaders for real face datasets; the layouts are drawn in docs/formats.md.
+
+Meshes: ``read_mesh``/``write_mesh`` (OBJ, PLY) and the COMA and FaceWarehouse folder layouts.
+Landmarks: iBUG ``.pts`` files and the 300-W and 300-VW layouts. Images and video frames come back
+as float32 RGB in [0, 1]. Coordinates are returned as stored: no unit conversion (COMA is in
+metres, the library's geometry is in millimetres) and no change of the 1-based ``.pts`` convention.
+Every malformed input raises ``ValueError`` whose message names the offending path.
+"""
+
+from __future__ import annotations
+
+import re
+import warnings
+from pathlib import Path
+from typing import NamedTuple, Optional
+
+import cv2
+import numpy as np
+import trimesh
+from jaxtyping import Float, Int
+
+__all__ = [
+    "Mesh", "read_mesh", "write_mesh", "load_coma", "load_facewarehouse",
+    "read_pts", "write_pts", "read_image", "read_video", "Sample300W", "load_300w",
+    "Video300VW", "load_300vw",
+]
+
+FW_EXPRESSIONS = 47  # FaceWarehouse: shape_0 (neutral) .. shape_46
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+
+
+class Mesh(NamedTuple):
+    """A triangle mesh exactly as stored: vertex ``i`` is the file's ``i``-th vertex.
+
+    verts (V, 3) float32; faces (F, 3) int32; uv (V, 2) float32 or None (None also when an OBJ
+    vertex carries several texture coordinates, since one per vertex would need splitting it);
+    vertex_colors (V, 3) float32 RGB in [0, 1] (8-bit quantised by trimesh) or None.
+    """
+
+    verts: Float[np.ndarray, "v 3"]
+    faces: Int[np.ndarray, "f 3"]
+    uv: Optional[Float[np.ndarray, "v 2"]] = None
+    vertex_colors: Optional[Float[np.ndarray, "v 3"]] = None
+
+
+# ----------------------------------------------------------------------------------- meshes
+
+def read_mesh(path, *, triangulate: bool = False) -> Mesh:
+    """Read an OBJ or PLY triangle mesh without reordering, merging or splitting vertices.
+
+    Returns a ``Mesh`` with verts (V, 3) float32 and faces (F, 3) int32. Polygons with more than
+    three corners raise unless ``triangulate=True``, which splits each into a fan
+    (p0, pk, pk+1) in file order for OBJ, as trimesh orders them for PLY; vertices are untouched
+    either way. Raises ValueError naming ``path`` on NaN/inf coordinates, face
+    indices outside [0, V), a file with no faces, or an OBJ whose order trimesh cannot keep
+    (faces with ``vt``/``vn`` indices that leave the last vertices unreferenced, which trimesh
+    drops).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: expected a mesh file, found nothing there")
+    kind = path.suffix.lower()
+    if kind == ".obj":
+        return _read_obj(path, triangulate)
+    if kind == ".ply":
+        return _read_ply(path, triangulate)
+    raise ValueError(f"{path}: expected a .obj or .ply file, found suffix {path.suffix!r}")
+
+
+def write_mesh(path, verts: Float[np.ndarray, "v 3"], faces: Int[np.ndarray, "f 3"]) -> None:
+    """Write verts (V, 3) and triangle faces (F, 3) to ``path`` (.obj text or binary .ply).
+
+    Float32 values round-trip exactly through ``read_mesh`` (OBJ uses 9 significant digits,
+    PLY stores float32); the vertex order is kept. Raises ValueError on bad shapes, non-finite
+    coordinates or out-of-range faces.
+    """
+    path = Path(path)
+    verts = np.asarray(verts)
+    faces = np.asarray(faces)
+    if verts.ndim != 2 or verts.shape[1] != 3:
+        raise ValueError(f"{path}: expected verts of shape (V, 3), found {verts.shape}")
+    if faces.ndim != 2 or faces.shape[1] != 3 or not np.issubdtype(faces.dtype, np.integer):
+        raise ValueError(f"{path}: expected integer faces of shape (F, 3), "
+                         f"found {faces.dtype} {faces.shape}")
+    if len(faces) == 0:
+        raise ValueError(f"{path}: expected at least one face, found none")
+    verts = verts.astype(np.float32)
+    _check_mesh(path, verts, faces)
+    kind = path.suffix.lower()
+    if kind == ".obj":
+        lines = [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in verts.tolist()]
+        lines += [f"f {a} {b} {c}" for a, b, c in (faces + 1).tolist()]
+        path.write_text("\n".join(lines) + "\n")
+    elif kind == ".ply":
+        mesh = trimesh.Trimesh(verts, faces, process=False)
+        path.write_bytes(mesh.export(file_type="ply", encoding="binary"))
+    else:
+        raise ValueError(f"{path}: expected a .obj or .ply file, found suffix {path.suffix!r}")
+
+
+def _check_mesh(path, verts, faces) -> None:
+    bad = ~np.isfinite(verts)
+    if bad.any():
+        first = int(np.argwhere(bad)[0, 0])
+        raise ValueError(f"{path}: expected finite vertex coordinates, found {int(bad.sum())} "
+                         f"NaN/inf values (first at vertex {first})")
+    if faces.size and (faces.min() < 0 or faces.max() >= len(verts)):
+        first = int(np.argwhere((faces < 0) | (faces >= len(verts)))[0, 0])
+        raise ValueError(f"{path}: expected face indices in [0, {len(verts)}), found "
+                         f"{faces[first].tolist()} in face {first}")
+
+
+def _load_trimesh(path, **kwargs) -> trimesh.Trimesh:
+    try:
+        mesh = trimesh.load(str(path), process=False, **kwargs)
+    except Exception as err:  # trimesh raises many types; the caller wants the path
+        raise ValueError(f"{path}: could not parse the mesh ({type(err).__name__}: {err})") from err
+    if isinstance(mesh, trimesh.Scene):
+        # OBJ objects/materials: with maintain_order each part holds the file's vertices (a
+        # prefix at worst, caught by the caller's count check) and the faces come from the scan
+        mesh = max(mesh.geometry.values(), key=lambda g: len(getattr(g, "vertices", ())),
+                   default=None)
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise ValueError(f"{path}: expected a triangle mesh, found no faces")
+    return mesh
+
+
+def _scan_obj(path, text: str):
+    """Independent pass over the `v` and `f` lines: vertex count and each face's corners."""
+    n_v, polys, texs, first_polygon = 0, [], [], None
+    for lineno, line in enumerate(text.splitlines(), 1):
+        if line.startswith(("v ", "v\t")):
+            n_v += 1
+        elif line.startswith(("f ", "f\t")):
+            corners = line.split()[1:]
+            if len(corners) != 3 and first_polygon is None:
+                first_polygon = (lineno, len(corners))
+            try:
+                refs = [c.split("/") for c in corners]
+                v = [int(r[0]) for r in refs]
+                t = [int(r[1]) if len(r) > 1 and r[1] else 0 for r in refs]
+            except ValueError:
+                raise ValueError(f"{path}: line {lineno}: expected integer face indices, "
+                                 f"found {line.strip()!r}") from None
+            # OBJ is 1-based; negative indices count back from the latest vertex
+            polys.append([i - 1 if i > 0 else n_v + i if i < 0 else -1 for i in v])
+            texs.append(t)
+    return n_v, polys, texs, first_polygon
+
+
+def _read_obj(path: Path, triangulate: bool) -> Mesh:
+    text = path.read_text(errors="replace").replace("\\\n", "")
+    n_v, polys, texs, first_polygon = _scan_obj(path, text)
+    if first_polygon is not None and not triangulate:
+        raise ValueError(f"{path}: expected triangular faces, found a face with "
+                         f"{first_polygon[1]} vertices on line {first_polygon[0]}")
+    corners = np.fromiter((i for p in polys for i in p), np.int64)
+    if corners.size and (corners.min() < 0 or corners.max() >= n_v):
+        bad = int(corners[(corners < 0) | (corners >= n_v)][0])
+        raise ValueError(f"{path}: expected face indices in [0, {n_v}), found {bad} "
+                         "(0-based) in a face")
+    mesh = _load_trimesh(path, file_type="obj", maintain_order=True, group_material=False,
+                         skip_materials=True)
+    verts = np.asarray(mesh.vertices, np.float32)
+    if len(verts) != n_v:
+        raise ValueError(f"{path}: expected {n_v} vertices (one per `v` line), trimesh returned "
+                         f"{len(verts)}; refusing to return a reordered mesh")
+    # faces from the scan: trimesh resolves negative (relative) indices against the file's
+    # last vertex rather than the latest one, and splits quads differently from a fan
+    faces = np.array([[p[0], p[k], p[k + 1]] for p in polys for k in range(1, len(p) - 1)],
+                     np.int32).reshape(-1, 3)
+    _check_mesh(path, verts, faces)
+    tex = np.fromiter((i for t in texs for i in t), np.int64)
+    pairs = np.unique(np.stack([corners, tex], 1), axis=0) if corners.size else np.zeros((0, 2))
+    one_uv_per_vertex = tex.size and (tex != 0).all() and len(pairs) == len(np.unique(corners))
+    uv = getattr(mesh.visual, "uv", None) if one_uv_per_vertex else None
+    return Mesh(verts, faces, _uv(uv, len(verts)), _colors(mesh))
+
+
+def _ply_header(path: Path):
+    with path.open("rb") as f:
+        if f.readline().strip() != b"ply":
+            raise ValueError(f"{path}: expected a PLY file starting with 'ply', found otherwise")
+        counts, vertex_props, element = {}, [], None
+        for raw in f:
+            words = raw.decode("ascii", "replace").split()
+            if words[:1] == ["end_header"]:
+                return counts, vertex_props
+            if words[:1] == ["element"] and len(words) == 3 and words[2].isdigit():
+                element = words[1]
+                counts[element] = int(words[2])
+            elif words[:1] == ["property"] and element == "vertex":
+                vertex_props.append(words[-1])
+    raise ValueError(f"{path}: expected a PLY header ending in 'end_header', found none")
+
+
+def _read_ply(path: Path, triangulate: bool) -> Mesh:
+    counts, vertex_props = _ply_header(path)
+    # fix_texture=False: trimesh would otherwise split vertices along UV seams
+    mesh = _load_trimesh(path, file_type="ply", fix_texture=False)
+    verts = np.asarray(mesh.vertices, np.float32)
+    faces = np.asarray(mesh.faces, np.int32)
+    if len(verts) != counts.get("vertex"):
+        raise ValueError(f"{path}: expected {counts.get('vertex')} vertices (from the header), "
+                         f"trimesh returned {len(verts)}")
+    if len(faces) != counts.get("face") and not triangulate:
+        raise ValueError(f"{path}: expected triangular faces, found polygons: the header "
+                         f"declares {counts.get('face')} faces, they split into {len(faces)} "
+                         "triangles")
+    _check_mesh(path, verts, faces)
+    return Mesh(verts, faces, _ply_uv(mesh, vertex_props, len(verts)), _colors(mesh))
+
+
+def _ply_uv(mesh, vertex_props, n_verts):
+    """Per-vertex UV straight from the vertex element: trimesh's own copy goes through the faces
+    and leaves unreferenced vertices at zero."""
+    names = next(((u, v) for u, v in (("texture_u", "texture_v"), ("u", "v"), ("s", "t"))
+                  if {u, v} <= set(vertex_props)), None)
+    if names is None:
+        return None
+    try:
+        data = mesh.metadata["_ply_raw"]["vertex"]["data"]
+        uv = np.stack([np.ravel(data[names[0]]), np.ravel(data[names[1]])], axis=-1)
+    except (KeyError, ValueError, TypeError):  # trimesh internals changed: fall back to its uv
+        uv = getattr(mesh.visual, "uv", None)
+    return _uv(uv, n_verts)
+
+
+def _uv(uv, n_verts):
+    if uv is None or np.shape(uv) != (n_verts, 2):
+        return None
+    return np.asarray(uv, np.float32)
+
+
+def _colors(mesh):
+    if mesh.visual.kind != "vertex":
+        return None
+    return np.asarray(mesh.visual.vertex_colors[:, :3], np.float32) / 255.0
+
+
+# ------------------------------------------------------------------------- mesh datasets
+
+def _names(wanted) -> list[str]:
+    # a bare string would otherwise be iterated character by character
+    return [wanted] if isinstance(wanted, str) else [str(w) for w in wanted]
+
+
+def _subdirs(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.iterdir() if p.is_dir())
+
+
+def _pick(folder: Path, wanted, what: str) -> list[str]:
+    """Sorted sub-folder names of ``folder``, or ``wanted`` after checking each exists."""
+    if wanted is None:
+        names = _subdirs(folder)
+        if not names:
+            raise ValueError(f"{folder}: expected {what} folders, found none")
+        return names
+    names = _names(wanted)
+    for name in names:
+        if not (folder / name).is_dir():
+            raise ValueError(f"{folder / name}: expected a {what} folder, found nothing there")
+    return names
+
+
+def _root(root) -> Path:
+    root = Path(root)
+    if not root.is_dir():
+        raise ValueError(f"{root}: expected a dataset folder, found nothing there")
+    return root
+
+
+def _same_topology(ref_path, ref: Mesh, path, mesh: Mesh) -> None:
+    if len(mesh.verts) != len(ref.verts):
+        raise ValueError(f"{path}: expected {len(ref.verts)} vertices like {ref_path}, found "
+                         f"{len(mesh.verts)}")
+    if not np.array_equal(mesh.faces, ref.faces):
+        raise ValueError(f"{path}: expected the same faces as {ref_path}, found different ones "
+                         f"({len(mesh.faces)} vs {len(ref.faces)} faces)")
+
+
+_COMA_FRAME = re.compile(r"^(?P<seq>.+)\.(?P<frame>\d+)\.ply$", re.IGNORECASE)
+
+
+def load_coma(root, subjects=None, expressions=None) -> dict:
+    """Load COMA (Ranjan et al. 2018): ``root/<subject>/<expression>/<seq>.<frame:06d>.ply``.
+
+    ``subjects``/``expressions``: names to keep (default: every folder; a requested one missing
+    under any chosen subject raises). Frames are ordered by subject, expression, frame number.
+    Returns ``{"verts": (N, V, 3) float32 (metres, as stored), "faces": (F, 3) int32,
+    "subject": (N,) str, "expression": (N,) str, "frame": (N,) int32, "paths": list of N}``.
+    All meshes must share V and the faces; otherwise ValueError names the first offending file.
+    """
+    root = _root(root)
+    items = []
+    for subject in _pick(root, subjects, "subject"):
+        for expression in _pick(root / subject, expressions, "expression"):
+            folder = root / subject / expression
+            found = []
+            for path in folder.iterdir():
+                if path.suffix.lower() != ".ply":
+                    continue
+                match = _COMA_FRAME.match(path.name)
+                if match is None:
+                    raise ValueError(f"{path}: expected a name <seq>.<frame:06d>.ply, found "
+                                     f"{path.name}")
+                found.append((int(match["frame"]), path))
+            if not found:
+                raise ValueError(f"{folder}: expected <seq>.<frame:06d>.ply files, found none")
+            items += [(subject, expression, frame, p) for frame, p in sorted(found)]
+    ref_path, ref = items[0][3], read_mesh(items[0][3])
+    verts = np.empty((len(items),) + ref.verts.shape, np.float32)
+    for n, (_, _, _, path) in enumerate(items):
+        mesh = ref if n == 0 else read_mesh(path)
+        _same_topology(ref_path, ref, path, mesh)
+        verts[n] = mesh.verts
+    return {"verts": verts, "faces": ref.faces,
+            "subject": np.array([i[0] for i in items]),
+            "expression": np.array([i[1] for i in items]),
+            "frame": np.array([i[2] for i in items], np.int32),
+            "paths": [i[3] for i in items]}
+
+
+def load_facewarehouse(root, testers=None, *, triangulate: bool = False) -> dict:
+    """Load FaceWarehouse (Cao et al. 2014): ``root/Tester_<i>/Blendshape/shape_<j>.obj``.
+
+    ``testers``: tester numbers i (1..150) to load, default every ``Tester_<i>`` folder;
+    j runs over 0..46 (``shape_0`` is neutral). ``triangulate`` is passed to ``read_mesh``.
+    Returns ``{"verts": (I, 47, V, 3) float32, "faces": (F, 3) int32, "tester": (I,) int32}``.
+    Raises ValueError listing the missing files, or naming both files when two disagree in
+    vertex count or faces.
+    """
+    root = _root(root)
+    if testers is None:
+        testers = sorted(int(p.name[7:]) for p in root.glob("Tester_*")
+                         if p.is_dir() and p.name[7:].isdigit())
+        if not testers:
+            raise ValueError(f"{root}: expected Tester_<i> folders, found none")
+    testers = [int(t) for t in testers]
+    paths = [[root / f"Tester_{t}" / "Blendshape" / f"shape_{j}.obj"
+              for j in range(FW_EXPRESSIONS)] for t in testers]
+    missing = [p for row in paths for p in row if not p.is_file()]
+    if missing:
+        listed = "\n  ".join(map(str, missing[:10]))
+        more = f"\n  ... and {len(missing) - 10} more" if len(missing) > 10 else ""
+        raise ValueError(f"{root}: expected FaceWarehouse files, {len(missing)} missing:"
+                         f"\n  {listed}{more}")
+    ref_path = paths[0][0]
+    ref = read_mesh(ref_path, triangulate=triangulate)
+    verts = np.empty((len(testers), FW_EXPRESSIONS) + ref.verts.shape, np.float32)
+    for i, row in enumerate(paths):
+        for j, path in enumerate(row):
+            mesh = ref if (i, j) == (0, 0) else read_mesh(path, triangulate=triangulate)
+            _same_topology(ref_path, ref, path, mesh)
+            verts[i, j] = mesh.verts
+    return {"verts": verts, "faces": ref.faces, "tester": np.array(testers, np.int32)}
+
+
+# ------------------------------------------------------------------------------ landmarks
+
+def read_pts(path, n_points: Optional[int] = None) -> Float[np.ndarray, "n 2"]:
+    """Read an iBUG ``.pts`` file into (N, 2) float32 (x, y).
+
+    Coordinates are kept as stored. The iBUG convention is 1-based pixel positions (the centre
+    of the top-left pixel is (1, 1)); subtract 1 for 0-based pixel-centre coordinates. With
+    ``n_points`` the count must match. Raises ValueError on a malformed header, a point count
+    disagreeing with ``n_points:`` (or ``n_points``) and non-numeric or short rows.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: expected a .pts file, found nothing there")
+    lines = [(k, s.strip()) for k, s in enumerate(path.read_text(errors="replace").splitlines(), 1)
+             if s.strip()]
+    head = [s for _, s in lines[:3]]
+    count = re.fullmatch(r"n_points:\s*(\d+)", head[1]) if len(head) > 1 else None
+    if len(head) < 3 or not head[0].startswith("version:") or count is None or head[2] != "{":
+        raise ValueError(f"{path}: expected a header 'version: 1', 'n_points: N', '{{', found "
+                         f"{head!r}")
+    if lines[-1][1] != "}":
+        raise ValueError(f"{path}: expected a closing '}}', found {lines[-1][1]!r} on line "
+                         f"{lines[-1][0]}")
+    rows = lines[3:-1]
+    declared = int(count[1])
+    if len(rows) != declared or (n_points is not None and declared != n_points):
+        expected = declared if n_points is None else n_points
+        raise ValueError(f"{path}: expected {expected} points, found {len(rows)} rows "
+                         f"(header says {declared})")
+    pts = np.empty((len(rows), 2), np.float32)
+    for n, (lineno, row) in enumerate(rows):
+        try:
+            x, y = (float(w) for w in row.split())
+        except ValueError:
+            raise ValueError(f"{path}: line {lineno}: expected two numbers 'x y', found "
+                             f"{row!r}") from None
+        pts[n] = x, y
+    if not np.isfinite(pts).all():
+        raise ValueError(f"{path}: expected finite coordinates, found NaN/inf")
+    return pts
+
+
+def write_pts(path, pts: Float[np.ndarray, "n 2"]) -> None:
+    """Write (N, 2) points as an iBUG ``.pts`` file, coordinates as given (1-based by convention).
+
+    Values are written in the shortest form that reads back to the same float32.
+    """
+    pts = np.asarray(pts, np.float32)
+    if pts.ndim != 2 or pts.shape[1] != 2:
+        raise ValueError(f"{path}: expected points of shape (N, 2), found {pts.shape}")
+    if not np.isfinite(pts).all():
+        raise ValueError(f"{path}: expected finite points, found NaN/inf")
+    rows = [f"{_shortest(x)} {_shortest(y)}" for x, y in pts]
+    Path(path).write_text("version: 1\nn_points:  %d\n{\n%s}\n"
+                          % (len(pts), "".join(r + "\n" for r in rows)))
+
+
+def _shortest(value: np.float32) -> str:
+    return np.format_float_positional(value, unique=True, trim="0")
+
+
+def read_image(path) -> Float[np.ndarray, "h w 3"]:
+    """Read an image with OpenCV as (H, W, 3) float32 RGB in [0, 1] (8-bit sources, /255)."""
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise ValueError(f"{path}: expected a readable image, OpenCV could not read it")
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
+
+
+def read_video(path, positions=None) -> Float[np.ndarray, "t h w 3"]:
+    """Read frames of a video with ``cv2.VideoCapture`` as (T, H, W, 3) float32 RGB in [0, 1].
+
+    ``positions``: 0-based frame positions to keep (any order, returned in that order; default
+    all). Decodes sequentially, since seeking is unreliable in many codecs. Raises ValueError
+    if the file cannot be opened or ends before the last requested position.
+    """
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise ValueError(f"{path}: expected a readable video, OpenCV could not open it")
+    wanted = None if positions is None else [int(p) for p in positions]
+    if wanted and min(wanted) < 0:
+        raise ValueError(f"{path}: expected frame positions >= 0, found {min(wanted)}")
+    last = None if wanted is None else max(wanted, default=-1)
+    keep, frames, position = set(wanted or ()), {}, 0
+    try:
+        while last is None or position <= last:
+            ok, frame = cap.read()
+            if not ok:
+                break
+            if wanted is None or position in keep:
+                frames[position] = cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
+            position += 1
+    finally:
+        cap.release()
+    if wanted is None:
+        wanted = list(range(position))
+    if last is not None and last >= position:
+        raise ValueError(f"{path}: expected a frame at position {last}, the video has only "
+                         f"{position} frames")
+    if not wanted:
+        raise ValueError(f"{path}: expected at least one frame, found none")
+    return np.stack([frames[p] for p in wanted]).astype(np.float32) / 255.0
+
+
+class Sample300W(NamedTuple):
+    """One 300-W face: image path, landmarks (68, 2) float32 as stored (1-based), subset name."""
+
+    image_path: Path
+    landmarks: Float[np.ndarray, "68 2"]
+    subset: str
+
+
+def load_300w(root, subsets=None, *, strict: bool = True) -> list[Sample300W]:
+    """Load 300-W: subset folders (``afw``, ``helen/trainset``, ``300W/01_Indoor`` ...) of images
+    (.jpg/.jpeg/.png) each beside a 68-point ``.pts`` of the same stem.
+
+    ``subsets``: folder paths relative to ``root``, searched recursively and labelled as given;
+    default every folder holding such files, labelled by its relative path. Images are not
+    decoded (use ``read_image``). An image without ``.pts`` or the reverse raises, or with
+    ``strict=False`` is skipped with one warning giving the count. Sorted by subset, then path.
+    """
+    root = _root(root)
+    if subsets is None:
+        groups = {}
+        for f in root.rglob("*"):
+            groups.setdefault(f.parent.relative_to(root).as_posix(), []).append(f)
+    else:
+        groups = {}
+        for s in _names(subsets):
+            folder = root / s
+            if not folder.is_dir():
+                raise ValueError(f"{folder}: expected a 300-W subset folder, found nothing there")
+            groups[s] = list(folder.rglob("*"))
+    samples, unpaired = [], []
+    for subset, files in sorted(groups.items()):
+        images, pts = {}, {}
+        for f in files:
+            key = (f.parent, f.stem)
+            if f.suffix.lower() == ".pts":
+                pts[key] = f
+            elif f.suffix.lower() in IMAGE_SUFFIXES:
+                if key in images:
+                    raise ValueError(f"{f}: expected one image per stem, found also "
+                                     f"{images[key]}")
+                images[key] = f
+        unpaired += [images[k] for k in images.keys() - pts.keys()]
+        unpaired += [pts[k] for k in pts.keys() - images.keys()]
+        samples += [Sample300W(images[k], read_pts(pts[k], 68), subset)
+                    for k in sorted(images.keys() & pts.keys())]
+    if unpaired:
+        unpaired.sort()
+        if strict:
+            listed = "\n  ".join(map(str, unpaired[:10]))
+            raise ValueError(f"{root}: expected every image beside a .pts of the same stem, "
+                             f"found {len(unpaired)} unpaired files:\n  {listed}")
+        warnings.warn(f"load_300w: skipped {len(unpaired)} unpaired files under {root} "
+                      f"(first: {unpaired[0]})", stacklevel=2)
+    if not samples:
+        raise ValueError(f"{root}: expected image/.pts pairs, found none")
+    return samples
+
+
+class Video300VW(NamedTuple):
+    """One 300-VW video: landmarks (T, 68, 2) float32 as stored; frame_number (T,) int32 as in
+    the file names (1-based: ``000001.pts`` annotates the first frame of vid.avi); frames
+    (T, H, W, 3) float32 RGB in [0, 1], or None unless requested."""
+
+    landmarks: Float[np.ndarray, "t 68 2"]
+    frame_number: Int[np.ndarray, " t"]
+    frames: Optional[Float[np.ndarray, "t h w 3"]] = None
+
+
+def load_300vw(root, videos=None, read_frames: bool = False) -> dict[str, Video300VW]:
+    """Load 300-VW: ``root/<id>/vid.avi`` and ``root/<id>/annot/<frame:06d>.pts``.
+
+    ``videos``: ids to load (strings like ``"001"``; ints are zero-padded to 3 digits), default
+    every folder with an ``annot`` folder. With ``read_frames`` the annotated frames are decoded
+    with OpenCV (float32: about 3.7 MB per 640x480 frame). Returns ``{id: Video300VW}``.
+    """
+    root = _root(root)
+    if videos is None:
+        ids = [n for n in _subdirs(root) if (root / n / "annot").is_dir()]
+        if not ids:
+            raise ValueError(f"{root}: expected <id>/annot folders, found none")
+    else:
+        videos = [videos] if isinstance(videos, (str, int)) else videos
+        ids = [f"{v:03d}" if isinstance(v, int) else str(v) for v in videos]
+    out = {}
+    for vid in ids:
+        annot = root / vid / "annot"
+        if not annot.is_dir():
+            raise ValueError(f"{annot}: expected a 300-VW annotation folder, found nothing there")
+        files = sorted(annot.glob("*.pts"))
+        for f in files:
+            if not f.stem.isdigit():
+                raise ValueError(f"{f}: expected a name <frame:06d>.pts, found {f.name}")
+        if not files:
+            raise ValueError(f"{annot}: expected <frame:06d>.pts files, found none")
+        files.sort(key=lambda f: int(f.stem))
+        number = np.array([int(f.stem) for f in files], np.int32)
+        if number.min() < 1:
+            raise ValueError(f"{annot}: expected 1-based frame numbers, found {number.min()}")
+        landmarks = np.stack([read_pts(f, 68) for f in files])
+        frames = None
+        if read_frames:
+            video = root / vid / "vid.avi"
+            if not video.is_file():
+                raise ValueError(f"{video}: expected the video file, found nothing there")
+            frames = read_video(video, number - 1)
+        out[vid] = Video300VW(landmarks, number, frames)
+    return out

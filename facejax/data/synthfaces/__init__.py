@@ -1,0 +1,93 @@
+"""SynthFaceDB: a procedural 3-D face database with exact ground truth at any resolution and topology.
+
+Quick start::
+
+    import jax
+    from facejax.data import synthfaces as sf
+    top = sf.topology.grid_for("5k")                      # UV samples + triangles
+    ident = sf.sample_identity(jax.random.PRNGKey(0))
+    verts = sf.face(ident, top.uv, sf.one_hot("smile"))   # (V, 3) mm
+    lms = sf.landmarks(ident, sf.one_hot("smile"))        # (68, 3) mm, exact
+
+Everything is pure JAX: ``face`` and friends are jittable and vmappable over identities and
+blendweights. See docs/synthfaces.md for the parameters, units and how to add an expression.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from facejax.data.synthfaces import albedo as _albedo_mod
+from facejax.data.synthfaces import expressions, identity, landmarks as _lm, layout, surface, topology
+from facejax.data.synthfaces.albedo import albedo
+from facejax.data.synthfaces.expressions import EXPRESSIONS, INDEX, N_EXPRESSIONS, one_hot, rig
+from facejax.data.synthfaces.identity import mean_identity, sample_identities, sample_identity
+from facejax.data.synthfaces.surface import skin_thickness, skull as _skull
+
+__all__ = ["EXPRESSIONS", "N_EXPRESSIONS", "INDEX", "one_hot", "sample_identity", "sample_identities",
+           "mean_identity", "face", "faces_for", "landmarks", "albedo", "skull", "skin_thickness", "rig",
+           "topology", "layout", "expressions", "surface", "identity", "GENERATOR_VERSION"]
+
+GENERATOR_VERSION = "1.0"
+
+
+def _check_b(b):
+    b = jnp.asarray(b, jnp.float32)
+    if b.shape[-1:] != (N_EXPRESSIONS,):
+        raise ValueError(f"blendweights must have a last axis of {N_EXPRESSIONS}, got shape {b.shape}")
+    return b
+
+
+def _check_uv(uv):
+    uv = jnp.asarray(uv, jnp.float32)
+    if uv.ndim != 2 or uv.shape[1] != 2:
+        raise ValueError(f"uv must be (V, 2), got shape {uv.shape}")
+    return uv
+
+
+def face(ident: dict, uv: Float[Array, "V 2"], b: Float[Array, "24"] | None = None) -> Float[Array, "V 3"]:
+    """Face surface of ``ident`` at UV points ``uv`` (V, 2) for blendweights ``b`` (24,); (V, 3) mm.
+    ``b=None`` is the neutral."""
+    uv = _check_uv(uv)
+    nt = surface.neutral(ident, uv)
+    if b is None:
+        return nt.points
+    return expressions.deform(ident, nt, _check_b(b))
+
+
+@jax.jit
+def _faces_for(idents, uv, bs):
+    def one_identity(ident):
+        nt = surface.neutral(ident, uv)      # the neutral is shared by all expressions of an identity
+        r = rig(ident)
+        return jax.vmap(lambda b: expressions.deform(ident, nt, b, r))(bs)
+    return jax.lax.map(one_identity, idents)
+
+
+def faces_for(idents: dict, uv: Float[Array, "V 2"], bs: Float[Array, "E 24"]) -> Float[Array, "I E V 3"]:
+    """Every identity of a batch (leading axis I) under every blendweight vector of ``bs`` (E, 24):
+    (I, E, V, 3) mm. Jitted; identities run sequentially (``lax.map``) to bound memory."""
+    return _faces_for(idents, _check_uv(uv), _check_b(bs).reshape(-1, N_EXPRESSIONS))
+
+
+def landmarks(ident: dict, b: Float[Array, "24"] | None = None, layout: str = "ibug68") -> Float[Array, "N 3"]:
+    """Exact 3-D landmarks (N, 3) mm of a layout (``"ibug68"`` or ``"studio89"``) for blendweights ``b``."""
+    return face(ident, _lm.landmark_uv(layout), b)
+
+
+def skull(ident: dict, uv: Float[Array, "V 2"], b: Float[Array, "24"] | None = None) -> Float[Array, "V 3"]:
+    """Skull surface (V, 3) mm under the face; with ``b`` the mandible follows the jaw (its skinning)."""
+    uv = _check_uv(uv)
+    s = _skull(ident, uv)
+    if b is None:
+        return s
+    nt = surface.neutral(ident, uv)
+    # Move the skull rigidly with the jaw part only: deform the skull points as if they were skin with
+    # all weights but the jaw's zeroed, which applies the jaw's rotation/translation and nothing else.
+    jaw_only = jnp.zeros(N_EXPRESSIONS)
+    for name in ("jaw_open", "jaw_left", "jaw_right", "jaw_forward"):
+        jaw_only = jaw_only.at[INDEX[name]].set(_check_b(b)[INDEX[name]])
+    moved = expressions.deform(ident, surface.Neutral(s, nt.normals, nt.fx, nt.fy), jaw_only)
+    return moved

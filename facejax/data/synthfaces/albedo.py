@@ -1,0 +1,57 @@
+"""Per-point diffuse albedo (linear RGB in [0, 1]): skin tone, lips, brows, eyes, freckles and moles,
+plus expression-dependent redness (blood flow when cheeks lift, lips press or the brows strain)."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from facejax.data.synthfaces import layout as L
+from facejax.data.synthfaces import surface
+from facejax.data.synthfaces._fields import gauss2, sigmoid, smoothstep
+from facejax.data.synthfaces.expressions import INDEX, soft_clip
+
+__all__ = ["albedo"]
+
+_LIGHT, _DARK = jnp.array([0.62, 0.42, 0.33]), jnp.array([0.16, 0.085, 0.055])
+_RED = jnp.array([0.09, -0.025, -0.02])
+_HAIR = jnp.array([0.05, 0.035, 0.025])
+
+
+def _marks(centres, radii, fx, fy):
+    d2 = (fx[..., None] - centres[:, 0]) ** 2 + (fy[..., None] - centres[:, 1]) ** 2
+    return jnp.sum(jnp.exp(-0.5 * d2 / jnp.maximum(radii, 1e-3) ** 2) * (radii > 0), -1)
+
+
+def albedo(ident: dict, uv: Float[Array, "V 2"], b: Float[Array, "24"] | None = None) -> Float[Array, "V 3"]:
+    """Albedo at UV points (V, 2) for blendweights ``b`` (24,) (neutral when None); (V, 3) linear RGB."""
+    fx, fy = L.uv_to_face(uv)
+    afx = jnp.abs(fx)
+    skin = _LIGHT + ident["skin_tone"] * (_DARK - _LIGHT)
+    skin = skin * (1.0 + 0.6 * (ident["redness"] - 0.5) * _RED / 0.09)
+    col = jnp.broadcast_to(skin, fx.shape + (3,))
+    cheeks = gauss2((afx - 40.0) / 14.0, (fy + 5.0) / 14.0)
+    redness = 0.5 * ident["redness"] * cheeks + 0.25 * gauss2(fx / 8.0, (fy + 2.0) / 8.0)   # cheeks, nose tip
+    if b is not None:
+        w = soft_clip(b)
+        redness += 0.8 * w[INDEX["smile"]] * cheeks + 0.6 * w[INDEX["cheek_puff"]] * cheeks
+        redness += 0.5 * (w[INDEX["compress"]] + w[INDEX["brows_down"]]) * gauss2(fx / 40.0, (fy - 10.0) / 40.0)
+        redness += 0.4 * w[INDEX["brows_up"]] * smoothstep(45.0, 60.0, fy)
+    col = col + redness[..., None] * _RED * (1.0 - 0.6 * ident["skin_tone"])
+    relief = surface.lip_relief(ident, fx, fy) / jnp.maximum(ident["lip_thickness"], 1e-3)
+    lip = jnp.clip(relief / 3.0, 0.0, 1.0)
+    col = col * (1.0 - 0.35 * lip[..., None]) + lip[..., None] * jnp.array([0.12, 0.0, 0.01]) * (1.0 - 0.7 * ident["skin_tone"])
+    seam = jnp.exp(-(((fy - L.lip_line(jnp.clip(fx, -30, 30))) / 1.0) ** 2)) * jnp.exp(-((fx / L.MOUTH_HALF_WIDTH) ** 4))
+    col = col * (1.0 - 0.85 * seam[..., None])                                         # the mouth's inside
+    brow_y = 44.0 + 3.0 * (1.0 - ((afx - 32.0) / 18.0) ** 2)
+    brow = sigmoid((4.5 - jnp.abs(fy - brow_y)) / 0.8) * sigmoid((18.0 - jnp.abs(afx - 32.0)) / 1.5)
+    col = col + (0.8 * brow)[..., None] * (_HAIR - col)
+    inside = sigmoid((L.lid_upper(fx) - fy) / 0.3) * sigmoid((fy - L.lid_lower(fx)) / 0.3) * (jnp.abs(afx - L.EYE[0]) < L.EYE_HALF_WIDTH)
+    r_iris = jnp.hypot(afx - L.EYE[0], fy - L.EYE[1])
+    iris_col = jnp.array([0.06, 0.03, 0.015]) + ident["iris"] * jnp.array([0.05, 0.12, 0.25])
+    eye = jnp.where((r_iris < 5.5)[..., None], jnp.where((r_iris < 2.2)[..., None], 0.01, iris_col), jnp.array([0.7, 0.66, 0.62]))
+    col = col + inside[..., None] * (eye - col)
+    freckles = jnp.clip(_marks(ident["freckle_xy"], ident["freckle_r"], fx, fy) * ident["freckles"], 0.0, 1.0)
+    moles = jnp.clip(_marks(ident["mole_xy"], ident["mole_r"], fx, fy), 0.0, 1.0)
+    col = col * (1.0 - 0.35 * freckles[..., None]) * (1.0 - 0.75 * moles[..., None])
+    return jnp.clip(col, 0.0, 1.0)

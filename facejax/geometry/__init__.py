@@ -1,0 +1,1 @@
+"""Geometry: meshes, sparse solves, rigid alignment, blendshapes, registration."""
