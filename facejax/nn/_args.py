@@ -5,19 +5,21 @@ Internal: public functions validate with these and then trust the normalised val
 
 from __future__ import annotations
 
+import numbers
+
 Padding = str | int | tuple[int, int] | tuple[tuple[int, int], tuple[int, int]]
 
 
 def pair(value, name: str, *, minimum: int = 1) -> tuple[int, int]:
     """``k`` or ``(kh, kw)`` -> ``(kh, kw)``, each an int >= ``minimum``."""
-    if isinstance(value, int) and not isinstance(value, bool):
+    if isinstance(value, numbers.Integral) and not isinstance(value, bool):
         value = (value, value)
     try:
         a, b = value
     except (TypeError, ValueError):
         raise ValueError(f"{name} must be an int or a pair of ints, got {value!r}") from None
     for v in (a, b):
-        if not isinstance(v, int) or isinstance(v, bool) or v < minimum:
+        if not isinstance(v, numbers.Integral) or isinstance(v, bool) or v < minimum:
             raise ValueError(f"{name} must hold ints >= {minimum}, got {value!r}")
     return int(a), int(b)
 
@@ -62,11 +64,13 @@ def explicit_pads(pad, spatial: tuple[int, int], kernel: tuple[int, int], stride
     if pad == "VALID":
         return (0, 0), (0, 0)
     if pad == "SAME":
-        return tuple(same_pads(*a) for a in zip(spatial, kernel, stride, dilation))  # type: ignore[return-value]
+        h, w = (same_pads(*a) for a in zip(spatial, kernel, stride, dilation))
+        return h, w
     return pad
 
 
 def check_nhwc(x, name: str = "x") -> None:
     """Raise unless ``x`` is a 4-D (B, H, W, C) array."""
     if getattr(x, "ndim", None) != 4:
-        raise ValueError(f"{name} must be NHWC with shape (B, H, W, C), got shape {getattr(x, 'shape', None)}")
+        raise ValueError(f"{name} must be NHWC with shape (B, H, W, C), "
+                         f"got shape {getattr(x, 'shape', None)}")

@@ -107,7 +107,8 @@ def separable_init(key, in_ch: int, out_ch: int, kernel_size, *, multiplier: int
                    w_init="glorot_uniform", dtype=jnp.float32) -> dict:
     """Depthwise k x k (no bias: the pointwise bias absorbs it) then pointwise 1 x 1.
 
-    ``{"depthwise": {"w": (kh, kw, 1, in_ch m)}, "pointwise": {"w": (1, 1, in_ch m, out_ch), "b": (out_ch,)}}``
+    ``{"depthwise": {"w": (kh, kw, 1, in_ch m)},
+    "pointwise": {"w": (1, 1, in_ch m, out_ch), "b": (out_ch,)}}``
     """
     kd, kp = jax.random.split(key)
     return {"depthwise": depthwise_init(kd, in_ch, kernel_size, multiplier=multiplier, bias=False,
@@ -159,7 +160,8 @@ def transpose_apply(params: dict, x: Float[Array, "b h w c"], *, stride=1, paddi
     _args.check_nhwc(x)
     w = params["w"]
     if w.ndim != 4 or w.shape[2] != x.shape[-1]:
-        raise ValueError(f"transposed-conv kernel must be (kh, kw, {x.shape[-1]}, out_ch), got shape {w.shape}")
+        raise ValueError(f"transposed-conv kernel must be (kh, kw, {x.shape[-1]}, out_ch), "
+                         f"got shape {w.shape}")
     kernel = (w.shape[0], w.shape[1])
     stride = _args.pair(stride, "stride")
     dilation = _args.pair(dilation, "dilation")
@@ -167,7 +169,8 @@ def transpose_apply(params: dict, x: Float[Array, "b h w c"], *, stride=1, paddi
     pad = _args.padding(padding)
     if pad == "SAME":
         if any(opad):
-            raise ValueError(f"output_padding must be 0 with padding='SAME' (its size is H * stride), got {opad}")
+            raise ValueError(f"output_padding must be 0 with padding='SAME' (its size is H * stride), "
+                             f"got {opad}")
         # Pads of the forward SAME conv whose input is H * s; extra output_padding makes up the size
         # when the effective kernel is shorter than the stride.
         out = [n * s for n, s in zip(x.shape[1:3], stride)]

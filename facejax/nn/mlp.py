@@ -27,8 +27,8 @@ def init(key, sizes: Sequence[int], *, bias: bool = True, w_init="glorot_uniform
     if len(sizes) < 2:
         raise ValueError(f"an MLP needs at least an input and an output size, got sizes={sizes}")
     keys = jax.random.split(key, len(sizes) - 1)
-    return {"layers": [dense.init(k, a, b, bias=bias, w_init=w_init, equalized=equalized, lr_mul=lr_mul, dtype=dtype)
-                       for k, a, b in zip(keys, sizes[:-1], sizes[1:])]}
+    return {"layers": [dense.init(k, a, b, bias=bias, w_init=w_init, equalized=equalized, lr_mul=lr_mul,
+                                  dtype=dtype) for k, a, b in zip(keys, sizes[:-1], sizes[1:])]}
 
 
 def apply(params: dict, x: Float[Array, "... d_in"], *, activation="relu", final_activation=None,

@@ -31,7 +31,8 @@ def film_init(key, cond_dim: int, feat_dim: int, *, shift: bool = True, w_init="
     return params
 
 
-def film_apply(params: dict, x: Float[Array, "*shape f"], cond: Float[Array, "*lead c"]) -> Float[Array, "*shape f"]:
+def film_apply(params: dict, x: Float[Array, "*shape f"],
+               cond: Float[Array, "*lead c"]) -> Float[Array, "*shape f"]:
     """``x (1 + scale(cond)) + shift(cond)``; without a shift, ``x (1 + scale(cond))`` (the multiplicative
     ``x * s`` of the thesis's decoders, with ``s = 1 + scale``).
 

@@ -50,7 +50,8 @@ def instance_init(channels: int, *, affine: bool = True, dtype=jnp.float32) -> d
     return _affine_params(channels, affine, dtype)
 
 
-def instance_apply(params: dict, x: Float[Array, "b *spatial c"], eps: float = 1e-5) -> Float[Array, "b *spatial c"]:
+def instance_apply(params: dict, x: Float[Array, "b *spatial c"],
+                   eps: float = 1e-5) -> Float[Array, "b *spatial c"]:
     """Normalise per sample and channel over the spatial axes: (B, H, W, C) -> same (Ulyanov et al. 2016).
 
     Any channels-last (B, *spatial, C) with at least one spatial axis works, e.g. tokens (B, N, C).

@@ -5,7 +5,8 @@ Two forms, chosen by ``hidden`` at init (the params' keys record which):
 * ``hidden=None``, the thesis's residual FC layer: ``x + act(W x + c)`` (SDFM encoders/decoder with leaky
   ReLU, spec 03 Sec. 2.3; performance-transformer encoder and shape decoder and the Shape Transformer's
   Output Offset MLP with GELU, spec 06 Sec. 2.1/2.6, spec 04 Sec. 2.5). params ``{"fc": dense}``.
-* ``hidden=h``, a two-layer bottleneck: ``x + W2 act(W1 x + c1) + c2``. params ``{"fc1": dense, "fc2": dense}``.
+* ``hidden=h``, a two-layer bottleneck: ``x + W2 act(W1 x + c1) + c2``.
+  params ``{"fc1": dense, "fc2": dense}``.
 
 ``norm=True`` adds a pre-norm: the branch sees ``LayerNorm(x)`` (params ``"norm"``).
 """
@@ -40,7 +41,8 @@ def init(key, dim: int, *, hidden: int | None = None, norm: bool = False, bias: 
     return params
 
 
-def apply(params: dict, x: Float[Array, "... d"], *, activation="gelu", eps: float = 1e-5) -> Float[Array, "... d"]:
+def apply(params: dict, x: Float[Array, "... d"], *, activation="gelu",
+          eps: float = 1e-5) -> Float[Array, "... d"]:
     """(..., dim) -> (..., dim). ``activation`` is a name or callable, e.g.
     ``functools.partial(activations.leaky_relu, slope=0.01)`` for the SDFM. ``eps`` is the pre-norm's."""
     dim = (params["fc"] if "fc" in params else params["fc1"])["w"].shape[0]

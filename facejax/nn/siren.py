@@ -28,8 +28,8 @@ def init(key, d_in: int, d_out: int, *, first: bool = False, omega0: float = 30.
         raise ValueError(f"SIREN sizes must be positive, got d_in={d_in}, d_out={d_out}")
     kw, kb = jax.random.split(key)
     bound = 1.0 / math.sqrt(d_in)
-    return {"w": initializers.siren_uniform(kw, (d_in, d_out), d_in, d_out, dtype, omega0=omega0, first=first),
-            "b": jax.random.uniform(kb, (d_out,), dtype, -bound, bound)}
+    w = initializers.siren_uniform(kw, (d_in, d_out), d_in, d_out, dtype, omega0=omega0, first=first)
+    return {"w": w, "b": jax.random.uniform(kb, (d_out,), dtype, -bound, bound)}
 
 
 def apply(params: dict, x: Float[Array, "... d_in"], omega0: float = 30.0) -> Float[Array, "... d_out"]:
@@ -62,7 +62,8 @@ def net_apply(params: dict, x: Float[Array, "... d_in"], omega0: float = 30.0,
     for i, layer in enumerate(layers):
         if final_linear and i == len(layers) - 1:
             if x.shape[-1] != layer["w"].shape[0]:
-                raise ValueError(f"SIREN layer expects inputs (..., {layer['w'].shape[0]}), got shape {x.shape}")
+                raise ValueError(f"SIREN layer expects inputs (..., {layer['w'].shape[0]}), "
+                                 f"got shape {x.shape}")
             x = dense.apply(layer, x)
         else:
             x = apply(layer, x, omega0)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import numbers
 
 import jax
 import jax.numpy as jnp
@@ -43,7 +44,7 @@ def bilinear(x: Float[Array, "b h w c"], factor=None, *, size=None, align_corner
         raise ValueError(f"give exactly one of factor and size, got factor={factor!r}, size={size!r}")
     h, w = x.shape[1:3]
     if size is None:
-        fh, fw = (factor, factor) if isinstance(factor, (int, float)) else factor
+        fh, fw = (factor, factor) if isinstance(factor, numbers.Real) else factor
         if not (fh > 0 and fw > 0):
             raise ValueError(f"factor must be positive, got {factor!r}")
         size = (max(int(math.floor(h * fh)), 1), max(int(math.floor(w * fw)), 1))
@@ -62,5 +63,6 @@ def bilinear(x: Float[Array, "b h w c"], factor=None, *, size=None, align_corner
             t = 0.5 * (1.0 - s)
         scale.append(s)
         trans.append(t)
-    return _scale_and_translate(x, shape, (1, 2), jnp.array(scale, x.dtype), jnp.array(trans, x.dtype),
+    # float32 grid even for low-precision images: a bfloat16 scale would misplace samples by pixels.
+    return _scale_and_translate(x, shape, (1, 2), jnp.array(scale, jnp.float32), jnp.array(trans, jnp.float32),
                                 method="linear", antialias=antialias)

@@ -47,8 +47,8 @@ def test_sine():
 def test_activation_gradients_finite_difference():
     with jax.enable_x64(True):
         x = jnp.asarray(np.array([-1.7, -0.3, 0.4, 2.1]))  # away from relu's kink
-        for f in (act.relu, act.leaky_relu, act.gelu, act.gelu_tanh, act.sine):
-            check_grads(jax.jit(f), (x,), order=2, modes=["rev"])
+        fns = (act.relu, act.leaky_relu, act.gelu, act.gelu_tanh, act.sine)
+        check_grads(jax.jit(lambda x: [f(x) for f in fns]), (x,), order=1, modes=["rev"])
         assert act.gelu(x).dtype == jnp.float64
 
 

@@ -12,9 +12,15 @@ from jax.test_util import check_grads
 
 from facejax.nn import attention
 
-# Property tests run jitted: one compile per shape instead of one per op.
+# Tests run jitted (one compile per shape instead of one per op) except the validation tests
+# and test_unbatched*, which keep the eager path covered.
 _jit_apply = jax.jit(attention.apply, static_argnames="heads")
 RTOL, ATOL = 1e-5, 1e-6
+
+
+def _normal(seed, shape, dtype=np.float32):
+    """Test data from numpy (eager jax.random compiles once per shape, which dominates test time)."""
+    return jnp.asarray(np.random.default_rng(seed).standard_normal(shape), dtype)
 
 
 def _np(params):
@@ -51,10 +57,9 @@ def naive_mha(params, x, heads, context=None, bias=None, mask=None):
 
 
 def _setup(seed=0, b=2, n=5, d=8, heads=2, m=None, dk=None):
-    kp, kx, kc = jax.random.split(jax.random.PRNGKey(seed), 3)
-    params = attention.init(kp, d, heads=heads, kv_dim=dk)
-    x = jax.random.normal(kx, (b, n, d))
-    ctx = None if m is None else jax.random.normal(kc, (b, m, dk or d))
+    params = attention.init(jax.random.PRNGKey(seed), d, heads=heads, kv_dim=dk)
+    x = _normal(seed, (b, n, d))
+    ctx = None if m is None else _normal(seed + 1, (b, m, dk or d))
     return params, x, ctx
 
 
@@ -66,17 +71,18 @@ def test_init_shapes():
 
 def test_self_attention_matches_naive():
     params, x, _ = _setup()
-    y = attention.apply(params, x, heads=2)
+    y = _jit_apply(params, x, heads=2)
     assert y.shape == x.shape and y.dtype == jnp.float32
     np.testing.assert_allclose(y, naive_mha(params, x, 2), rtol=RTOL, atol=ATOL)
 
 
 def test_cross_attention_with_bias_and_mask_matches_naive():
     params, x, ctx = _setup(seed=1, n=4, m=6, dk=3, heads=4)
-    bias = jax.random.normal(jax.random.PRNGKey(5), (4, 4, 6))  # (heads, N, M)
-    mask = jax.random.bernoulli(jax.random.PRNGKey(6), 0.6, (2, 1, 4, 6))
-    mask = mask.at[0, 0, 1].set(False)  # one fully masked row
-    y = attention.apply(params, x, heads=4, context=ctx, bias=bias, mask=mask)
+    bias = _normal(5, (4, 4, 6))  # (heads, N, M)
+    mask = np.random.default_rng(6).random((2, 1, 4, 6)) < 0.6
+    mask[0, 0, 1] = False  # one fully masked row
+    mask = jnp.asarray(mask)
+    y = _jit_apply(params, x, heads=4, context=ctx, bias=bias, mask=mask)
     assert y.shape == (2, 4, 8)
     assert np.all(np.isfinite(y))
     np.testing.assert_allclose(y, naive_mha(params, x, 4, ctx, bias, mask), rtol=RTOL, atol=ATOL)
@@ -92,24 +98,23 @@ def test_alibi_causal_through_apply_matches_naive():
     params, x, _ = _setup(seed=2, n=6, heads=2)
     bias = attention.alibi_bias(attention.alibi_slopes(2), 6, 6, causal=True)
     mask = attention.causal_mask(6)
-    y = attention.apply(params, x, heads=2, bias=bias, mask=mask)
+    y = _jit_apply(params, x, heads=2, bias=bias, mask=mask)
     np.testing.assert_allclose(y, naive_mha(params, x, 2, bias=bias, mask=mask), rtol=RTOL, atol=ATOL)
     # causal: the output at position 0 cannot depend on later tokens
     x2 = x.at[:, 1:].set(7.0)
-    np.testing.assert_allclose(attention.apply(params, x2, heads=2, bias=bias, mask=mask)[:, 0], y[:, 0],
+    np.testing.assert_allclose(_jit_apply(params, x2, heads=2, bias=bias, mask=mask)[:, 0], y[:, 0],
                                rtol=RTOL, atol=ATOL)
 
 
 def test_gradients_finite_difference():
     with jax.enable_x64(True):
-        kp, kx, kc = jax.random.split(jax.random.PRNGKey(3), 3)
-        params = attention.init(kp, 4, heads=2, kv_dim=3, dtype=jnp.float64)
-        x = jax.random.normal(kx, (1, 3, 4), jnp.float64)
-        ctx = jax.random.normal(kc, (1, 4, 3), jnp.float64)
-        bias = jax.random.normal(jax.random.PRNGKey(4), (2, 3, 4), jnp.float64)
+        params = attention.init(jax.random.PRNGKey(3), 4, heads=2, kv_dim=3, dtype=jnp.float64)
+        x = _normal(3, (1, 3, 4), jnp.float64)
+        ctx = _normal(4, (1, 4, 3), jnp.float64)
+        bias = _normal(5, (2, 3, 4), jnp.float64)
         mask = jnp.array([True, True, False, True])[None, None, None]
-        f = lambda p, x, c, bb: attention.apply(p, x, heads=2, context=c, bias=bb, mask=mask)
-        check_grads(f, (params, x, ctx, bias), order=1, modes=("rev",))
+        f = lambda p, x, c, bb: _jit_apply(p, x, heads=2, context=c, bias=bb, mask=mask)
+        check_grads(jax.jit(f), (params, x, ctx, bias), order=1, modes=("rev",))
 
 
 def test_alibi_slopes_known_values():
@@ -169,7 +174,7 @@ def test_masked_keys_do_not_affect_valid_outputs(n, seed, scale, data):
     valid = np.array(data.draw(st.lists(st.booleans(), min_size=n, max_size=n)))
     valid[data.draw(st.integers(0, n - 1))] = True
     mask = jnp.asarray(valid)[None, None, None, :]  # key mask (B, 1, 1, N)
-    x2 = x.at[:, ~valid].set(scale * jax.random.normal(jax.random.PRNGKey(seed + 1), x[:, ~valid].shape))
+    x2 = x.at[:, ~valid].set(scale * _normal(seed + 1, x[:, ~valid].shape))
     y = _jit_apply(params, x, heads=2, mask=mask)
     y2 = _jit_apply(params, x2, heads=2, mask=mask)
     np.testing.assert_allclose(y2[:, valid], y[:, valid], rtol=RTOL, atol=ATOL)

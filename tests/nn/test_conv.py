@@ -132,7 +132,8 @@ def test_depthwise_equals_grouped_conv_with_groups_c():
     # Channel c*m + j only sees input channel c: perturbing input channel 1 changes outputs 2, 3 only.
     dx = np.zeros_like(x)
     dx[..., 1] = 1.0
-    diff = np.abs(np.asarray(conv.depthwise_apply(p, jnp.asarray(x + dx))) - np.asarray(conv.depthwise_apply(p, jnp.asarray(x))))
+    base = np.asarray(conv.depthwise_apply(p, jnp.asarray(x)))
+    diff = np.abs(np.asarray(conv.depthwise_apply(p, jnp.asarray(x + dx))) - base)
     assert diff[..., [0, 1, 4, 5]].max() == 0 and diff[..., [2, 3]].max() > 0
 
 
@@ -220,15 +221,16 @@ def test_conv_gradients_finite_difference():
         x = jnp.asarray(np.random.default_rng(0).standard_normal((1, 5, 4, 4)))
         p = conv.init(jax.random.PRNGKey(0), 4, 2, 3, groups=2, dtype=jnp.float64)
         p["b"] = p["b"] + 0.3
-        check_grads(lambda p, x: conv.apply(p, x, stride=2, padding=1, groups=2), (p, x), order=1, modes=["rev"])
+        check_grads(jax.jit(lambda p, x: conv.apply(p, x, stride=2, padding=1, groups=2)), (p, x), order=1,
+                    modes=["rev"])
         pd = conv.depthwise_init(jax.random.PRNGKey(1), 4, 3, dtype=jnp.float64)
-        check_grads(lambda p, x: conv.depthwise_apply(p, x, dilation=2), (pd, x), order=1, modes=["rev"])
+        check_grads(jax.jit(lambda p, x: conv.depthwise_apply(p, x, dilation=2)), (pd, x), order=1, modes=["rev"])
         ps = conv.separable_init(jax.random.PRNGKey(2), 4, 3, 3, dtype=jnp.float64)
-        check_grads(lambda p, x: conv.separable_apply(p, x), (ps, x), order=1, modes=["rev"])
+        check_grads(jax.jit(conv.separable_apply), (ps, x), order=1, modes=["rev"])
         pt = conv.transpose_init(jax.random.PRNGKey(3), 4, 2, 3, dtype=jnp.float64)
         y = conv.transpose_apply(pt, x, stride=2)
         assert y.dtype == jnp.float64 and y.shape == (1, 10, 8, 2)
-        check_grads(lambda p, x: conv.transpose_apply(p, x, stride=2), (pt, x), order=1, modes=["rev"])
+        check_grads(jax.jit(lambda p, x: conv.transpose_apply(p, x, stride=2)), (pt, x), order=1, modes=["rev"])
 
 
 def test_conv_validation():

@@ -9,7 +9,15 @@ from jax.test_util import check_grads
 
 from facejax.nn import transformer
 
+# Tests run jitted (one compile per shape instead of one per op) except the validation tests
+# and test_unbatched*, which keep the eager path covered.
+_jit_apply = jax.jit(transformer.apply, static_argnames=("heads", "post_norm"))
 RTOL, ATOL = 1e-5, 1e-5  # atol 1e-5: outputs are O(1) sums of residual branches
+
+
+def _normal(seed, shape, dtype=np.float32):
+    """Test data from numpy (eager jax.random compiles once per shape, which dominates test time)."""
+    return jnp.asarray(np.random.default_rng(seed).standard_normal(shape), dtype)
 
 
 def _ln(p, x, eps):
@@ -49,14 +57,11 @@ def naive_block(params, x, heads, bias, mask, ctx, ctx_mask, post_norm, eps=1e-5
 
 
 def _setup(seed=0, b=2, n=5, m=4, d=8, dk=6, heads=2):
-    kp, kx, kc, kr = jax.random.split(jax.random.PRNGKey(seed), 4)
-    params = transformer.init(kp, d, heads=heads, mlp_ratio=2.0, cross_dim=dk)
+    params = transformer.init(jax.random.PRNGKey(seed), d, heads=heads, mlp_ratio=2.0, cross_dim=dk)
     # randomise biases and norm affines (init sets them to constants) so the reference sees their roles
     leaves, tree = jax.tree_util.tree_flatten(params)
-    keys = jax.random.split(kr, len(leaves))
-    leaves = [l + 0.3 * jax.random.normal(k, l.shape) for l, k in zip(leaves, keys)]
-    return (jax.tree_util.tree_unflatten(tree, leaves), jax.random.normal(kx, (b, n, d)),
-            jax.random.normal(kc, (b, m, dk)))
+    leaves = [l + 0.3 * _normal(seed + 10 + i, l.shape) for i, l in enumerate(leaves)]
+    return jax.tree_util.tree_unflatten(tree, leaves), _normal(seed + 1, (b, n, d)), _normal(seed + 2, (b, m, dk))
 
 
 def test_init_structure():
@@ -70,10 +75,10 @@ def test_init_structure():
 @pytest.mark.parametrize("post_norm", [False, True])
 def test_matches_naive_block(post_norm):
     params, x, ctx = _setup()
-    bias = jax.random.normal(jax.random.PRNGKey(7), (2, 5, 5))
-    mask = jax.random.bernoulli(jax.random.PRNGKey(8), 0.7, (2, 1, 5, 5)) | jnp.eye(5, dtype=bool)
+    bias = _normal(7, (2, 5, 5))
+    mask = jnp.asarray((np.random.default_rng(8).random((2, 1, 5, 5)) < 0.7) | np.eye(5, dtype=bool))
     cmask = jnp.array([[True, True, False, True], [True, False, True, True]])[:, None, None, :]
-    y = transformer.apply(params, x, heads=2, bias=bias, mask=mask, context=ctx, context_mask=cmask,
+    y = _jit_apply(params, x, heads=2, bias=bias, mask=mask, context=ctx, context_mask=cmask,
                           post_norm=post_norm)
     assert y.shape == x.shape and y.dtype == jnp.float32
     for b in range(2):
@@ -83,9 +88,8 @@ def test_matches_naive_block(post_norm):
 
 
 def test_self_attention_only_block_and_unbatched():
-    kp, kx = jax.random.split(jax.random.PRNGKey(1))
-    params = transformer.init(kp, 8, heads=4)
-    x = jax.random.normal(kx, (1, 3, 8))
+    params = transformer.init(jax.random.PRNGKey(1), 8, heads=4)
+    x = _normal(1, (1, 3, 8))
     y = transformer.apply(params, x, heads=4)
     ref = naive_block(params, x[0], 4, 0.0, np.ones((4, 3, 3), bool), None, None, False)
     np.testing.assert_allclose(y[0], ref, rtol=RTOL, atol=ATOL)
@@ -94,19 +98,18 @@ def test_self_attention_only_block_and_unbatched():
 
 def test_gradients_finite_difference():
     with jax.enable_x64(True):
-        kp, kx, kc = jax.random.split(jax.random.PRNGKey(2), 3)
-        params = transformer.init(kp, 4, heads=2, mlp_ratio=1.0, cross_dim=3, dtype=jnp.float64)
-        x = jax.random.normal(kx, (1, 3, 4), jnp.float64)
-        ctx = jax.random.normal(kc, (1, 2, 3), jnp.float64)
-        f = lambda p, x, c: transformer.apply(p, x, heads=2, context=c)
-        check_grads(f, (params, x, ctx), order=1, modes=("rev",))
+        params = transformer.init(jax.random.PRNGKey(2), 4, heads=2, mlp_ratio=1.0, cross_dim=3, dtype=jnp.float64)
+        x = _normal(2, (1, 3, 4), jnp.float64)
+        ctx = _normal(3, (1, 2, 3), jnp.float64)
+        f = lambda p, x, c: _jit_apply(p, x, heads=2, context=c)
+        check_grads(jax.jit(f), (params, x, ctx), order=1, modes=("rev",))
 
 
 def test_permutation_equivariance_over_tokens_and_invariance_over_context():
     params, x, ctx = _setup(seed=3, b=1, n=6, m=5)
     px, pc = np.array([3, 0, 5, 1, 4, 2]), np.array([4, 2, 0, 1, 3])
-    y = transformer.apply(params, x, heads=2, context=ctx)
-    np.testing.assert_allclose(transformer.apply(params, x[:, px], heads=2, context=ctx[:, pc]), y[:, px],
+    y = _jit_apply(params, x, heads=2, context=ctx)
+    np.testing.assert_allclose(_jit_apply(params, x[:, px], heads=2, context=ctx[:, pc]), y[:, px],
                                rtol=RTOL, atol=ATOL)
 
 

@@ -82,9 +82,9 @@ def test_bilinear_antialias_known_weights():
 def test_resize_gradients_finite_difference():
     with jax.enable_x64(True):
         x = jnp.asarray(np.random.default_rng(1).standard_normal((1, 3, 4, 2)))
-        check_grads(lambda x: upsample.bilinear(x, 2), (x,), order=1, modes=["rev"])
-        check_grads(lambda x: upsample.bilinear(x, size=(5, 2), align_corners=True), (x,), order=1, modes=["rev"])
-        check_grads(lambda x: upsample.nearest(x, 2), (x,), order=1, modes=["rev"])
+        f = jax.jit(lambda x: (upsample.bilinear(x, 2), upsample.bilinear(x, size=(5, 2), align_corners=True),
+                               upsample.nearest(x, 2)))
+        check_grads(f, (x,), order=1, modes=["rev"])
         assert upsample.bilinear(x, 2).dtype == jnp.float64
 
 

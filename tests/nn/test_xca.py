@@ -10,9 +10,15 @@ from jax.test_util import check_grads
 
 from facejax.nn import xca
 
-# Property tests run jitted: one compile per shape instead of one per op.
+# Tests run jitted (one compile per shape instead of one per op) except the validation tests
+# and test_unbatched*, which keep the eager path covered.
 _jit_apply = jax.jit(xca.apply, static_argnames="heads")
 RTOL, ATOL = 1e-5, 1e-6
+
+
+def _normal(seed, shape, dtype=np.float32):
+    """Test data from numpy (eager jax.random compiles once per shape, which dominates test time)."""
+    return jnp.asarray(np.random.default_rng(seed).standard_normal(shape), dtype)
 
 
 def naive_xca(params, x, heads):
@@ -36,11 +42,10 @@ def naive_xca(params, x, heads):
 
 
 def _setup(seed=0, b=2, n=7, d=8, heads=2):
-    kp, kx, kt = jax.random.split(jax.random.PRNGKey(seed), 3)
-    params = xca.init(kp, d, heads=heads)
+    params = xca.init(jax.random.PRNGKey(seed), d, heads=heads)
     # non-unit temperatures so the test sees which head gets which
-    params["temperature"] = jax.random.uniform(kt, (heads,), minval=0.5, maxval=2.0)
-    return params, jax.random.normal(kx, (b, n, d))
+    params["temperature"] = jnp.asarray(np.random.default_rng(seed).uniform(0.5, 2.0, heads), jnp.float32)
+    return params, _normal(seed + 1, (b, n, d))
 
 
 def test_init_shapes():
@@ -51,7 +56,7 @@ def test_init_shapes():
 
 def test_matches_naive_per_head_loop():
     params, x = _setup()
-    y = xca.apply(params, x, heads=2)
+    y = _jit_apply(params, x, heads=2)
     assert y.shape == x.shape and y.dtype == jnp.float32
     for b in range(x.shape[0]):
         np.testing.assert_allclose(y[b], naive_xca(params, x[b], 2), rtol=RTOL, atol=ATOL)
@@ -67,7 +72,7 @@ def test_mask_equals_dropping_masked_tokens():
     # Masking tokens out of the XCA sums == running XCA on the valid subset (spec 04 §4.6).
     params, x = _setup(seed=1, n=9, heads=4)
     valid = np.array([[1, 1, 0, 1, 0, 1, 1, 1, 0], [0, 1, 1, 1, 1, 1, 1, 1, 1]], bool)
-    y = xca.apply(params, x, heads=4, mask=jnp.asarray(valid))
+    y = _jit_apply(params, x, heads=4, mask=jnp.asarray(valid))
     for b in range(2):
         np.testing.assert_allclose(y[b, valid[b]], naive_xca(params, x[b, valid[b]], 4), rtol=RTOL, atol=ATOL)
         # masked tokens carry only the output bias
@@ -76,17 +81,17 @@ def test_mask_equals_dropping_masked_tokens():
 
 def test_gradients_finite_difference():
     with jax.enable_x64(True):
-        kp, kx = jax.random.split(jax.random.PRNGKey(2))
-        params = xca.init(kp, 4, heads=2, dtype=jnp.float64)
-        x = jax.random.normal(kx, (1, 5, 4), jnp.float64)
+        params = xca.init(jax.random.PRNGKey(2), 4, heads=2, dtype=jnp.float64)
+        x = _normal(2, (1, 5, 4), jnp.float64)
         mask = jnp.array([[True, True, False, True, True]])
-        check_grads(lambda p, x: xca.apply(p, x, heads=2, mask=mask), (params, x), order=1, modes=("rev",))
+        f = lambda p, x: _jit_apply(p, x, heads=2, mask=mask)
+        check_grads(jax.jit(f), (params, x), order=1, modes=("rev",))
 
 
 def test_all_masked_gives_finite_gradients():
     params, x = _setup(b=1, n=3)
     mask = jnp.zeros((1, 3), bool)
-    g = jax.grad(lambda p, x: xca.apply(p, x, heads=2, mask=mask).sum(), argnums=(0, 1))(params, x)
+    g = jax.grad(lambda p, x: _jit_apply(p, x, heads=2, mask=mask).sum(), argnums=(0, 1))(params, x)
     assert all(np.all(np.isfinite(leaf)) for leaf in jax.tree_util.tree_leaves(g))
 
 
@@ -96,7 +101,7 @@ def test_memory_is_linear_in_tokens():
     temp = []
     for n in (2048, 8192):
         x = jnp.zeros((1, n, 32))
-        stats = jax.jit(lambda p, x: xca.apply(p, x, heads=4)).lower(params, x).compile().memory_analysis()
+        stats = jax.jit(lambda p, x: _jit_apply(p, x, heads=4)).lower(params, x).compile().memory_analysis()
         temp.append(stats.temp_size_in_bytes + stats.output_size_in_bytes)
     assert temp[1] <= 5 * temp[0], temp
 
@@ -131,7 +136,7 @@ def test_masked_tokens_do_not_affect_valid_outputs(n, seed, scale, data):
     valid = np.array(data.draw(st.lists(st.booleans(), min_size=n, max_size=n)))
     valid[data.draw(st.integers(0, n - 1))] = True
     mask = jnp.asarray(valid)[None]
-    x2 = x.at[:, ~valid].set(scale * jax.random.normal(jax.random.PRNGKey(seed + 1), x[:, ~valid].shape))
+    x2 = x.at[:, ~valid].set(scale * _normal(seed + 1, x[:, ~valid].shape))
     y = _jit_apply(params, x, heads=2, mask=mask)
     y2 = _jit_apply(params, x2, heads=2, mask=mask)
     np.testing.assert_allclose(y2[:, valid], y[:, valid], rtol=RTOL, atol=ATOL)

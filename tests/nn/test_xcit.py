@@ -11,9 +11,15 @@ from jax.test_util import check_grads
 
 from facejax.nn import xcit
 
-# Property tests run jitted: one compile per shape instead of one per op.
+# Tests run jitted (one compile per shape instead of one per op) except the validation tests
+# and test_unbatched*, which keep the eager path covered.
 _jit_apply = jax.jit(xcit.apply, static_argnames="heads")
 RTOL, ATOL = 1e-5, 1e-5  # atol 1e-5: outputs are O(1) sums of three residual branches
+
+
+def _normal(seed, shape, dtype=np.float32):
+    """Test data from numpy (eager jax.random compiles once per shape, which dominates test time)."""
+    return jnp.asarray(np.random.default_rng(seed).standard_normal(shape), dtype)
 
 
 def _ln(p, x, eps):
@@ -52,13 +58,11 @@ def naive_block(params, x, heads, valid, eps=1e-6):
 
 
 def _setup(seed=0, b=2, n=6, d=8, heads=2):
-    kp, kx, kr = jax.random.split(jax.random.PRNGKey(seed), 3)
-    params = xcit.init(kp, d, heads=heads, mlp_ratio=2.0)
+    params = xcit.init(jax.random.PRNGKey(seed), d, heads=heads, mlp_ratio=2.0)
     # randomise the parameters that init sets to constants, so the reference sees their roles
     leaves, tree = jax.tree_util.tree_flatten(params)
-    keys = jax.random.split(kr, len(leaves))
-    leaves = [l + 0.3 * jax.random.normal(k, l.shape) for l, k in zip(leaves, keys)]
-    return jax.tree_util.tree_unflatten(tree, leaves), jax.random.normal(kx, (b, n, d))
+    leaves = [l + 0.3 * _normal(seed + 10 + i, l.shape) for i, l in enumerate(leaves)]
+    return jax.tree_util.tree_unflatten(tree, leaves), _normal(seed + 1, (b, n, d))
 
 
 def test_init_structure_and_layer_scale():
@@ -72,7 +76,7 @@ def test_init_structure_and_layer_scale():
 
 def test_matches_naive_block():
     params, x = _setup()
-    y = xcit.apply(params, x, heads=2)
+    y = _jit_apply(params, x, heads=2)
     assert y.shape == x.shape and y.dtype == jnp.float32
     for b in range(2):
         np.testing.assert_allclose(y[b], naive_block(params, x[b], 2, np.ones(6)), rtol=RTOL, atol=ATOL)
@@ -90,11 +94,11 @@ def test_masked_matches_naive_and_unbatched():
 
 def test_gradients_finite_difference():
     with jax.enable_x64(True):
-        kp, kx = jax.random.split(jax.random.PRNGKey(2))
-        params = xcit.init(kp, 4, heads=2, mlp_ratio=1.0, dtype=jnp.float64)
-        x = jax.random.normal(kx, (1, 4, 4), jnp.float64)
+        params = xcit.init(jax.random.PRNGKey(2), 4, heads=2, mlp_ratio=1.0, dtype=jnp.float64)
+        x = _normal(2, (1, 4, 4), jnp.float64)
         mask = jnp.array([[True, False, True, True]])
-        check_grads(lambda p, x: xcit.apply(p, x, heads=2, mask=mask), (params, x), order=1, modes=("rev",))
+        f = lambda p, x: _jit_apply(p, x, heads=2, mask=mask)
+        check_grads(jax.jit(f), (params, x), order=1, modes=("rev",))
 
 
 def test_validation_errors():
@@ -115,6 +119,6 @@ def test_permutation_equivariance_and_mask_independence(n, seed, scale, data):
     valid = np.array(data.draw(st.lists(st.booleans(), min_size=n, max_size=n)))
     valid[data.draw(st.integers(0, n - 1))] = True
     mask = jnp.asarray(valid)[None]
-    x2 = x.at[:, ~valid].set(scale * jax.random.normal(jax.random.PRNGKey(seed + 1), x[:, ~valid].shape))
+    x2 = x.at[:, ~valid].set(scale * _normal(seed + 1, x[:, ~valid].shape))
     np.testing.assert_allclose(_jit_apply(params, x2, heads=2, mask=mask)[:, valid],
                                _jit_apply(params, x, heads=2, mask=mask)[:, valid], rtol=RTOL, atol=ATOL)

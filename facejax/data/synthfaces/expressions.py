@@ -81,13 +81,37 @@ def _jaw_weight(fx, fy):
     return sigmoid((boundary - fy) / width) * (1.0 - smoothstep(-95.0, -135.0, fy)) * smoothstep(125.0, 95.0, afx)
 
 
+def _early(x):
+    """Fast onset, slow finish; 1 at 1, monotonic on the soft-clipped range [-0.3, 1.3]."""
+    return x * (1.6 - 0.6 * x)
+
+
+def _late(x):
+    """Slow onset (x |x|): parts of an expression that only appear as it gets strong."""
+    return x * jnp.abs(x)
+
+
+_RIGID = ("jaw_open", "jaw_left", "jaw_right", "jaw_forward", "eyes_closed_left", "eyes_closed_right")
+
+
 def deform(ident: dict, nt: surface.Neutral, b: Float[Array, "24"], r: Rig | None = None
            ) -> Float[Array, "V 3"]:
-    """Apply blendweights ``b`` (24,) to a neutral face ``nt`` (V points); returns (V, 3) mm."""
+    """Apply blendweights ``b`` (24,) to a neutral face ``nt`` (V points); returns (V, 3) mm.
+
+    Each expression's weight is soft-clipped, scaled by the identity's gain and, for soft tissue, by
+    its left/right imbalance. Sub-motions follow their own response curves (a smile lifts the mouth
+    corners early and the cheeks late; the jaw rotates first and slides later), the identity's style
+    mixes them, and antagonistic or mechanically coupled expressions interact (a puffed cheek needs a
+    closed mouth, a kiss resists a smile's widening, an open jaw stretches the lips thin).
+    """
     r = rig(ident) if r is None else r
-    w = soft_clip(b) * ident["expr_gain"]
-    e = {name: w[i] for i, name in enumerate(EXPRESSIONS)}
     fx, fy, p, n = nt.fx, nt.fy, nt.points, nt.normals
+    w = soft_clip(b) * ident["expr_gain"]
+    tilt = jnp.tanh(fx / 20.0)
+    e, st = {}, {}
+    for i, name in enumerate(EXPRESSIONS):
+        e[name] = w[i] if name in _RIGID else w[i] * (1.0 + ident["expr_asym"][i] * tilt)
+        st[name] = ident["expr_style"][i]
     afx, sgn = jnp.abs(fx), jnp.tanh(fx / 4.0)
     ym = L.lip_line(jnp.clip(fx, -30.0, 30.0))
     hm = jnp.exp(-((fx / L.MOUTH_HALF_WIDTH) ** 4))
@@ -99,27 +123,32 @@ def deform(ident: dict, nt: surface.Neutral, b: Float[Array, "24"], r: Rig | Non
     wd = ident["wrinkle_depth"]
     relief = surface.lip_relief(ident, fx, fy)
     smile_open = smoothstep(0.6, 1.0, soft_clip(b[INDEX["smile"]]))   # a big smile parts the lips
-    opening = e["jaw_open"] + 0.3 * smile_open + 0.25 * e["funnel"] + 0.3 * e["upper_lip_raise"] + \
-        0.3 * e["lower_lip_depress"]
+    jaw = _early(e["jaw_open"]) * (1.15 - 0.3 * st["jaw_open"]) + 0.25 * smile_open + 0.2 * e["funnel"] + 0.08 * e["kiss"]
+    opening = jnp.clip(jaw + 0.1 * smile_open + 0.05 * e["funnel"] + 0.3 * e["upper_lip_raise"]
+                       + 0.3 * e["lower_lip_depress"], 0.0, 1.3)
+    closed = jnp.clip(1.0 - opening, 0.0, 1.0)
 
     # 1. Depth changes along the base normal: bulges, flattening and wrinkles.
-    dd = 10.0 * e["cheek_puff"] * gauss2((afx - 36.0) / 15.0, (fy + 28.0) / 15.0)
-    dd -= e["compress"] * (0.5 * relief + lips)
-    dd -= 0.6 * e["lip_roll"] * relief
+    dd = 10.0 * _late(e["cheek_puff"]) * closed * gauss2((afx - 36.0) / 15.0, (fy + 28.0) / 15.0)
+    dd -= e["compress"] * (1.0 - 0.8 * opening) * (0.5 * relief + lips)
+    dd -= (0.6 * e["lip_roll"] + 0.35 * opening) * relief
     dd += 0.3 * e["kiss"] * relief - 0.3 * e["stretch_wide"] * relief
-    dd += 1.5 * e["stretch_wide"] * (0.5 + 0.5 * jnp.cos(2 * jnp.pi * (afx - 12.0) / 16.0)) * \
+    dd += 1.5 * _late(e["stretch_wide"]) * (0.5 + 0.5 * jnp.cos(2 * jnp.pi * (afx - 12.0) / 16.0)) * \
         gauss((fy + 112.0) / 14.0) * gauss(fx / 45.0)                                          # platysma bands
-    dd -= wd * e["brows_up"] * (0.5 - 0.5 * jnp.cos(2 * jnp.pi * (fy - 52.0) / 8.5)) * \
+    dd -= wd * _late(e["brows_up"]) * (0.5 + st["brows_up"]) * (0.5 - 0.5 * jnp.cos(2 * jnp.pi * (fy - 52.0) / 8.5)) * \
         smoothstep(48.0, 56.0, fy) * smoothstep(90.0, 80.0, fy) * jnp.exp(-((fx / 45.0) ** 4))  # forehead lines
-    dd -= 1.3 * wd * e["brows_down"] * (0.5 - 0.5 * jnp.cos(2 * jnp.pi * fx / 7.0)) * gauss2(fx / 9.0, (fy - 40.0) / 7.0)
-    squeeze = e["smile"] + 0.6 * (e["eyes_closed_left"] * (fx > 0) + e["eyes_closed_right"] * (fx < 0))
+    dd -= 1.3 * wd * _late(e["brows_down"]) * (0.5 - 0.5 * jnp.cos(2 * jnp.pi * fx / 7.0)) * gauss2(fx / 9.0, (fy - 40.0) / 7.0)
+    squeeze = (0.5 + st["smile"]) * smoothstep(0.3, 1.0, e["smile"]) + 0.6 * (
+        e["eyes_closed_left"] * (fx > 0) + e["eyes_closed_right"] * (fx < 0))
     psi = jnp.arctan2(fy - 30.0, afx - 44.0)
-    dd -= 0.8 * wd * squeeze * (0.5 - 0.5 * jnp.cos(9.0 * psi)) * gauss2((afx - 52.0) / 6.0, (fy - 28.0) / 8.0) * smoothstep(45.0, 50.0, afx)  # crow's feet
-    dd -= wd * e["sneer"] * (0.5 - 0.5 * jnp.cos(2 * jnp.pi * (fy - 18.0) / 4.0)) * gauss2(fx / 8.0, (fy - 18.0) / 6.0)
+    dd -= 0.8 * wd * squeeze * (0.5 - 0.5 * jnp.cos(9.0 * psi)) * gauss2((afx - 52.0) / 6.0, (fy - 28.0) / 8.0) \
+        * smoothstep(45.0, 50.0, afx)                                                          # crow's feet
+    dd -= wd * _late(e["sneer"]) * (0.5 - 0.5 * jnp.cos(2 * jnp.pi * (fy - 18.0) / 4.0)) * gauss2(fx / 8.0, (fy - 18.0) / 6.0)
     dd += e["chin_raise"] * (2.5 * gauss2(fx / 14.0, (fy + 62.0) / 9.0) - 0.8 * wd * (
         0.5 - 0.5 * jnp.cos(0.9 * fx) * jnp.cos(0.8 * fy)) * gauss2(fx / 12.0, (fy + 64.0) / 8.0))
-    dd += e["smile"] * (3.5 * cheek - 2.5 * surface.nasolabial_groove(ident, fx, fy))
-    dd -= 16.0 * jnp.clip(opening, 0.0, 1.3) * jnp.exp(-(((fy - ym) / 1.3) ** 2)) * hm     # into the mouth
+    cheek_lift = _late(e["smile"]) * (0.6 + 0.8 * st["smile"])
+    dd += 3.5 * cheek_lift * cheek - 2.5 * _late(e["smile"]) * surface.nasolabial_groove(ident, fx, fy)
+    dd -= 16.0 * opening * jnp.exp(-(((fy - ym) / 2.5) ** 2)) * hm                             # into the mouth
     p = p + dd[:, None] * n
 
     # 2. Lips and cheeks: translations in the face, then arcs around the head.
@@ -127,49 +156,63 @@ def deform(ident: dict, nt: surface.Neutral, b: Float[Array, "24"], r: Rig | Non
     pucker = gauss2(fx / 20.0, (fy - ym) / 11.0)
     rel = p - mc
     lipband = hm * jnp.exp(-(((fy - ym) / 8.0) ** 2))
-    d = jnp.zeros_like(p)
-    d += (e["kiss"] * pucker)[:, None] * jnp.stack([-0.45 * rel[:, 0], -0.3 * rel[:, 1], jnp.full_like(fx, 11.0)], -1)
-    d += (e["funnel"] * pucker)[:, None] * jnp.stack(
-        [-0.25 * rel[:, 0], 3.5 * (upper - lower) * lipband, jnp.full_like(fx, 8.0)], -1)
-    d += (e["compress"] * lips)[:, None] * jnp.stack([0 * fx, -1.8 * upper + 1.8 * lower, -jnp.ones_like(fx)], -1)
+    contract = _late(e["kiss"]) * (1.0 - 0.5 * e["smile"]) * pucker
+    d = jnp.stack([-0.45 * contract * rel[:, 0], -0.3 * contract * rel[:, 1], 11.0 * _early(e["kiss"]) * pucker], -1)
+    d += (e["funnel"] * pucker)[:, None] * jnp.stack([-0.25 * rel[:, 0], 0 * fx, jnp.full_like(fx, 8.0)], -1)
+    d += (_late(e["funnel"]) * 3.5 * (upper - lower) * lipband)[:, None] * _Y
+    d += (e["compress"] * closed * lips)[:, None] * jnp.stack([0 * fx, -1.8 * upper + 1.8 * lower, -jnp.ones_like(fx)], -1)
     d += (e["upper_lip_raise"] * gauss2(fx / 18.0, (fy - ym - 8.0) / 9.0) * upper)[:, None] * jnp.array([0.0, 5.5, 1.5])
-    d += (e["lower_lip_depress"] * gauss2(fx / 18.0, (fy - ym + 8.0) / 9.0) * lower)[:, None] * jnp.array([0.0, -6.0, 2.0])
-    d += (e["sneer"] * gauss2((afx - 13.0) / 7.0, (fy + 14.0) / 9.0))[:, None] * jnp.array([0.0, 4.5, 0.5])
-    d += (e["chin_raise"] * gauss2(fx / 16.0, (fy + 60.0) / 12.0))[:, None] * jnp.array([0.0, 4.0, 3.0])
-    d += (e["chin_raise"] * gauss2(fx / 18.0, (fy - ym + 6.0) / 5.0) * lower)[:, None] * jnp.array([0.0, 2.5, 3.0])
+    d += (_late(e["lower_lip_depress"]) * gauss2(fx / 18.0, (fy - ym + 8.0) / 9.0) * lower)[:, None] * jnp.array([0.0, -6.0, 2.0])
+    d += (_late(e["sneer"]) * gauss2((afx - 13.0) / 7.0, (fy + 14.0) / 9.0))[:, None] * jnp.array([0.0, 4.5, 0.5])
+    d += (_early(e["chin_raise"]) * gauss2(fx / 16.0, (fy + 60.0) / 12.0))[:, None] * jnp.array([0.0, 4.0, 3.0])
+    d += (e["chin_raise"] * closed * gauss2(fx / 18.0, (fy - ym + 6.0) / 5.0) * lower)[:, None] * jnp.array([0.0, 2.5, 3.0])
     d += (e["frown"] * corner)[:, None] * jnp.array([0.0, -5.0, -1.0])
-    stretch = e["stretch_wide"] * gauss2((afx - 21.0) / 12.0, (fy - ym) / 12.0)
-    d += stretch[:, None] * jnp.stack([4.0 * sgn, jnp.full_like(fx, -3.5), jnp.full_like(fx, -2.0)], -1)
-    lift = e["smile"] * (6.5 * corner + 3.5 * cheek) + 3.0 * smile_open * upper * hm * gauss((fy - ym) / 8.0)
+    stretch = gauss2((afx - 21.0) / 12.0, (fy - ym) / 12.0)
+    d += (_early(e["stretch_wide"]) * stretch)[:, None] * jnp.stack([4.0 * sgn, 0 * fx, -2.0 * jnp.ones_like(fx)], -1)
+    d += (_late(e["stretch_wide"]) * stretch * -3.5)[:, None] * _Y
+    lift = _early(e["smile"]) * (1.2 - 0.4 * st["smile"]) * (1.0 - 0.3 * e["jaw_open"]) * 6.5 * corner
+    lift += 3.5 * cheek_lift * cheek + 3.0 * smile_open * upper * hm * gauss((fy - ym) / 8.0)
     d += lift[:, None] * _Y
     p = p + d
-    side = gauss2(fx / 36.0, (fy + 38.0) / 20.0) * (e["mouth_left"] - e["mouth_right"]) * 10.0 * _DEG
-    side += sgn * gauss2((afx - 22.0) / 13.0, (fy - ym) / 13.0) * (5.0 * e["smile"] + 4.0 * e["stretch_wide"]) * _DEG
+    side = gauss2(fx / 36.0, (fy + 38.0) / 20.0) * (_early(e["mouth_left"]) - _early(e["mouth_right"])) * 10.0 * _DEG
+    widen = 5.0 * e["smile"] * (1.0 - 0.6 * e["kiss"]) + 4.0 * e["stretch_wide"] + 4.0 * e["smile"] * e["jaw_open"]
+    side += sgn * gauss2((afx - 22.0) / 13.0, (fy - ym) / 13.0) * widen * _DEG
     p = rotate(p, r.head_centre, _Y, side)
     roll = e["lip_roll"] * lipband * (-50.0 * upper + 45.0 * lower) * _DEG
     p = rotate(p, mc - jnp.array([0.0, 0.0, 5.0]), _X, roll)
 
-    # 3. The jaw: opening about the hinge, sideways about the vertical through it, forward.
+    # 3. The jaw: it rotates about the hinge first, and the condyle slides forward in the second half
+    # of a wide opening, so the chin drops more than it swings back.
     mj = _jaw_weight(fx, fy)
-    jaw_open = e["jaw_open"] + 0.25 * smile_open + 0.2 * e["funnel"] + 0.08 * e["kiss"]
-    p = rotate(p, r.hinge, r.hinge_axis, jaw_open * 21.0 * _DEG * mj)
+    # Lip seal: expressions that need the lips together (pressing, rolling, puffing, pouting) keep the
+    # lower lip with the upper one as the jaw opens, and pull the upper lip down to meet it.
+    seal = jnp.clip(e["compress"] + e["lip_roll"] + e["cheek_puff"] + 0.6 * e["chin_raise"] + 0.5 * e["kiss"], 0.0, 1.0)
+    lower_lip = lower * hm * smoothstep(-16.0, -6.0, fy - ym)
+    upper_lip = upper * hm * smoothstep(14.0, 4.0, fy - ym)
+    p = p + (-0.35 * 21.0 * _DEG * 80.0 * seal * jaw * upper_lip)[:, None] * _Y
+    mj = mj * (1.0 - 0.65 * seal * lower_lip)
+    p = rotate(p, r.hinge, r.hinge_axis, jaw * 21.0 * _DEG * mj)
     p = rotate(p, r.hinge, _Y, (e["jaw_left"] - e["jaw_right"]) * 7.0 * _DEG * mj)
-    # The condyle slides forward as the jaw opens, so the chin drops more than it swings back.
-    p = p + ((5.0 * e["jaw_forward"] + 9.0 * jaw_open) * mj)[:, None] * jnp.array([0.0, 0.0, 1.0])
+    slide = 5.0 * e["jaw_forward"] + (6.0 + 8.0 * st["jaw_open"]) * _late(jnp.clip(jaw, -0.3, 1.3))
+    p = p + (slide * mj)[:, None] * jnp.array([0.0, 0.0, 1.0])
 
     # 4. Brows (arcs over the forehead) and eyelids (rotations about each eyeball's centre).
     brow_up = smoothstep(31.0, 40.0, fy) * (1.0 - 0.6 * smoothstep(50.0, 90.0, fy)) * jnp.exp(-((fx / 58.0) ** 4))
     brow_down = gauss((fy - 43.0) / 9.0) * smoothstep(30.0, 38.0, fy) * jnp.exp(-((fx / 55.0) ** 4))
-    p = rotate(p, r.head_centre, _X, (-5.0 * e["brows_up"] * brow_up + 3.5 * e["brows_down"] * brow_down) * _DEG)
-    p = p + (-3.0 * e["brows_down"] * jnp.tanh(fx / 5.0) * gauss2((afx - 16.0) / 10.0, (fy - 42.0) / 8.0))[:, None] * _X
+    inner = gauss2((afx - 16.0) / 10.0, (fy - 42.0) / 8.0)
+    worry = e["brows_up"] * e["brows_down"] * inner          # both together lift the inner brows
+    p = rotate(p, r.head_centre, _X, (-5.0 * e["brows_up"] * brow_up + 3.5 * _early(e["brows_down"]) * brow_down
+                                      - 6.0 * worry) * _DEG)
+    p = p + (-3.0 * e["brows_down"] * jnp.tanh(fx / 5.0) * inner)[:, None] * _X
     up, low = L.lid_upper(fx), L.lid_lower(fx)
     gap = jnp.maximum(up - low, 0.3)
-    lid = jnp.where(fy >= up, smoothstep(up + 13.0, up + 3.0, fy), jnp.clip((fy - low) / gap, 0.0, 1.0))
+    lid = jnp.where(fy >= up, smoothstep(up + 7.0, up + 1.5, fy), jnp.clip((fy - low) / gap, 0.0, 1.0))
     eh = jnp.exp(-(((afx - L.EYE[0]) / 15.0) ** 4))
     below = smoothstep(low - 8.0, low - 1.0, fy) * (fy < low)
     for k, (name, s) in enumerate((("eyes_closed_left", 1.0), ("eyes_closed_right", -1.0))):
         sel = sigmoid(s * fx / 2.0) * eh
-        angle = e[name] * ((up - low) / EYEBALL_RADIUS * lid - 0.12 * below)
-        angle -= e["eyes_wide"] * 0.25 * lid * (fy >= up - 0.5 * gap)
+        close = (1.0 - st[name]) * e[name] + st[name] * _late(e[name])
+        angle = close * (up - low) / EYEBALL_RADIUS * lid - (0.12 * e[name] + 0.15 * e[name] * e["smile"]) * below
+        angle -= _early(e["eyes_wide"]) * 0.25 * lid * (fy >= up - 0.5 * gap)
         p = rotate(p, r.eye_centres[k], _X, angle * sel)
     return p

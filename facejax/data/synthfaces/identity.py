@@ -51,7 +51,10 @@ def sample_identity(key) -> dict:
     - ``residual_xy`` (16, 2), ``residual_sigma`` (16,), ``residual_amp`` (16,): a smooth random depth
       field (Gaussian bumps in canonical mm), so identities differ beyond the named parameters;
     - ``freckle_xy`` (96, 2), ``freckle_r`` (96,), ``mole_xy`` (5, 2), ``mole_r`` (5,): skin marks;
-    - ``expr_gain`` (24,): identity-specific strength of each expression (0.75 .. 1.25);
+    - ``expr_gain`` (24,): identity-specific strength of each expression (0.7 .. 1.3);
+    - ``expr_asym`` (24,): left/right imbalance of each expression (-0.25 .. 0.25, + favours the left);
+    - ``expr_style`` (24,): how an identity performs each expression (0 .. 1), e.g. how much a smile
+      lifts the cheeks versus the mouth corners, or how much the jaw slides versus rotates;
     - ``hinge`` (3,): jaw-hinge offset (mm); ``hinge_tilt`` (2,): hinge axis tilt (radians).
     """
     k = jax.random.split(key, 12)
@@ -77,7 +80,10 @@ def sample_identity(key) -> dict:
                                         maxval=jnp.array([70.0, 70.0]))
     out["mole_r"] = jax.random.uniform(k[8], (N_MOLES,), minval=0.8, maxval=2.2) * (
         jax.random.uniform(k[9], (N_MOLES,)) < 0.5)   # about half the mole slots are empty
-    out["expr_gain"] = jax.random.uniform(k[10], (24,), minval=0.75, maxval=1.25)
+    kg = jax.random.split(k[10], 3)
+    out["expr_gain"] = jax.random.uniform(kg[0], (24,), minval=0.7, maxval=1.3)
+    out["expr_asym"] = jax.random.uniform(kg[1], (24,), minval=-0.25, maxval=0.25)
+    out["expr_style"] = jax.random.uniform(kg[2], (24,))
     kh = jax.random.split(k[11])
     out["hinge"] = jnp.array([0.0, 1.0, 1.0]) * 4.0 * jax.random.normal(kh[0], (3,))
     out["hinge_tilt"] = 0.05 * jax.random.normal(kh[1], (2,))
@@ -99,6 +105,8 @@ def mean_identity() -> dict:
     ident["mole_r"] = jnp.zeros_like(ident["mole_r"])
     ident["freckles"] = jnp.asarray(0.0)
     ident["expr_gain"] = jnp.ones_like(ident["expr_gain"])
+    ident["expr_asym"] = jnp.zeros_like(ident["expr_asym"])
+    ident["expr_style"] = jnp.full_like(ident["expr_style"], 0.5)
     ident["hinge"] = jnp.zeros(3)
     ident["hinge_tilt"] = jnp.zeros(2)
     return ident

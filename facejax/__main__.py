@@ -1,0 +1,5 @@
+import sys
+
+from facejax.cli import main
+
+sys.exit(main())

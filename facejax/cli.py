@@ -1,0 +1,86 @@
+"""The ``facejax`` command: ``doctor``, ``demo``, ``generate``."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import platform
+import sys
+
+__all__ = ["main", "doctor"]
+
+_PACKAGES = ("jax", "jaxlib", "optax", "optimistix", "lineax", "jaxopt", "numpy", "scipy", "trimesh", "igl",
+             "cv2", "mitsuba", "drjit", "cholespy", "safetensors", "tqdm", "matplotlib", "jaxtyping")
+
+
+def _mitsuba_variant() -> str:
+    """The first Mitsuba variant that renders a tiny scene, tried in a subprocess each: a broken LLVM
+    aborts the process rather than raising."""
+    import subprocess
+    code = ("import mitsuba as mi, sys; mi.set_variant(sys.argv[1]); "
+            "img = mi.render(mi.load_dict(mi.cornell_box()), spp=1); print(img.shape)")
+    for variant in ("llvm_ad_rgb", "scalar_rgb"):
+        try:
+            r = subprocess.run([sys.executable, "-c", code, variant], capture_output=True, text=True, timeout=120)
+        except subprocess.TimeoutExpired:
+            continue
+        if r.returncode == 0:
+            return variant
+    return "none"
+
+
+def doctor() -> dict:
+    """Versions, devices, the Mitsuba variant that works, and missing optional pieces."""
+    report = {"python": platform.python_version(), "platform": platform.platform(), "packages": {}, "missing": []}
+    for name in _PACKAGES:
+        try:
+            mod = importlib.import_module(name)
+            report["packages"][name] = getattr(mod, "__version__", "installed")
+        except Exception as exc:  # noqa: BLE001 - report whatever stops an import
+            report["missing"].append(f"{name}: {exc.__class__.__name__}: {exc}")
+    try:
+        import jax
+        report["devices"] = [str(d) for d in jax.devices()]
+    except Exception as exc:  # noqa: BLE001
+        report["devices"] = [f"unavailable: {exc}"]
+    report["mitsuba_variant"] = _mitsuba_variant() if "mitsuba" in report["packages"] else "none"
+    if report["mitsuba_variant"] != "llvm_ad_rgb":
+        report["missing"].append("Mitsuba llvm_ad_rgb does not run (install Debian's libllvm19); "
+                                 "rendering falls back to scalar_rgb")
+    return report
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="facejax", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    sub.add_parser("doctor", help="report versions, devices and the working Mitsuba variant")
+    p_demo = sub.add_parser("demo", help="build a small SynthFaceDB, draw it, train a tiny model")
+    p_demo.add_argument("--out", default="out/demo")
+    p_demo.add_argument("--identities", type=int, default=8)
+    p_demo.add_argument("--steps", type=int, default=300)
+    p_gen = sub.add_parser("generate", help="build a SynthFaceDB database")
+    p_gen.add_argument("--out", default=None, help="folder (default: the cache's default database)")
+    p_gen.add_argument("--identities", type=int, default=224)
+    p_gen.add_argument("--resolution", default="5k")
+    p_gen.add_argument("--seed", type=int, default=0)
+    p_gen.add_argument("--sequences", type=int, default=100)
+    p_gen.add_argument("--store-performance-meshes", action="store_true")
+    args = parser.parse_args(argv)
+    if args.command == "doctor":
+        print(json.dumps(doctor(), indent=1))
+    elif args.command == "demo":
+        from facejax import demo
+        print(json.dumps(demo.run(args.out, n_identities=args.identities, steps=args.steps), indent=1))
+    elif args.command == "generate":
+        from facejax.data.synthfaces import database as sfdb
+        cfg = sfdb.DatabaseConfig(n_identities=args.identities, resolution=args.resolution, seed=args.seed,
+                                  n_validation=min(24, args.identities - 1), n_sequences=args.sequences,
+                                  store_performance_meshes=args.store_performance_meshes)
+        db = sfdb.default_database(cfg) if args.out is None else sfdb.load_database(sfdb.build_database(cfg, args.out))
+        print(json.dumps({"path": str(db.path), "verts": list(db.verts.shape), "sequences": db.n_sequences}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

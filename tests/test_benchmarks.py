@@ -1,0 +1,97 @@
+"""The benchmark harness: timing statistics, compiled memory, JSON records and the CLI."""
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+# benchmarks/ is a top-level package of the repository, not part of the installed facejax.
+sys.path.insert(0, str(ROOT))
+
+from benchmarks import _harness  # noqa: E402
+from benchmarks import __main__ as bench_cli  # noqa: E402
+
+
+def test_time_fn_statistics_and_call_count():
+    calls = []
+
+    def fn(x):
+        calls.append(1)
+        return x * 2.0
+
+    t = _harness.time_fn(fn, jnp.ones(3), warmup=2, repeats=7)
+    assert len(calls) == 9  # warm-up calls are made but not timed
+    assert t["runs"] == 7 and len(t["times_s"]) == 7
+    s = t["spread"]
+    assert s["min_s"] <= s["q1_s"] <= t["median_s"] <= s["q3_s"] <= s["max_s"]
+    assert s["iqr_s"] == pytest.approx(s["q3_s"] - s["q1_s"])
+    assert s["min_s"] == min(t["times_s"]) and s["max_s"] == max(t["times_s"])
+
+
+def test_time_fn_measures_and_stops_at_budget():
+    t = _harness.time_fn(lambda: time.sleep(0.02), warmup=0, repeats=100, max_seconds=0.1)
+    assert 3 <= t["runs"] < 100
+    assert t["spread"]["min_s"] >= 0.02
+
+
+def test_time_fn_blocks_on_async_results():
+    # A 1500^3 matmul takes milliseconds; without block_until_ready the call returns in microseconds.
+    x = jnp.ones((1500, 1500))
+    f = jax.jit(lambda x: (x @ x) @ x)
+    t = _harness.time_fn(f, x, warmup=1, repeats=3)
+    assert t["spread"]["min_s"] > 1e-3
+
+
+def test_peak_memory_known_sizes():
+    x = jnp.ones((100, 10), jnp.float32)
+    m = _harness.peak_memory(lambda x: x @ x.T, x)
+    assert m["argument_bytes"] == 100 * 10 * 4 and m["output_bytes"] == 100 * 100 * 4
+    assert m["total_bytes"] == m["argument_bytes"] + m["output_bytes"] + m["temp_bytes"] - m["alias_bytes"]
+    compiled = jax.jit(lambda x: x @ x.T).lower(x).compile()
+    assert _harness.peak_memory(compiled) == m
+
+
+def test_write_record_fields(tmp_path):
+    ours = _harness.time_fn(lambda: jnp.zeros(2), repeats=3)
+    peer = _harness.time_fn(lambda: jnp.ones(2), repeats=3)
+    rows = [_harness.row("tiny", {"n": 2}, ours, peer_name="peer", peer_timing=peer, extra_field=1),
+            _harness.row("tiny", {"n": 4}, ours, peer_name="peer", peer_skipped="too big")]
+    path = _harness.write_record("tiny", {"settings": {"a": 1}, "rows": rows}, tmp_path)
+    assert path == tmp_path / "tiny.json"
+    rec = json.loads(path.read_text())
+    assert rec["name"] == "tiny" and rec["settings"] == {"a": 1} and "timestamp" in rec
+    assert rec["machine"]["cpu_count"] >= 1 and rec["machine"]["jax"] == jax.__version__
+    r0, r1 = rec["rows"]
+    assert r0["sizes"] == {"n": 2} and r0["runs"] == 3 and r0["extra_field"] == 1
+    assert r0["spread"]["min_s"] <= r0["median_s"] <= r0["spread"]["max_s"]
+    assert r0["peer"]["name"] == "peer" and r0["ratio"] == pytest.approx(r0["median_s"] / r0["peer"]["median_s"])
+    assert r1["peer"] == {"name": "peer", "skipped": "too big"} and "ratio" not in r1
+    with pytest.raises(ValueError, match="rows"):
+        _harness.write_record("bad", {"settings": {}}, tmp_path)
+
+
+def test_cli_lists_and_rejects_unknown(capsys):
+    assert {"xca_vs_attention", "dense_conv"} <= set(bench_cli.available())
+    assert bench_cli.main(["no_such_benchmark"]) == 2
+
+
+def test_xca_vs_attention_cli_tiny(tmp_path):
+    # --sizes keeps this a few seconds; a 0.0001 GiB budget (107 kB) admits the 64-token attention
+    # matrix (64 kB) and skips the 256-token one (1 MiB), exercising both paths.
+    cmd = [sys.executable, "-m", "benchmarks", "xca_vs_attention", "--sizes", "64,256", "--dim", "32",
+           "--budget-gib", "0.0001", "--repeats", "3", "--out", str(tmp_path)]
+    subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True, timeout=120)
+    rec = json.loads((tmp_path / "xca_vs_attention.json").read_text())
+    small, big = rec["rows"]
+    assert small["sizes"]["tokens"] == 64 and big["sizes"]["tokens"] == 256
+    assert small["spread"]["min_s"] <= small["median_s"] <= small["spread"]["max_s"]
+    assert small["peer"]["name"] == "attention" and small["peer"]["median_s"] > 0
+    # XCA needs no (heads, N, N) matrix: less memory than attention even at 64 tokens
+    assert small["memory"]["total_bytes"] < small["peer_memory"]["total_bytes"]
+    assert "exceeds" in big["peer"]["skipped"] and big["median_s"] > 0
