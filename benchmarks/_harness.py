@@ -8,7 +8,8 @@ record per benchmark file with :func:`write_record`:
 
 A row holds ``name``, ``sizes`` (dict), ``median_s``, ``spread`` ({q1_s, q3_s, iqr_s, min_s, max_s}),
 ``runs``, ``times_s``; where a peer exists ``peer`` ({name, median_s, spread, runs}) and
-``ratio`` = median_s / peer median_s (< 1: ours is faster). Skipped rows carry ``skipped`` (reason).
+``ratio`` = median_s / peer median_s (< 1: ours is faster). A side that was not run carries
+``skipped`` (the reason) in the row or in ``peer``.
 """
 
 from __future__ import annotations
@@ -25,7 +26,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
-__all__ = ["time_fn", "peak_memory", "available_memory_bytes", "machine_info", "write_record", "row", "parser", "RESULTS_DIR"]
+__all__ = ["time_fn", "peak_memory", "available_memory_bytes", "machine_info", "write_record", "row", "parser",
+           "RESULTS_DIR"]
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 

@@ -23,13 +23,9 @@ def _normal(seed, shape, dtype=np.float32):
     return jnp.asarray(np.random.default_rng(seed).standard_normal(shape), dtype)
 
 
-def _np(params):
-    return jax.tree_util.tree_map(lambda a: np.asarray(a, np.float64), params)
-
-
 def naive_mha(params, x, heads, context=None, bias=None, mask=None):
     """Loop over batch and heads in float64 numpy; masked logits -> -inf, fully masked row -> uniform."""
-    p = _np(params)
+    p = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float64), params)
     x = np.asarray(x, np.float64)
     kv = x if context is None else np.asarray(context, np.float64)
     b, n, d = x.shape
@@ -37,8 +33,9 @@ def naive_mha(params, x, heads, context=None, bias=None, mask=None):
     q = x @ p["q"]["w"] + p["q"].get("b", 0.0)
     k = kv @ p["k"]["w"] + p["k"].get("b", 0.0)
     v = kv @ p["v"]["w"] + p["v"].get("b", 0.0)
-    bias = np.zeros((b, heads, n, m)) if bias is None else np.broadcast_to(np.asarray(bias, np.float64), (b, heads, n, m))
-    mask = np.ones((b, heads, n, m), bool) if mask is None else np.broadcast_to(np.asarray(mask), (b, heads, n, m))
+    full = (b, heads, n, m)
+    bias = np.zeros(full) if bias is None else np.broadcast_to(np.asarray(bias, np.float64), full)
+    mask = np.ones(full, bool) if mask is None else np.broadcast_to(np.asarray(mask), full)
     y = np.zeros((b, n, d))
     for bi in range(b):
         for h in range(heads):

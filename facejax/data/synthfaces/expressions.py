@@ -164,7 +164,8 @@ def deform(ident: dict, nt: surface.Neutral, b: Float[Array, "24"], r: Rig | Non
     d += (e["upper_lip_raise"] * gauss2(fx / 18.0, (fy - ym - 8.0) / 9.0) * upper)[:, None] * jnp.array([0.0, 5.5, 1.5])
     d += (_late(e["lower_lip_depress"]) * gauss2(fx / 18.0, (fy - ym + 8.0) / 9.0) * lower)[:, None] * jnp.array([0.0, -6.0, 2.0])
     d += (_late(e["sneer"]) * gauss2((afx - 13.0) / 7.0, (fy + 14.0) / 9.0))[:, None] * jnp.array([0.0, 4.5, 0.5])
-    d += (_early(e["chin_raise"]) * gauss2(fx / 16.0, (fy + 60.0) / 12.0))[:, None] * jnp.array([0.0, 4.0, 3.0])
+    chin_dir = jnp.array([0.0, 4.0 * (1.4 - 0.8 * st["chin_raise"]), 3.0 * (0.4 + 1.2 * st["chin_raise"])])
+    d += (_early(e["chin_raise"]) * gauss2(fx / 16.0, (fy + 60.0) / 12.0))[:, None] * chin_dir
     d += (e["chin_raise"] * closed * gauss2(fx / 18.0, (fy - ym + 6.0) / 5.0) * lower)[:, None] * jnp.array([0.0, 2.5, 3.0])
     d += (e["frown"] * corner)[:, None] * jnp.array([0.0, -5.0, -1.0])
     stretch = gauss2((afx - 21.0) / 12.0, (fy - ym) / 12.0)
@@ -174,7 +175,11 @@ def deform(ident: dict, nt: surface.Neutral, b: Float[Array, "24"], r: Rig | Non
     lift += 3.5 * cheek_lift * cheek + 3.0 * smile_open * upper * hm * gauss((fy - ym) / 8.0)
     d += lift[:, None] * _Y
     p = p + d
-    side = gauss2(fx / 36.0, (fy + 38.0) / 20.0) * (_early(e["mouth_left"]) - _early(e["mouth_right"])) * 10.0 * _DEG
+    shift = _early(e["mouth_left"]) - _early(e["mouth_right"])
+    mouth_area = gauss2(fx / (28.0 + 16.0 * st["mouth_left"]), (fy + 38.0) / (16.0 + 8.0 * st["mouth_right"]))
+    # how far the mouth slides, and whether it drags the lower or the upper lip more, is personal
+    p = p + (mouth_area * jnp.abs(shift) * (st["mouth_left"] - 0.5) * 6.0 * (lower - 0.5))[:, None] * _Y
+    side = mouth_area * shift * 10.0 * _DEG
     widen = 5.0 * e["smile"] * (1.0 - 0.6 * e["kiss"]) + 4.0 * e["stretch_wide"] + 4.0 * e["smile"] * e["jaw_open"]
     side += sgn * gauss2((afx - 22.0) / 13.0, (fy - ym) / 13.0) * widen * _DEG
     p = rotate(p, r.head_centre, _Y, side)
@@ -192,7 +197,10 @@ def deform(ident: dict, nt: surface.Neutral, b: Float[Array, "24"], r: Rig | Non
     p = p + (-0.35 * 21.0 * _DEG * 80.0 * seal * jaw * upper_lip)[:, None] * _Y
     mj = mj * (1.0 - 0.65 * seal * lower_lip)
     p = rotate(p, r.hinge, r.hinge_axis, jaw * 21.0 * _DEG * mj)
+    # some people drop the jaw a little as they move it sideways
+    p = rotate(p, r.hinge, r.hinge_axis, (st["jaw_left"] * e["jaw_left"] + st["jaw_right"] * e["jaw_right"]) * 4.0 * _DEG * mj)
     p = rotate(p, r.hinge, _Y, (e["jaw_left"] - e["jaw_right"]) * 7.0 * _DEG * mj)
+    p = p + (e["jaw_forward"] * (st["jaw_forward"] - 0.5) * 6.0 * mj)[:, None] * _Y
     slide = 5.0 * e["jaw_forward"] + (6.0 + 8.0 * st["jaw_open"]) * _late(jnp.clip(jaw, -0.3, 1.3))
     p = p + (slide * mj)[:, None] * jnp.array([0.0, 0.0, 1.0])
 
@@ -201,9 +209,11 @@ def deform(ident: dict, nt: surface.Neutral, b: Float[Array, "24"], r: Rig | Non
     brow_down = gauss((fy - 43.0) / 9.0) * smoothstep(30.0, 38.0, fy) * jnp.exp(-((fx / 55.0) ** 4))
     inner = gauss2((afx - 16.0) / 10.0, (fy - 42.0) / 8.0)
     worry = e["brows_up"] * e["brows_down"] * inner          # both together lift the inner brows
-    p = rotate(p, r.head_centre, _X, (-5.0 * e["brows_up"] * brow_up + 3.5 * _early(e["brows_down"]) * brow_down
+    frontalis = e["brows_up"] + 0.5 * st["eyes_wide"] * e["eyes_wide"]
+    p = rotate(p, r.head_centre, _X, (-5.0 * frontalis * brow_up
+                                      + 3.5 * (1.4 - 0.8 * st["brows_down"]) * _early(e["brows_down"]) * brow_down
                                       - 6.0 * worry) * _DEG)
-    p = p + (-3.0 * e["brows_down"] * jnp.tanh(fx / 5.0) * inner)[:, None] * _X
+    p = p + (-3.0 * (0.4 + 1.2 * st["brows_down"]) * e["brows_down"] * jnp.tanh(fx / 5.0) * inner)[:, None] * _X
     up, low = L.lid_upper(fx), L.lid_lower(fx)
     gap = jnp.maximum(up - low, 0.3)
     lid = jnp.where(fy >= up, smoothstep(up + 7.0, up + 1.5, fy), jnp.clip((fy - low) / gap, 0.0, 1.0))
@@ -213,6 +223,6 @@ def deform(ident: dict, nt: surface.Neutral, b: Float[Array, "24"], r: Rig | Non
         sel = sigmoid(s * fx / 2.0) * eh
         close = (1.0 - st[name]) * e[name] + st[name] * _late(e[name])
         angle = close * (up - low) / EYEBALL_RADIUS * lid - (0.12 * e[name] + 0.15 * e[name] * e["smile"]) * below
-        angle -= _early(e["eyes_wide"]) * 0.25 * lid * (fy >= up - 0.5 * gap)
+        angle -= _early(e["eyes_wide"]) * 0.25 * (1.3 - 0.6 * st["eyes_wide"]) * lid * (fy >= up - 0.5 * gap)
         p = rotate(p, r.eye_centres[k], _X, angle * sel)
     return p
