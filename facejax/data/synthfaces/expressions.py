@@ -192,7 +192,7 @@ def deform(ident: dict, nt: surface.Neutral, b: Float[Array, "24"], r: Rig | Non
     # Lip seal: expressions that need the lips together (pressing, rolling, puffing, pouting) keep the
     # lower lip with the upper one as the jaw opens, and pull the upper lip down to meet it.
     seal = jnp.clip(e["compress"] + e["lip_roll"] + e["cheek_puff"] + 0.6 * e["chin_raise"] + 0.5 * e["kiss"], 0.0, 1.0)
-    lower_lip = lower * hm * smoothstep(-16.0, -6.0, fy - ym)
+    lower_lip = lower * jnp.exp(-((fx / 30.0) ** 2)) * smoothstep(-26.0, -4.0, fy - ym)
     upper_lip = upper * hm * smoothstep(14.0, 4.0, fy - ym)
     p = p + (-0.35 * 21.0 * _DEG * 80.0 * seal * jaw * upper_lip)[:, None] * _Y
     mj = mj * (1.0 - 0.65 * seal * lower_lip)

@@ -18,6 +18,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, Float
 from scipy.spatial import cKDTree
 
 from facejax.data import synthfaces as _sf
@@ -46,8 +47,8 @@ class Scan(NamedTuple):
       direction the noise acts along) rotated into the scan frame;
     - ``confidence`` (Vs,) float32 in [0, 1]: a view factor (the view is +z in the face frame; a
       smoothstep of the clean normal's z from 0 at 0.1 to 1 at 0.7, so grazing views score low) times a
-      boundary factor (0.25 on a hole or mesh boundary, a smoothstep up to 1 at
-      ``BOUNDARY_FALLOFF_MM`` away), times ``OUTLIER_CONFIDENCE`` for outliers;
+      boundary factor (0.25 on a hole or mesh boundary, rising by a smoothstep to 1 at a 3-D distance of
+      ``BOUNDARY_FALLOFF_MM`` from the nearest boundary vertex), times ``OUTLIER_CONFIDENCE`` for outliers;
     - ``is_outlier`` (Vs,) bool;
     - ``R`` (3, 3), ``t`` (3,) float32 mm: the face-to-scan rigid transform;
     - ``noise`` (Vs,) float32 mm: the normal offset applied to each vertex.
@@ -138,8 +139,8 @@ def _check_pair(name, value, lo, integer):
                          f"{lo} <= lo <= hi, got {value!r}")
 
 
-def scan(key, ident: dict, b, *, n_vertices: int = 20000, noise_mm: float = 0.1, hole_fraction: float = 0.03,
-         n_holes: tuple[int, int] = (2, 6), outlier_fraction: float = 0.002,
+def scan(key, ident: dict, b: Float[Array, "24"], *, n_vertices: int = 20000, noise_mm: float = 0.1,
+         hole_fraction: float = 0.03, n_holes: tuple[int, int] = (2, 6), outlier_fraction: float = 0.002,
          outlier_mm: tuple[float, float] = (3.0, 15.0), max_rotation_deg: float = 15.0,
          max_translation_mm: float = 20.0, seed: int | None = None) -> Scan:
     """Simulate a stereo scan of identity ``ident`` (one identity) under blendweights ``b`` (24,).

@@ -11,7 +11,6 @@ from typing import NamedTuple
 
 import numpy as np
 from scipy.spatial import Delaunay
-from scipy.stats import qmc
 
 from facejax.data.synthfaces.layout import DOMAIN_MM
 
@@ -52,31 +51,40 @@ def grid_for(resolution: str | int) -> Topology:
     return grid(max(2, int(round(n_v * aspect))), n_v)
 
 
-def irregular(n_vertices: int, seed: int = 0, *, include_uv: np.ndarray | None = None) -> Topology:
-    """An irregular topology: Poisson-disk UV samples (in metric space) triangulated by Delaunay.
+def irregular(n_vertices: int, seed: int = 0, *, include_uv: np.ndarray | None = None,
+              jitter: float = 0.8) -> Topology:
+    """An irregular topology: jittered stratified UV samples (one random point per cell of a grid
+    that is square in millimetres) triangulated by Delaunay, so it covers the whole domain evenly.
 
     ``include_uv`` (K, 2) are prepended as the first K vertices (e.g. points shared with another
-    topology). Triangles are oriented counter-clockwise like :func:`grid`.
+    topology); the total is then K + n_vertices. Triangles are counter-clockwise like :func:`grid`.
     """
     if n_vertices < 3:
         raise ValueError(f"need at least 3 vertices, got {n_vertices}")
+    if not 0.0 <= jitter < 1.0:
+        raise ValueError(f"jitter must be in [0, 1), got {jitter}")
     scale = np.asarray(DOMAIN_MM, np.float64)
-    # Poisson-disk radius for about n_vertices points in the unit square, slightly under-estimated.
-    radius = 0.76 / np.sqrt(n_vertices)
-    engine = qmc.PoissonDisk(d=2, radius=radius, seed=seed)
-    pts = engine.random(n_vertices)
-    if len(pts) < n_vertices:  # the domain filled up: top up with uniform samples
-        rng = np.random.default_rng(seed)
-        pts = np.concatenate([pts, rng.random((n_vertices - len(pts), 2))])
+    rng = np.random.default_rng(seed)
+    aspect = scale[0] / scale[1]
+    n_v = max(2, int(np.ceil(np.sqrt(n_vertices / aspect))))
+    n_u = max(2, int(np.ceil(n_vertices / n_v)))
+    cells = rng.permutation(n_u * n_v)[:n_vertices]          # drop surplus cells at random
+    cu, cv = cells % n_u, cells // n_u
+    # One sample per cell, kept away from the cell border by (1 - jitter) / 2 so samples never coincide;
+    # the outer samples are pushed onto the domain border so the mesh spans all of [0, 1]^2.
+    u = (cu + 0.5 + jitter * (rng.random(n_vertices) - 0.5)) / n_u
+    v = (cv + 0.5 + jitter * (rng.random(n_vertices) - 0.5)) / n_v
+    u = np.where(cu == 0, 0.0, np.where(cu == n_u - 1, 1.0, u))
+    v = np.where(cv == 0, 0.0, np.where(cv == n_v - 1, 1.0, v))
+    pts = np.stack([u, v], -1)
     if include_uv is not None:
-        pts = np.concatenate([np.asarray(include_uv, np.float64), pts[: max(0, n_vertices - len(include_uv))]])
+        pts = np.concatenate([np.asarray(include_uv, np.float64), pts])
+        pts = pts[np.sort(np.unique(np.round(pts * 1e6), axis=0, return_index=True)[1])]   # no duplicates
     tri = Delaunay(pts * scale)
     faces = tri.simplices.astype(np.int32)
-    # Orient counter-clockwise in (u, v) like the grid.
     p = pts[faces]
     cross = (p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1]) - (p[:, 1, 1] - p[:, 0, 1]) * (p[:, 2, 0] - p[:, 0, 0])
     faces[cross < 0] = faces[cross < 0][:, [0, 2, 1]]
-    # Drop slivers on the convex hull, which Delaunay makes from nearly collinear boundary points.
     area = 0.5 * np.abs(cross) * scale[0] * scale[1]
-    faces = faces[area > 1e-3 * np.median(area)]
+    faces = faces[area > 1e-3 * np.median(area)]              # drop slivers along the straight border
     return Topology(pts.astype(np.float32), faces)
