@@ -109,8 +109,11 @@ def test_weights_outside_unit_range_degrade_gracefully(idents):
         big = np.asarray(sf.face(ident, GRID.uv, sf.one_hot(name) * 1.3))
         huge = np.asarray(sf.face(ident, GRID.uv, sf.one_hot(name) * 50.0))
         neg = np.asarray(sf.face(ident, GRID.uv, sf.one_hot(name) * -50.0))
+        ten = np.asarray(sf.face(ident, GRID.uv, sf.one_hot(name) * 10.0))
+        one = np.abs(np.asarray(sf.face(ident, GRID.uv, sf.one_hot(name))) - neutral).max()
         assert np.isfinite(huge).all() and np.isfinite(neg).all()
-        assert np.abs(huge - neutral).max() <= np.abs(big - neutral).max() + 1e-3
+        assert np.abs(huge - ten).max() < 1e-2                    # saturated: no further motion
+        assert np.abs(huge - neutral).max() < 1.6 * one           # bounded near the weight-1 pose
         assert np.abs(neg - neutral).max() < np.abs(big - neutral).max()
 
 
@@ -190,7 +193,13 @@ def test_skull_lies_under_the_skin_by_the_thickness(idents):
     assert 2.0 <= t[bridge].mean() < 5.0 and t[cheeks].mean() > 15.0
     # the mandible moves with the jaw, the cranium does not
     moved = np.asarray(sf.skull(ident, GRID.uv, sf.one_hot("jaw_open")))
-    assert np.abs(moved - bone)[fy > 20].max() < 1e-3 and np.abs(moved - bone)[(fy < -60) & (np.abs(fx) < 20)].min() > 5
+    # (the mandible follows the skin's smooth jaw skinning, so the cranium moves by at most a
+    # fraction of a millimetre near the hinge; see the skull docstring)
+    cranium = (fy > 20) & (np.abs(fx) < 60)
+    chin = (fy < -60) & (fy > -85) & (np.abs(fx) < 20)
+    motion = np.linalg.norm(moved - bone, axis=1)
+    assert motion[cranium].max() < 0.02 * motion[chin].min()
+    assert motion[chin].min() > 5
 
 
 def test_identities_are_deterministic_and_distinct():

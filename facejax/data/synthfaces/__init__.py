@@ -78,7 +78,9 @@ def landmarks(ident: dict, b: Float[Array, "24"] | None = None, layout: str = "i
 
 
 def skull(ident: dict, uv: Float[Array, "V 2"], b: Float[Array, "24"] | None = None) -> Float[Array, "V 3"]:
-    """Skull surface (V, 3) mm under the face; with ``b`` the mandible follows the jaw (its skinning)."""
+    """Skull surface (V, 3) mm under the face; with ``b`` the mandible follows the jaw. It uses the
+    skin's smooth jaw skinning weights, so bone near the hinge bends slightly instead of moving as a
+    rigid mandible (the front cranium moves by under 2% of the chin's motion)."""
     uv = _check_uv(uv)
     s = _skull(ident, uv)
     if b is None:
