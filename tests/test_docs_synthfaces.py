@@ -1,15 +1,41 @@
-"""Every ```python block of docs/synthfaces.md runs, in order, each in fresh globals."""
+"""Every ```python block of docs/synthfaces.md runs, in order, each with fresh globals."""
 
+import os
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "synthfaces.md"
 
+# Runs the blocks in a child process: it gets its own XLA flags (below) and none of the examples'
+# state (compiled functions, scan's topology cache) leaks into the rest of the test session.
+_RUNNER = r"""
+import re, sys, traceback
+from pathlib import Path
+doc = Path(sys.argv[1])
+blocks = re.findall(r"```python\n(.*?)```", doc.read_text(), re.S)
+for i, block in enumerate(blocks):
+    try:
+        exec(compile(block, f"{doc} (python block {i})", "exec"), {"__name__": f"docs_block_{i}"})
+    except Exception:
+        print(f"python block {i} of {doc.name} failed:\n{block}", file=sys.stderr)
+        traceback.print_exc()
+        sys.exit(1)
+print(f"ran {len(blocks)} blocks")
+"""
 
-def test_docs_synthfaces_examples_run(tmp_path, monkeypatch):
+
+def test_docs_synthfaces_examples_run(tmp_path):
     blocks = re.findall(r"```python\n(.*?)```", DOC.read_text(), re.S)
-    # Guards against a renamed fence silently skipping examples: the doc has seven.
-    assert len(blocks) == 7
-    monkeypatch.chdir(tmp_path)      # any file an example writes lands in the test's temp folder
-    for i, block in enumerate(blocks):
-        exec(compile(block, f"{DOC}:block{i}", "exec"), {"__name__": f"docs_block_{i}"})
+    # Guards against a renamed fence silently dropping examples.
+    assert len(blocks) == 6
+    env = dict(os.environ)
+    # The examples are dominated by XLA compiling the generator (the database build alone compiles
+    # for ~20 s); a lower backend optimisation level roughly halves that and does not change what
+    # the examples check.
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+    res = subprocess.run([sys.executable, "-c", _RUNNER, str(DOC)], cwd=tmp_path, env=env,
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert f"ran {len(blocks)} blocks" in res.stdout

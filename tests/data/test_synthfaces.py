@@ -193,12 +193,14 @@ def test_skull_lies_under_the_skin_by_the_thickness(idents):
     assert 2.0 <= t[bridge].mean() < 5.0 and t[cheeks].mean() > 15.0
     # the mandible moves with the jaw, the cranium does not
     moved = np.asarray(sf.skull(ident, GRID.uv, sf.one_hot("jaw_open")))
-    # (the mandible follows the skin's smooth jaw skinning, so the cranium moves by at most a
-    # fraction of a millimetre near the hinge; see the skull docstring)
-    cranium = (fy > 20) & (np.abs(fx) < 60)
+    cranium = (fy > 20) | (np.abs(fx) > 130)
     chin = (fy < -60) & (fy > -85) & (np.abs(fx) < 20)
     motion = np.linalg.norm(moved - bone, axis=1)
-    assert motion[cranium].max() < 0.02 * motion[chin].min()
+    assert motion[cranium].max() < 1e-4
+    # rigid: distances between mandible points are preserved
+    mand = np.where(motion > 1e-3)[0][::50]
+    dist = lambda q: np.linalg.norm(q[mand][:, None] - q[mand][None], axis=-1)
+    assert np.abs(dist(moved) - dist(bone)).max() < 1e-3
     assert motion[chin].min() > 5
 
 

@@ -78,18 +78,12 @@ def landmarks(ident: dict, b: Float[Array, "24"] | None = None, layout: str = "i
 
 
 def skull(ident: dict, uv: Float[Array, "V 2"], b: Float[Array, "24"] | None = None) -> Float[Array, "V 3"]:
-    """Skull surface (V, 3) mm under the face; with ``b`` the mandible follows the jaw. It uses the
-    skin's smooth jaw skinning weights, so bone near the hinge bends slightly instead of moving as a
-    rigid mandible (the front cranium moves by under 2% of the chin's motion)."""
+    """Skull surface (V, 3) mm under the face. With ``b`` the mandible (the bone under the skin that
+    the jaw skinning moves more than half-way) moves rigidly with the jaw; the cranium stays put."""
     uv = _check_uv(uv)
     s = _skull(ident, uv)
     if b is None:
         return s
-    nt = surface.neutral(ident, uv)
-    # Move the skull rigidly with the jaw part only: deform the skull points as if they were skin with
-    # all weights but the jaw's zeroed, which applies the jaw's rotation/translation and nothing else.
-    jaw_only = jnp.zeros(N_EXPRESSIONS)
-    for name in ("jaw_open", "jaw_left", "jaw_right", "jaw_forward"):
-        jaw_only = jaw_only.at[INDEX[name]].set(_check_b(b)[INDEX[name]])
-    moved = expressions.deform(ident, surface.Neutral(s, nt.normals, nt.fx, nt.fy), jaw_only)
-    return moved
+    fx, fy = layout.uv_to_face(uv)
+    mandible = (expressions.jaw_weight(fx, fy) > 0.5).astype(s.dtype)
+    return expressions.move_jaw(s, rig(ident), expressions.jaw_pose(ident, _check_b(b)), mandible)

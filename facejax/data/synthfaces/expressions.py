@@ -19,7 +19,8 @@ from facejax.data.synthfaces import layout as L
 from facejax.data.synthfaces import surface
 from facejax.data.synthfaces._fields import gauss, gauss2, rotate, sigmoid, smoothstep
 
-__all__ = ["EXPRESSIONS", "N_EXPRESSIONS", "INDEX", "Rig", "rig", "soft_clip", "deform", "one_hot"]
+__all__ = ["EXPRESSIONS", "N_EXPRESSIONS", "INDEX", "Rig", "rig", "soft_clip", "deform", "one_hot",
+           "JawPose", "jaw_pose", "move_jaw", "jaw_weight"]
 
 EXPRESSIONS = (
     "neutral", "jaw_open", "smile", "kiss", "funnel", "mouth_left", "mouth_right", "stretch_wide",
@@ -72,13 +73,14 @@ def soft_clip(b):
     return jnp.where(b > 1.0, hi, jnp.where(b < 0.0, lo, b))
 
 
-def _jaw_weight(fx, fy):
+def jaw_weight(fx, fy):
     """Skinning weight of the jaw: 1 on the lower lip and chin, 0 above the lip line, blending smoothly
-    along a line that rises from the mouth corners to the hinge; the lower neck stays put."""
+    along a line that rises from the mouth corners to the hinge; the lower neck and the skin behind the
+    jaw's angle stay put (fading them over a wide band keeps the under-jaw from folding as it opens)."""
     afx = jnp.abs(fx)
     boundary = L.lip_line(jnp.clip(fx, -L.MOUTH_HALF_WIDTH, L.MOUTH_HALF_WIDTH)) + 28.0 * smoothstep(23.0, 105.0, afx)
     width = 0.4 + 8.0 * smoothstep(18.0, 45.0, afx)
-    return sigmoid((boundary - fy) / width) * (1.0 - smoothstep(-95.0, -135.0, fy)) * smoothstep(125.0, 95.0, afx)
+    return sigmoid((boundary - fy) / width) * (1.0 - smoothstep(-80.0, -140.0, fy)) * smoothstep(115.0, 60.0, afx)
 
 
 def _early(x):
@@ -89,6 +91,40 @@ def _early(x):
 def _late(x):
     """Slow onset (x |x|): parts of an expression that only appear as it gets strong."""
     return x * jnp.abs(x)
+
+
+class JawPose(NamedTuple):
+    """How far the mandible moves: ``opening`` (unitless, 1 = a full jaw_open), ``drop`` and ``yaw``
+    (radians about the hinge axis and the vertical), ``lift`` and ``slide`` (mm along y and z)."""
+    opening: jnp.ndarray
+    drop: jnp.ndarray
+    yaw: jnp.ndarray
+    lift: jnp.ndarray
+    slide: jnp.ndarray
+
+
+def jaw_pose(ident: dict, b: Float[Array, "24"]) -> JawPose:
+    """The mandible's motion for blendweights ``b``: it rotates about the hinge first and the condyle
+    slides forward in the second half of a wide opening, so the chin drops more than it swings back;
+    some people drop the jaw a little as they move it sideways."""
+    w = soft_clip(b) * ident["expr_gain"]
+    st = ident["expr_style"]
+    i = INDEX
+    smile_open = smoothstep(0.6, 1.0, soft_clip(b[i["smile"]]))
+    opening = (_early(w[i["jaw_open"]]) * (1.15 - 0.3 * st[i["jaw_open"]]) + 0.25 * smile_open
+               + 0.2 * w[i["funnel"]] + 0.08 * w[i["kiss"]])
+    drop = (st[i["jaw_left"]] * w[i["jaw_left"]] + st[i["jaw_right"]] * w[i["jaw_right"]]) * 4.0 * _DEG
+    yaw = (w[i["jaw_left"]] - w[i["jaw_right"]]) * 7.0 * _DEG
+    lift = w[i["jaw_forward"]] * (st[i["jaw_forward"]] - 0.5) * 6.0
+    slide = 5.0 * w[i["jaw_forward"]] + (6.0 + 8.0 * st[i["jaw_open"]]) * _late(jnp.clip(opening, -0.3, 1.3))
+    return JawPose(opening, drop, yaw, lift, slide)
+
+
+def move_jaw(points: Float[Array, "V 3"], r: Rig, pose: JawPose, weight: Float[Array, "V"]) -> Float[Array, "V 3"]:
+    """Move ``points`` with the mandible, each by its skinning ``weight`` (1 = fully with the jaw)."""
+    p = rotate(points, r.hinge, r.hinge_axis, (pose.opening * 21.0 * _DEG + pose.drop) * weight)
+    p = rotate(p, r.hinge, _Y, pose.yaw * weight)
+    return p + weight[:, None] * jnp.stack([0.0 * pose.lift, pose.lift, pose.slide])
 
 
 _RIGID = ("jaw_open", "jaw_left", "jaw_right", "jaw_forward", "eyes_closed_left", "eyes_closed_right")
@@ -123,7 +159,8 @@ def deform(ident: dict, nt: surface.Neutral, b: Float[Array, "24"], r: Rig | Non
     wd = ident["wrinkle_depth"]
     relief = surface.lip_relief(ident, fx, fy)
     smile_open = smoothstep(0.6, 1.0, soft_clip(b[INDEX["smile"]]))   # a big smile parts the lips
-    jaw = _early(e["jaw_open"]) * (1.15 - 0.3 * st["jaw_open"]) + 0.25 * smile_open + 0.2 * e["funnel"] + 0.08 * e["kiss"]
+    pose = jaw_pose(ident, b)
+    jaw = pose.opening
     opening = jnp.clip(jaw + 0.1 * smile_open + 0.05 * e["funnel"] + 0.3 * e["upper_lip_raise"]
                        + 0.3 * e["lower_lip_depress"], 0.0, 1.3)
     closed = jnp.clip(1.0 - opening, 0.0, 1.0)
@@ -186,23 +223,14 @@ def deform(ident: dict, nt: surface.Neutral, b: Float[Array, "24"], r: Rig | Non
     roll = e["lip_roll"] * lipband * (-50.0 * upper + 45.0 * lower) * _DEG
     p = rotate(p, mc - jnp.array([0.0, 0.0, 5.0]), _X, roll)
 
-    # 3. The jaw: it rotates about the hinge first, and the condyle slides forward in the second half
-    # of a wide opening, so the chin drops more than it swings back.
-    mj = _jaw_weight(fx, fy)
-    # Lip seal: expressions that need the lips together (pressing, rolling, puffing, pouting) keep the
-    # lower lip with the upper one as the jaw opens, and pull the upper lip down to meet it.
+    # 3. The jaw (see jaw_pose). Lip seal: expressions that need the lips together (pressing, rolling,
+    # puffing, pouting) keep the lower lip with the upper one as the jaw opens, and pull the upper lip
+    # down to meet it.
     seal = jnp.clip(e["compress"] + e["lip_roll"] + e["cheek_puff"] + 0.6 * e["chin_raise"] + 0.5 * e["kiss"], 0.0, 1.0)
     lower_lip = lower * jnp.exp(-((fx / 30.0) ** 2)) * smoothstep(-26.0, -4.0, fy - ym)
     upper_lip = upper * hm * smoothstep(14.0, 4.0, fy - ym)
     p = p + (-0.35 * 21.0 * _DEG * 80.0 * seal * jaw * upper_lip)[:, None] * _Y
-    mj = mj * (1.0 - 0.65 * seal * lower_lip)
-    p = rotate(p, r.hinge, r.hinge_axis, jaw * 21.0 * _DEG * mj)
-    # some people drop the jaw a little as they move it sideways
-    p = rotate(p, r.hinge, r.hinge_axis, (st["jaw_left"] * e["jaw_left"] + st["jaw_right"] * e["jaw_right"]) * 4.0 * _DEG * mj)
-    p = rotate(p, r.hinge, _Y, (e["jaw_left"] - e["jaw_right"]) * 7.0 * _DEG * mj)
-    p = p + (e["jaw_forward"] * (st["jaw_forward"] - 0.5) * 6.0 * mj)[:, None] * _Y
-    slide = 5.0 * e["jaw_forward"] + (6.0 + 8.0 * st["jaw_open"]) * _late(jnp.clip(jaw, -0.3, 1.3))
-    p = p + (slide * mj)[:, None] * jnp.array([0.0, 0.0, 1.0])
+    p = move_jaw(p, r, pose, jaw_weight(fx, fy) * (1.0 - 0.65 * seal * lower_lip))
 
     # 4. Brows (arcs over the forehead) and eyelids (rotations about each eyeball's centre).
     brow_up = smoothstep(31.0, 40.0, fy) * (1.0 - 0.6 * smoothstep(50.0, 90.0, fy)) * jnp.exp(-((fx / 58.0) ** 4))
