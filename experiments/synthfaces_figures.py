@@ -26,10 +26,14 @@ PRESETS = {
 }
 
 
-def random_combinations(n: int, seed: int = 0, active=(2, 5), low=0.3) -> np.ndarray:
-    """(n, 24) blendweights with 2-5 random expressions active at weights in [low, 1]."""
+def random_combinations(n: int, seed: int = 0, active=(2, 5), low=0.3, dense: bool = False) -> np.ndarray:
+    """(n, 24) blendweights with 2-5 random expressions active at weights in [low, 1], or with
+    ``dense=True`` every expression at a weight drawn from U(0, 1)."""
     rng = np.random.default_rng(seed)
     out = np.zeros((n, sf.N_EXPRESSIONS), np.float32)
+    if dense:
+        out[:, 1:] = rng.uniform(0.0, 1.0, (n, sf.N_EXPRESSIONS - 1))
+        return out
     for row in out:
         k = rng.integers(active[0], active[1] + 1)
         idx = rng.choice(np.arange(1, sf.N_EXPRESSIONS), k, replace=False)
@@ -68,13 +72,13 @@ def face_region(uv) -> np.ndarray:
     return (np.abs(fx) < 70) & (fy > -90) & (fy < 80)
 
 
-def nonlinearity(n_identities: int, n_combos: int) -> dict:
+def nonlinearity(n_identities: int, n_combos: int, dense: bool = False) -> dict:
     """Per identity: fit a linear blendshape model (its own 23 one-hot deltas) by least squares to
     random combinations and report the residual (mean over all vertices, over the face region, and
     the worst vertex); also re-evaluate the generator on an irregular topology at the same UVs."""
     top = sf.topology.grid_for("5k")
     ids = sf.sample_identities(jax.random.PRNGKey(1), n_identities)
-    combos = random_combinations(n_combos)
+    combos = random_combinations(n_combos, dense=dense)
     basis = np.asarray(sf.faces_for(ids, top.uv, jnp.eye(sf.N_EXPRESSIONS)))
     targets = np.asarray(sf.faces_for(ids, top.uv, jnp.asarray(combos)))
     face = face_region(top.uv)
@@ -133,12 +137,14 @@ def main(argv=None) -> dict:
     p = PRESETS[args.preset]
     res = {"preset": args.preset, "speed": generation_speed(p["n_speed"]),
            "nonlinearity": nonlinearity(p["n_nonlin"], p["n_combos"]),
+           "nonlinearity_dense": nonlinearity(p["n_nonlin"], p["n_combos"], dense=True),
            "identity_specificity": identity_specificity(p["n_specific"]),
            "topology_independence": topology_independence()}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(res, indent=1))
     s, n, i, t = res["speed"], res["nonlinearity"], res["identity_specificity"], res["topology_independence"]
+    nd = res["nonlinearity_dense"]
     table = "\n".join([
         "| figure | target (issue 3) | measured |", "|---|---|---|",
         f"| {s['identities']} ids x 24 expr at {s['vertices']} verts | < 30 s | {s['seconds_first_call']:.1f} s "
@@ -147,6 +153,9 @@ def main(argv=None) -> dict:
         f"| linear blendshape residual, mean over all vertices | >= 1 mm | {n['avg_mean_mm']:.3f} mm "
         f"(face region {n['avg_face_mean_mm']:.3f} mm, worst vertex {n['avg_max_mm']:.1f} mm; "
         f"mean displacement {n['avg_mean_displacement_mm']:.2f} mm) |",
+        f"| same, dense combinations (all 23 weights ~ U(0, 1)) | >= 1 mm | {nd['avg_mean_mm']:.3f} mm "
+        f"(face region {nd['avg_face_mean_mm']:.3f} mm, worst vertex {nd['avg_max_mm']:.1f} mm; "
+        f"mean displacement {nd['avg_mean_displacement_mm']:.2f} mm) |",
         f"| generator re-evaluated on another topology | exact | {n['self_reproduction_max_mm']:.2e} mm |",
         f"| identity specificity (relative RMS), mean over expressions | >= 20% | {100 * i['mean']:.1f}% "
         f"(lowest: {i['min_expression']} {100 * i['min']:.1f}%) |",

@@ -76,7 +76,7 @@ def _train_landmark_mlp(db: sfdb.Database, run_dir: Path, steps: int) -> dict:
     ckpt = io.load_checkpoint(result.checkpoint, params_template=params, config=cfg)
     trained = mlp.apply(result.state.params, data["x"], activation="gelu")
     reloaded = mlp.apply(ckpt.params, data["x"], activation="gelu")
-    initial = float(jnp.mean(jnp.linalg.norm(y.reshape(24, -1, 3), axis=-1)))
+    initial = float(jnp.mean(jnp.linalg.norm(y.reshape(sf.N_EXPRESSIONS, -1, 3), axis=-1)))
     return {"steps": int(ckpt.step), "checkpoint": str(result.checkpoint),
             "mean_landmark_offset_mm": initial,
             "final_mean_error_mm": float(result.history[-1]["aux"]["mean_error_mm"]),

@@ -2,7 +2,8 @@
 
 On disk (one folder)::
 
-    manifest.json          generator version, seed, config, expression names, splits, file list
+    manifest.json          generator version, config (with the seed), expression names, vertex count,
+                           train/validation splits, units
     identities.npz         the identity parameters (leading axis = identity)
     topology.npz           uv (V, 2), faces (F, 3): the mesh all static shapes share
     verts.npy              (I, E, V, 3) float32 mm
@@ -123,7 +124,7 @@ def _sample_performances(cfg: DatabaseConfig, key):
         subj.append(int(subjects[k % len(subjects)]))
         kinds.append(kind)
     cat = lambda xs, w: np.concatenate(xs) if xs else np.zeros((0, w), np.float32)
-    return {"weights": cat(weights, 24), "rotvec": cat(rot, 3), "translation": cat(trans, 3),
+    return {"weights": cat(weights, sf.N_EXPRESSIONS), "rotvec": cat(rot, 3), "translation": cat(trans, 3),
             "offsets": np.asarray(offsets, np.int64), "subject": np.asarray(subj, np.int64),
             "kind": np.asarray(kinds, dtype="U16")}
 

@@ -9,6 +9,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from facejax.data.synthfaces.expressions import N_EXPRESSIONS
+
 __all__ = ["PARAMETERS", "sample_identity", "sample_identities", "mean_identity", "N_RESIDUAL", "N_FRECKLES", "N_MOLES"]
 
 N_RESIDUAL, N_FRECKLES, N_MOLES = 16, 96, 5
@@ -51,9 +53,9 @@ def sample_identity(key) -> dict:
     - ``residual_xy`` (16, 2), ``residual_sigma`` (16,), ``residual_amp`` (16,): a smooth random depth
       field (Gaussian bumps in canonical mm), so identities differ beyond the named parameters;
     - ``freckle_xy`` (96, 2), ``freckle_r`` (96,), ``mole_xy`` (5, 2), ``mole_r`` (5,): skin marks;
-    - ``expr_gain`` (24,): identity-specific strength of each expression (0.7 .. 1.3);
-    - ``expr_asym`` (24,): left/right imbalance of each expression (-0.25 .. 0.25, + favours the left);
-    - ``expr_style`` (24,): how an identity performs each expression (0 .. 1), e.g. how much a smile
+    - ``expr_gain`` (N_EXPRESSIONS,): identity-specific strength of each expression (0.7 .. 1.3);
+    - ``expr_asym`` (N_EXPRESSIONS,): left/right imbalance of each expression (-0.25 .. 0.25, + favours the left);
+    - ``expr_style`` (N_EXPRESSIONS,): how an identity performs each expression (0 .. 1), e.g. how much a smile
       lifts the cheeks versus the mouth corners, or how much the jaw slides versus rotates;
     - ``hinge`` (3,): jaw-hinge offset (mm); ``hinge_tilt`` (2,): hinge axis tilt (radians).
     """
@@ -81,9 +83,9 @@ def sample_identity(key) -> dict:
     out["mole_r"] = jax.random.uniform(k[8], (N_MOLES,), minval=0.8, maxval=2.2) * (
         jax.random.uniform(k[9], (N_MOLES,)) < 0.5)   # about half the mole slots are empty
     kg = jax.random.split(k[10], 3)
-    out["expr_gain"] = jax.random.uniform(kg[0], (24,), minval=0.7, maxval=1.3)
-    out["expr_asym"] = jax.random.uniform(kg[1], (24,), minval=-0.25, maxval=0.25)
-    out["expr_style"] = jax.random.uniform(kg[2], (24,))
+    out["expr_gain"] = jax.random.uniform(kg[0], (N_EXPRESSIONS,), minval=0.7, maxval=1.3)
+    out["expr_asym"] = jax.random.uniform(kg[1], (N_EXPRESSIONS,), minval=-0.25, maxval=0.25)
+    out["expr_style"] = jax.random.uniform(kg[2], (N_EXPRESSIONS,))
     kh = jax.random.split(k[11])
     out["hinge"] = jnp.array([0.0, 1.0, 1.0]) * 4.0 * jax.random.normal(kh[0], (3,))
     out["hinge_tilt"] = 0.05 * jax.random.normal(kh[1], (2,))

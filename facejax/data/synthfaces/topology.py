@@ -54,7 +54,7 @@ def grid_for(resolution: str | int) -> Topology:
 def irregular(n_vertices: int, seed: int = 0, *, include_uv: np.ndarray | None = None,
               jitter: float = 0.8) -> Topology:
     """An irregular topology: jittered stratified UV samples (one random point per cell of a grid
-    that is square in millimetres) triangulated by Delaunay, so it covers the whole domain evenly.
+    whose cells are square in millimetres) triangulated by Delaunay in millimetres, so it covers the whole domain evenly.
 
     ``include_uv`` (K, 2) are prepended as the first K vertices (e.g. points shared with another
     topology); the total is then K + n_vertices. Triangles are counter-clockwise like :func:`grid`.
