@@ -1,0 +1,269 @@
+"""Sparse symmetric positive definite (SPD) solves, factorised once and reused from JAX.
+
+Laplacian deformation (spec 01 §2.0, §2.1) solves the same normal matrix ``A`` (V×V, e.g.
+``L M⁻¹ L + w Sᵀ S``) for many right-hand sides. :func:`factorize` computes a sparse Cholesky
+factor of ``A`` on the host (CHOLMOD through ``cholespy``); :func:`solve` applies it from JAX:
+
+    factor = factorize(A)                      # scipy.sparse (n, n), SPD; host work, not traced
+    x = solve(factor, b)                       # b: (n,) or (n, k); jit, grad (reverse mode), vmap
+    x = lineax.linear_solve(operator(factor), b, CholmodSolver(factor)).value   # lineax / optimistix
+
+Methods (``factorize(..., method=...)``):
+
+* ``"cholmod"`` (the default on CPU): ``cholespy.CholeskySolverD`` factors the lower triangle once;
+  each solve is a ``jax.pure_callback`` into the cached factor, always in float64 on the host
+  (inputs are upcast and the result cast back to ``b``'s dtype).
+* ``"jax"`` (the default when ``jax.default_backend() == "gpu"``): the matrix is kept as CSR arrays
+  and every solve calls ``jax.experimental.sparse.linalg.spsolve``, which is cuSOLVER's sparse QR
+  on CUDA GPUs (refactorising on every call: no factor reuse) and SciPy's ``spsolve`` on CPU. Enable
+  float64 (``jax.enable_x64``) for it: float32 QR of a bi-Laplacian loses most digits. Plain CG is
+  not offered: on the 41k-vertex bi-Laplacian it does not converge in 20,000 steps (DESIGN.md).
+  This path is exercised on CPU only; no GPU timing or accuracy is claimed. ``"cholmod"`` also
+  works on a GPU backend (the right-hand sides make a host round trip).
+
+Differentiation: for SPD ``A`` the adjoint of ``x = A⁻¹ b`` is ``b̄ = A⁻¹ x̄`` (one more solve with
+the same factor), implemented with ``jax.custom_vjp``. The matrix is a constant: there is no
+gradient with respect to ``A``. Forward mode (``jax.jvp``) is not defined for :func:`solve`; the
+lineax route supports both modes because lineax differentiates its own solve primitive.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+from functools import partial
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.flatten_util as jfu
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import scipy.sparse as sp
+from jax.experimental import sparse as jsparse
+from jaxtyping import Array, Float
+
+__all__ = ["Factor", "factorize", "solve", "operator", "CholmodSolver"]
+
+_METHODS = ("auto", "cholmod", "jax")
+
+
+@dataclass(frozen=True, eq=False)  # eq=False: hashed by identity, so it can be a static jit argument
+class Factor:
+    """A factorised SPD matrix: what :func:`solve` needs, plus the matrix itself.
+
+    ``n``: size; ``dtype``: the dtype ``A`` was given in (the factor itself is float64);
+    ``method``: ``"cholmod"`` or ``"jax"``; ``matrix``: float64 CSR copy of the symmetrised ``A``
+    (for validation, matrix-vector products and fallbacks). The host solver is private.
+    """
+
+    n: int
+    dtype: np.dtype
+    method: str
+    matrix: sp.csr_matrix = field(repr=False)
+    _host: Any = field(default=None, repr=False)  # cholespy.CholeskySolverD for "cholmod"
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)  # one CHOLMOD workspace
+
+
+def factorize(A, *, method: str = "auto", sym_rtol: float | None = None, check: bool = True) -> Factor:
+    """Factorise a sparse SPD matrix ``A`` (n, n) once for repeated :func:`solve` calls.
+
+    ``A`` is a scipy.sparse matrix/array (or a dense 2-D array). Checked, raising ``ValueError``:
+    square and non-empty; real; all stored entries finite; symmetric, ``max|A - Aᵀ| <= sym_rtol *
+    max|A|`` (default 1e-10 for float64, 1e-5 for float32, i.e. ~100 ulp; CHOLMOD reads only the
+    lower triangle, so an asymmetric matrix would otherwise be solved silently as a different one;
+    within tolerance ``A`` is replaced by ``(A + Aᵀ)/2``); a strictly positive diagonal (necessary
+    for SPD). With ``method="cholmod"`` CHOLMOD then rejects a non-positive pivot (its "not
+    positive definite" warning is printed by the C library), and with ``check=True`` one probe
+    solve of a random vector must be finite with relative residual
+    ``‖Ax - r‖ / (‖A‖₁ ‖x‖ + ‖r‖) <= 1e-8``. The ``"jax"`` method stops after the diagonal test.
+    """
+    if method not in _METHODS:
+        raise ValueError(f"method must be one of {_METHODS}, got {method!r}")
+    if method == "auto":
+        method = "jax" if jax.default_backend() == "gpu" else "cholmod"
+    A = A if sp.issparse(A) else _dense_to_sparse(A)
+    if A.ndim != 2 or A.shape[0] != A.shape[1] or A.shape[0] == 0:
+        raise ValueError(f"factorize needs a non-empty square matrix, got shape {A.shape}")
+    if not (np.issubdtype(A.dtype, np.floating) or np.issubdtype(A.dtype, np.integer)):
+        raise ValueError(f"factorize needs a real matrix, got dtype {A.dtype}")
+    in_dtype = np.dtype(A.dtype) if np.issubdtype(A.dtype, np.floating) else np.dtype(np.float64)
+    n = A.shape[0]
+    A = sp.csr_matrix(A, dtype=np.float64)
+    A.sum_duplicates()
+    if not np.all(np.isfinite(A.data)):
+        bad = int(np.sum(~np.isfinite(A.data)))
+        raise ValueError(f"factorize needs finite entries, found {bad} non-finite stored entries")
+    scale = float(np.abs(A.data).max()) if A.nnz else 0.0
+    asym = float(abs(A - A.T).max()) if A.nnz else 0.0
+    if sym_rtol is None:
+        sym_rtol = 1e-5 if in_dtype.itemsize <= 4 else 1e-10
+    if asym > sym_rtol * scale:
+        raise ValueError(f"factorize needs a symmetric matrix: max|A - A^T| = {asym:.3g} exceeds "
+                         f"sym_rtol * max|A| = {sym_rtol:.3g} * {scale:.3g}")
+    if asym > 0:
+        A = ((A + A.T) * 0.5).tocsr()
+    diag = A.diagonal()
+    if not np.all(diag > 0):
+        i = int(np.argmin(diag > 0))
+        raise ValueError(f"factorize needs a positive definite matrix, but diagonal entry A[{i},{i}] = "
+                         f"{diag[i]:.3g} is not positive")
+    host = _cholmod(A) if method == "cholmod" else None
+    factor = Factor(n=n, dtype=in_dtype, method=method, matrix=A, _host=host)
+    if check and method == "cholmod":
+        _probe(factor)
+    return factor
+
+
+def solve(factor: Factor, b: Float[Array, "n *k"]) -> Float[Array, "n *k"]:
+    """x = A⁻¹ b for the factorised ``A``; ``b`` is (n,) or (n, k) (k right-hand sides at once).
+
+    Returns an array of ``b``'s shape and dtype. Works under ``jit`` and ``vmap`` (vmapped
+    right-hand sides are folded into one multi-column host solve) and under reverse-mode
+    differentiation with respect to ``b`` (``b̄ = A⁻¹ x̄``). Non-finite ``b`` gives non-finite ``x``
+    (values are not inspected, so that ``solve`` stays traceable).
+    """
+    if not isinstance(factor, Factor):
+        raise ValueError(f"solve needs a Factor from factorize, got {type(factor).__name__}")
+    b = jnp.asarray(b)
+    if b.ndim not in (1, 2) or b.shape[0] != factor.n:
+        raise ValueError(f"solve needs b of shape ({factor.n},) or ({factor.n}, k), got {b.shape}")
+    if not jnp.issubdtype(b.dtype, jnp.floating):
+        raise ValueError(f"solve needs a real floating b, got dtype {b.dtype}")
+    if b.ndim == 1:
+        return _solve(factor, b[:, None])[:, 0]
+    return _solve(factor, b)
+
+
+def operator(factor: Factor, dtype=None) -> lx.FunctionLinearOperator:
+    """The factorised matrix as a lineax operator on (n,) vectors (BCOO matrix-vector product).
+
+    Tagged symmetric and positive semi-definite. ``dtype`` defaults to JAX's default float
+    (float64 under ``jax.enable_x64``). Pair it with :class:`CholmodSolver` in ``lineax.linear_solve``.
+    """
+    dtype = jnp.dtype(dtype) if dtype is not None else jnp.result_type(float)
+    coo = factor.matrix.tocoo()
+    mat = jsparse.BCOO((jnp.asarray(coo.data, dtype), jnp.asarray(np.stack([coo.row, coo.col], 1), jnp.int32)),
+                       shape=coo.shape, indices_sorted=True, unique_indices=True)
+    return lx.FunctionLinearOperator(lambda x: mat @ x, jax.ShapeDtypeStruct((factor.n,), dtype),
+                                     (lx.symmetric_tag, lx.positive_semidefinite_tag))
+
+
+class CholmodSolver(lx.AbstractLinearSolver):
+    """A lineax solver that applies a precomputed :class:`Factor` (see :func:`solve`).
+
+    The operator passed to ``lineax.linear_solve`` must represent the factorised matrix (e.g.
+    :func:`operator`); only its size is checked, its values are not read. lineax then provides
+    forward- and reverse-mode derivatives with respect to ``b`` and vmap. For least squares with a
+    tall operator J whose normal matrix ``JᵀJ`` was factorised, use ``lineax.Normal(CholmodSolver(f))``.
+    """
+
+    factor: Factor = eqx.field(static=True)
+
+    def init(self, operator: lx.AbstractLinearOperator, options: dict[str, Any]):
+        if operator.in_size() != self.factor.n or operator.out_size() != self.factor.n:
+            raise ValueError(f"CholmodSolver factor is {self.factor.n}x{self.factor.n}, operator is "
+                             f"{operator.out_size()}x{operator.in_size()}")
+        return None
+
+    def compute(self, state, vector, options):
+        flat, unflatten = jfu.ravel_pytree(vector)
+        return unflatten(solve(self.factor, flat)), lx.RESULTS.successful, {}
+
+    def transpose(self, state, options):
+        return state, options  # symmetric
+
+    def conj(self, state, options):
+        return state, options  # real
+
+    def assume_full_rank(self):
+        return True
+
+
+# --- internals -------------------------------------------------------------------------------
+
+
+def _dense_to_sparse(A) -> sp.csr_matrix:
+    a = np.asarray(A)
+    if a.ndim != 2:
+        raise ValueError(f"factorize needs a 2-D matrix, got an array of shape {a.shape}")
+    return sp.csr_matrix(a)
+
+
+def _cholmod(A: sp.csr_matrix):
+    from cholespy import CholeskySolverD, MatrixType
+
+    low = sp.tril(A).tocoo()  # CHOLMOD reads only the lower triangle
+    try:
+        return CholeskySolverD(A.shape[0], np.ascontiguousarray(low.row, np.int32),
+                               np.ascontiguousarray(low.col, np.int32),
+                               np.ascontiguousarray(low.data, np.float64), MatrixType.COO)
+    except (ValueError, RuntimeError) as e:  # cholespy raises ValueError on a non-positive pivot
+        raise ValueError(f"factorize needs a positive definite matrix; CHOLMOD failed: {e}") from e
+
+
+def _probe(factor: Factor) -> None:
+    r = np.random.default_rng(0).standard_normal(factor.n)
+    x = _host_solve(factor, r[:, None])[:, 0]
+    A = factor.matrix
+    res = np.linalg.norm(A @ x - r)
+    bound = 1e-8 * (abs(A).sum(axis=0).max() * np.linalg.norm(x) + np.linalg.norm(r))
+    if not (np.all(np.isfinite(x)) and res <= bound):
+        raise ValueError(f"factorize: the factor fails a probe solve (relative residual "
+                         f"{res / max(bound / 1e-8, 1e-300):.3g} > 1e-8); the matrix is likely singular "
+                         f"or not positive definite")
+
+
+def _host_solve(factor: Factor, b: np.ndarray) -> np.ndarray:
+    """CHOLMOD solve of ``b`` (*batch, n, k); batch dims come from vmap ("expand_dims")."""
+    n, lead, k = factor.n, b.shape[:-2], b.shape[-1]
+    rhs = np.ascontiguousarray(np.moveaxis(b, -2, 0).reshape(n, -1), np.float64)
+    x = np.zeros_like(rhs)
+    if rhs.size:
+        with factor._lock:
+            factor._host.solve(rhs, x)
+    return np.moveaxis(x.reshape((n, *lead, k)), 0, -2).astype(b.dtype, copy=False)
+
+
+def _apply(factor: Factor, b: Float[Array, "n k"]) -> Float[Array, "n k"]:
+    if factor.method == "cholmod":
+        return jax.pure_callback(partial(_host_solve, factor), jax.ShapeDtypeStruct(b.shape, b.dtype), b,
+                                 vmap_method="expand_dims")
+    csr = factor.matrix
+    return _spsolve_columns(jnp.asarray(csr.data, b.dtype), jnp.asarray(csr.indices, jnp.int32),
+                            jnp.asarray(csr.indptr, jnp.int32), b)
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _solve(factor: Factor, b):
+    return _apply(factor, b)
+
+
+def _solve_fwd(factor, b):
+    return _apply(factor, b), None
+
+
+def _solve_bwd(factor, _, x_bar):
+    return (_apply(factor, x_bar),)  # A symmetric: A^-T x̄ = A^-1 x̄
+
+
+_solve.defvjp(_solve_fwd, _solve_bwd)
+
+
+@jax.custom_batching.custom_vmap
+def _spsolve_columns(data, indices, indptr, b):
+    # spsolve takes one right-hand side and has no vmap rule: loop over columns.
+    cols = jax.lax.map(lambda c: jsparse.linalg.spsolve(data, indices, indptr, c), b.T)
+    return cols.T
+
+
+@_spsolve_columns.def_vmap
+def _spsolve_columns_vmap(axis_size, in_batched, data, indices, indptr, b):
+    if any(in_batched[:3]):
+        raise ValueError("solve: the matrix cannot be batched, only the right-hand sides")
+    if not in_batched[3]:
+        return _spsolve_columns(data, indices, indptr, b), False
+    batch, n, k = b.shape  # fold the vmapped axis into extra columns
+    x = _spsolve_columns(data, indices, indptr, jnp.moveaxis(b, 0, 1).reshape(n, batch * k))
+    return jnp.moveaxis(x.reshape(n, batch, k), 1, 0), True
