@@ -1,0 +1,124 @@
+"""Laplacian deformation: exact recovery, constraint satisfaction, invariances and gradients."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from hypothesis import given, settings, strategies as st
+
+from facejax.data import synthfaces as sf
+from facejax.geometry import laplacian as lp
+
+TOP = sf.topology.grid_for(1200)
+REST = np.asarray(sf.face(sf.sample_identity(jax.random.PRNGKey(0)), TOP.uv), np.float64)
+N = len(REST)
+
+
+def test_row_normalized_laplacian_properties():
+    L = lp.row_normalized_laplacian(REST, TOP.faces)
+    assert np.allclose(L.diagonal(), 1.0)
+    assert np.allclose(np.asarray(L.sum(axis=1)).ravel(), 0.0, atol=1e-12)   # annihilates translations
+    off = L - sp.diags(L.diagonal())
+    assert off.data.max() < 0                                                  # clamped: no negative weights
+    U = lp.row_normalized_laplacian(REST, TOP.faces, kind="uniform")
+    interior = np.asarray((abs(U) > 0).sum(axis=1)).ravel() == 7               # 6 neighbours on the grid
+    assert np.allclose(U[interior].tocoo().data[U[interior].tocoo().data < 0], -1 / 6)
+
+
+def test_matches_a_direct_scipy_solve_of_the_same_energy():
+    rng = np.random.default_rng(1)
+    h = rng.choice(N, 40, replace=False)
+    targets = REST[h] + rng.normal(0, 2.0, (40, 3))
+    shape_w = rng.uniform(0, 0.5, N)
+    d = lp.prepare(REST, TOP.faces, handles=h, handle_weight=10.0, shape_weights=shape_w)
+    with jax.enable_x64(True):
+        x = np.asarray(lp.apply(d, jnp.asarray(REST), handle_targets=jnp.asarray(targets)))
+    # naive reference: stack every weighted residual and solve the normal equations with scipy
+    L = lp.row_normalized_laplacian(REST, TOP.faces)
+    S = sp.csr_matrix((np.ones(40), (np.arange(40), h)), shape=(40, N))
+    A = L.T @ L + 10.0 * S.T @ S + sp.diags(shape_w)
+    b = L.T @ (L @ REST) + 10.0 * S.T @ targets + shape_w[:, None] * REST
+    ref = spla.spsolve(A.tocsc(), b)
+    assert np.abs(x - ref).max() < 1e-8
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.integers(0, 10_000))
+def test_constraints_at_rest_return_the_input(seed):
+    rng = np.random.default_rng(seed)
+    h = rng.choice(N, 30, replace=False)
+    hard = rng.choice(np.setdiff1d(np.arange(N), h), 5, replace=False)
+    d = lp.prepare(REST, TOP.faces, handles=h, hard_handles=hard)
+    with jax.enable_x64(True):
+        x = lp.apply(d, jnp.asarray(REST), handle_targets=jnp.asarray(REST[h]), hard_targets=jnp.asarray(REST[hard]))
+    assert np.abs(np.asarray(x) - REST).max() < 1e-8
+
+
+def test_hard_handles_are_met_exactly_and_soft_ones_closely():
+    rng = np.random.default_rng(2)
+    hard = rng.choice(N, 20, replace=False)
+    soft = rng.choice(np.setdiff1d(np.arange(N), hard), 20, replace=False)
+    moved = REST + np.array([0.0, -5.0, 3.0])
+    d = lp.prepare(REST, TOP.faces, handles=soft, handle_weight=1e4, hard_handles=hard)
+    with jax.enable_x64(True):
+        x = np.asarray(lp.apply(d, jnp.asarray(REST), handle_targets=jnp.asarray(moved[soft]),
+                                hard_targets=jnp.asarray(moved[hard])))
+    assert np.abs(x[hard] - moved[hard]).max() < 1e-12
+    assert np.abs(x - moved).max() < 1e-6      # a translation keeps the Laplacian energy at zero
+
+
+def test_rigid_equivariance():
+    rng = np.random.default_rng(3)
+    h = rng.choice(N, 50, replace=False)
+    targets = REST[h] + rng.normal(0, 3.0, (50, 3))
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    R = q * np.sign(np.linalg.det(q))
+    t = rng.normal(0, 20, 3)
+    with jax.enable_x64(True):
+        x = np.asarray(lp.deform(REST, TOP.faces, handles=h, handle_targets=jnp.asarray(targets),
+                                 reference=jnp.asarray(REST)))
+        xr = np.asarray(lp.deform(REST @ R.T + t, TOP.faces, handles=h, handle_targets=jnp.asarray(targets @ R.T + t),
+                                  reference=jnp.asarray(REST @ R.T + t)))
+    assert np.abs(xr - (x @ R.T + t)).max() < 1e-7
+
+
+def test_contour_constraints_pull_a_vertex_path_onto_a_polyline():
+    path = np.arange(10, 30)                      # a row of the grid
+    sel = lp.vertex_path_selection(REST, path, 25)
+    assert np.allclose(np.asarray(sel.sum(axis=1)).ravel(), 1.0)
+    target_line = lp.resample_polyline(REST[path] + np.array([0.0, 4.0, 0.0]), 25)
+    d = lp.prepare(REST, TOP.faces, contours=sel, contour_weight=1e3)
+    with jax.enable_x64(True):
+        x = np.asarray(lp.apply(d, jnp.asarray(REST), contour_targets=jnp.asarray(target_line)))
+    assert np.abs(sel @ x - target_line).max() < 0.05
+    assert np.abs(x[path, 1] - REST[path, 1] - 4.0).max() < 0.1
+
+
+def test_jit_and_gradient_match_finite_differences():
+    rng = np.random.default_rng(4)
+    h = rng.choice(N, 12, replace=False)
+    d = lp.prepare(REST, TOP.faces, handles=h)
+    w = rng.normal(size=(N, 3))
+    with jax.enable_x64(True):
+        ref = jnp.asarray(REST)
+        f = jax.jit(lambda t, r: jnp.sum(jnp.asarray(w) * lp.apply(d, r, handle_targets=t)))
+        t0 = jnp.asarray(REST[h] + rng.normal(0, 1, (12, 3)))
+        g = jax.grad(f)(t0, ref)
+        e = np.zeros((12, 3)); e[3, 1] = 1e-4
+        fd = (f(t0 + e, ref) - f(t0 - e, ref)) / 2e-4
+        assert abs(float(g[3, 1]) - float(fd)) < 1e-6 * max(1.0, abs(float(fd)))
+
+
+def test_bad_inputs_raise():
+    with pytest.raises(ValueError, match="indices must be in"):
+        lp.prepare(REST, TOP.faces, handles=[N + 3])
+    d = lp.prepare(REST, TOP.faces, handles=[0, 1])
+    with pytest.raises(ValueError, match=r"handle_targets must be \(2, 3\)"):
+        lp.apply(d, jnp.asarray(REST), handle_targets=jnp.zeros((3, 3)))
+    bad = REST.copy(); bad[5] = np.nan
+    with pytest.raises(ValueError):
+        lp.prepare(bad, TOP.faces, handles=[0])
+    with pytest.raises(ValueError, match="distinct"):
+        lp.prepare(REST, TOP.faces, hard_handles=[1, 1])
