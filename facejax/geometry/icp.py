@@ -1,0 +1,186 @@
+"""Iterative closest points: correspondences with validity masks, rigid ICP, and one non-rigid step.
+
+Correspondences are found on the host (libigl's AABB tree for meshes, a KD-tree for point clouds) and
+weighted as in spec 01, Sec. 2.6: ``c_i = exp(-d_i^2 / (2 sigma^2)) * max(0, n_i . n_k)`` with
+``sigma = d_max / 2``; a match is rejected when ``d_i > d_max``, ``n_i . n_k < tau_n``, or either end is
+invalid (source mask; target vertices flagged invalid, e.g. low scan confidence, inner mouth and eyes,
+or on a hole / scan boundary). Units are millimetres.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import scipy.sparse as sp
+from jaxtyping import Float
+from scipy.spatial import cKDTree
+
+from facejax.geometry import mesh as _mesh
+from facejax.geometry import rigid as _rigid
+from facejax.geometry import sparse as _sparse
+
+__all__ = ["Target", "Matches", "make_target", "match", "match_cloud", "rigid_icp", "nonrigid_step"]
+
+
+class Target(NamedTuple):
+    """What correspondences are searched on: an AABB ``index`` of the target mesh, its unit vertex
+    ``normals`` (Vt, 3), and ``valid`` (Vt,) bool (False on invalid and boundary vertices)."""
+    index: object
+    normals: np.ndarray
+    valid: np.ndarray
+
+
+class Matches(NamedTuple):
+    """Per source point: matched target ``points`` (n, 3), target ``normals`` (n, 3), ``weights`` (n,)
+    (0 = rejected) and ``distance`` (n,)."""
+    points: np.ndarray
+    normals: np.ndarray
+    weights: np.ndarray
+    distance: np.ndarray
+
+
+def make_target(verts: Float[np.ndarray, "Vt 3"], faces, valid=None, *, exclude_boundary: bool = True) -> Target:
+    """Prepare a target mesh (e.g. a scan) for repeated :func:`match` calls. ``valid`` (Vt,) bool marks
+    usable vertices; with ``exclude_boundary`` vertices on holes and the scan border are invalid too,
+    since closest points there slide along the border instead of matching real surface."""
+    v = np.asarray(verts, np.float64)
+    _mesh.validate(v, faces)
+    ok = np.ones(len(v), bool) if valid is None else np.asarray(valid, bool).copy()
+    if ok.shape != (len(v),):
+        raise ValueError(f"valid must be ({len(v)},), got {ok.shape}")
+    if exclude_boundary:
+        ok[_mesh.boundary_vertices(np.asarray(faces))] = False
+    if not ok.any():
+        raise ValueError("the target has no valid vertex")
+    normals = np.asarray(_mesh.vertex_normals(v, np.asarray(faces)), np.float64)
+    return Target(_mesh.surface_index(_mesh.Mesh(v, faces)), normals, ok)
+
+
+def _weights(src_normals, tgt_normals, dist, ok, d_max, tau_n):
+    cos = np.sum(src_normals * tgt_normals, axis=1) if src_normals is not None else np.ones(len(dist))
+    ok = ok & (dist <= d_max) & (cos >= tau_n)
+    sigma = d_max / 2.0
+    return np.where(ok, np.exp(-dist ** 2 / (2 * sigma ** 2)) * np.maximum(cos, 0.0), 0.0)
+
+
+def _check_source(points, normals, valid):
+    p = np.asarray(points, np.float64)
+    if p.ndim != 2 or p.shape[1] != 3 or not np.isfinite(p).all():
+        raise ValueError(f"source points must be finite (n, 3), got shape {p.shape}")
+    n = None if normals is None else np.asarray(normals, np.float64)
+    if n is not None and n.shape != p.shape:
+        raise ValueError(f"source normals must match the points' shape {p.shape}, got {n.shape}")
+    ok = np.ones(len(p), bool) if valid is None else np.asarray(valid, bool)
+    if ok.shape != (len(p),):
+        raise ValueError(f"source valid mask must be ({len(p)},), got {ok.shape}")
+    return p, n, ok
+
+
+def match(points, target: Target, *, normals=None, valid=None, d_max: float = 10.0, tau_n: float = 0.5) -> Matches:
+    """Closest points on the target surface for source ``points`` (n, 3) with optional unit ``normals``
+    and ``valid`` mask; a match counts only if all three vertices of the target triangle are valid."""
+    p, n, ok = _check_source(points, normals, valid)
+    loc = _mesh.locate(p, target.index)
+    tri = target.index.faces[loc.face_ids]
+    tn = np.einsum("kj,kjd->kd", loc.bary, target.normals[tri])
+    tn /= np.maximum(np.linalg.norm(tn, axis=1, keepdims=True), 1e-12)
+    ok = ok & target.valid[tri].all(axis=1)
+    return Matches(loc.points, tn, _weights(n, tn, loc.distance, ok, d_max, tau_n), loc.distance)
+
+
+def match_cloud(points, cloud, *, cloud_normals=None, cloud_valid=None, normals=None, valid=None,
+                d_max: float = 10.0, tau_n: float = 0.5) -> Matches:
+    """Nearest neighbours in a point cloud (m, 3) through a KD-tree (with optional cloud normals)."""
+    p, n, ok = _check_source(points, normals, valid)
+    c = np.asarray(cloud, np.float64)
+    if c.ndim != 2 or c.shape[1] != 3 or len(c) == 0 or not np.isfinite(c).all():
+        raise ValueError(f"cloud must be finite (m >= 1, 3), got shape {c.shape}")
+    dist, idx = cKDTree(c).query(p)
+    cn = np.zeros_like(p) if cloud_normals is None else np.asarray(cloud_normals, np.float64)[idx]
+    if cloud_valid is not None:
+        ok = ok & np.asarray(cloud_valid, bool)[idx]
+    w = _weights(n if cloud_normals is not None else None, cn, dist, ok, d_max, tau_n)
+    return Matches(c[idx], cn, w, dist)
+
+
+def _point_to_plane_rigid(p, q, nq, w):
+    """Small-angle linearised point-to-plane rigid step (Low 2004): (R, t)."""
+    a = np.concatenate([np.cross(p, nq), nq], axis=1)            # (n, 6)
+    b = np.sum((q - p) * nq, axis=1)
+    A = (a * w[:, None]).T @ a + 1e-9 * np.eye(6)
+    x = np.linalg.solve(A, (a * w[:, None]).T @ b)
+    R = np.asarray(_rigid.rotvec_to_matrix(x[:3]), np.float64)
+    return R, x[3:]
+
+
+def rigid_icp(points, target: Target, *, normals=None, valid=None, iterations: int = 30,
+              point_to_plane: bool = True, d_max: float = 20.0, tau_n: float = 0.0, tol: float = 1e-6,
+              init=None):
+    """Rigid ICP aligning source ``points`` (n, 3) to ``target``: returns ``(R, t, history)`` with
+    ``target ~ points @ R.T + t`` and per-iteration mean weighted distance and match count."""
+    p0, n0, ok = _check_source(points, normals, valid)
+    R = np.eye(3) if init is None else np.asarray(init[0], np.float64)
+    t = np.zeros(3) if init is None else np.asarray(init[1], np.float64)
+    history = []
+    for _ in range(iterations):
+        p = p0 @ R.T + t
+        n = None if n0 is None else n0 @ R.T
+        m = match(p, target, normals=n, valid=ok, d_max=d_max, tau_n=tau_n)
+        used = m.weights > 0
+        if used.sum() < 6:
+            raise ValueError(f"rigid ICP found only {int(used.sum())} valid matches; "
+                             "increase d_max or start closer")
+        history.append({"mean_distance": float(np.average(m.distance, weights=m.weights)), "matches": int(used.sum())})
+        if point_to_plane:
+            dR, dt = _point_to_plane_rigid(p[used], m.points[used], m.normals[used], m.weights[used])
+        else:
+            dR, dt = (np.asarray(a, np.float64) for a in _rigid.kabsch(p[used], m.points[used], m.weights[used]))
+        R, t = dR @ R, dR @ t + dt
+        if np.linalg.norm(dt) < tol and abs(np.trace(dR) - 3.0) < tol:
+            break
+    return R, t, history
+
+
+def nonrigid_step(X, matches: Matches, laplacian: sp.spmatrix, reference, *, w_icp: float = 1.0,
+                  w_laplacian: float = 1.0, point_to_plane: bool = False, landmarks=None,
+                  landmark_targets=None, w_landmarks: float = 10.0, shape_mask=None, shape_targets=None,
+                  w_shape: float = 0.0) -> np.ndarray:
+    """One linear solve of the non-rigid ICP energy (spec 01, Sec. 2.6) for template positions
+    ``X`` (V, 3): ICP (point-to-point, or point-to-plane coupling x, y, z per vertex) + Laplacian
+    ``||L X - L reference||^2`` + landmarks + shape preservation on ``shape_mask``. Returns (V, 3)."""
+    X = np.asarray(X, np.float64)
+    V = len(X)
+    L = sp.csr_matrix(laplacian)
+    c = np.asarray(matches.weights, np.float64)
+    if c.shape != (V,) or L.shape != (V, V):
+        raise ValueError(f"matches and laplacian must be for {V} vertices, got {c.shape} and {L.shape}")
+    LtL = (L.T @ L).tocsr()
+    rhs = w_laplacian * (LtL @ np.asarray(reference, np.float64))
+    diag = np.zeros(V)
+    lm_rows = np.zeros(0, np.int64)
+    if landmarks is not None:
+        lm_rows = np.asarray(landmarks, np.int64)
+        lt = np.asarray(landmark_targets, np.float64)
+        if lt.shape != (len(lm_rows), 3) or not np.isfinite(lt).all():
+            raise ValueError(f"landmark_targets must be finite ({len(lm_rows)}, 3)")
+        if lm_rows.size and (lm_rows.min() < 0 or lm_rows.max() >= V):
+            raise ValueError(f"landmark indices must be in [0, {V})")
+        np.add.at(diag, lm_rows, w_landmarks)
+        np.add.at(rhs, lm_rows, w_landmarks * lt)
+    if shape_mask is not None and w_shape > 0:
+        sm = np.asarray(shape_mask, bool)
+        diag[sm] += w_shape
+        rhs[sm] += w_shape * np.asarray(shape_targets, np.float64)[sm]
+    if not point_to_plane:
+        A = w_laplacian * LtL + sp.diags(diag + w_icp * c)
+        rhs += (w_icp * c)[:, None] * matches.points
+        return np.asarray(_sparse.solve(_sparse.factorize(A, check=False), rhs))
+    nk = matches.normals
+    blocks = (w_icp * c)[:, None, None] * nk[:, :, None] * nk[:, None, :]      # (V, 3, 3) c n n^T
+    rows = np.repeat(np.arange(V) * 3, 9) + np.tile(np.repeat(np.arange(3), 3), V)
+    cols = np.repeat(np.arange(V) * 3, 9) + np.tile(np.tile(np.arange(3), 3), V)
+    B = sp.csr_matrix((blocks.ravel(), (rows, cols)), shape=(3 * V, 3 * V))
+    A = sp.kron(w_laplacian * LtL + sp.diags(diag), sp.identity(3)) + B
+    b = rhs.reshape(-1) + np.einsum("vij,vj->vi", blocks, matches.points).reshape(-1)
+    return np.asarray(_sparse.solve(_sparse.factorize(A.tocsr(), check=False), b)).reshape(V, 3)

@@ -1,0 +1,104 @@
+"""ICP: correspondences and their masks, rigid convergence, and the non-rigid step."""
+
+import jax
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+from scipy.spatial.transform import Rotation
+
+from facejax.data import synthfaces as sf
+from facejax.geometry import icp, laplacian as lp
+from facejax.geometry.mesh import vertex_normals
+
+IDENT = sf.sample_identity(jax.random.PRNGKey(5))
+TEMPLATE = sf.topology.grid_for(1500)
+TGT_TOP = sf.topology.irregular(4000, seed=3)
+TGT = np.asarray(sf.face(IDENT, TGT_TOP.uv), np.float64)
+SRC = np.asarray(sf.face(IDENT, TEMPLATE.uv), np.float64)
+FX, FY = sf.layout.uv_to_face(TEMPLATE.uv)
+FACE = (np.abs(FX) < 70) & (FY > -90) & (FY < 80)
+TARGET = icp.make_target(TGT, TGT_TOP.faces)
+
+
+def test_matches_on_the_same_surface_are_exact():
+    m = icp.match(SRC[FACE], TARGET, normals=np.asarray(vertex_normals(SRC, TEMPLATE.faces))[FACE])
+    assert np.median(m.distance) < 0.05          # same surface, different sampling: chord error only
+    assert (m.weights[m.distance < 1] > 0.5).mean() > 0.95
+
+
+def test_invalid_target_regions_and_boundaries_reject_matches():
+    fx, fy = sf.layout.uv_to_face(TGT_TOP.uv)
+    valid = ~((np.abs(fx) < 20) & (np.abs(fy - sf.layout.MOUTH_Y) < 10))
+    target = icp.make_target(TGT, TGT_TOP.faces, valid=valid)
+    m = icp.match(SRC, target)
+    mouth = (np.abs(FX) < 15) & (np.abs(FY - sf.layout.MOUTH_Y) < 6)
+    assert (m.weights[mouth] == 0).all()
+    border = (np.abs(FX) > 139) | (FY < -149) | (FY > 94)        # the template's own rim lands on the scan's border
+    assert (m.weights[border] == 0).mean() > 0.9
+    m2 = icp.match(SRC, TARGET, valid=~mouth)
+    assert (m2.weights[mouth] == 0).all()
+
+
+def test_weights_follow_distance_and_normal_compatibility():
+    n = np.asarray(vertex_normals(SRC, TEMPLATE.faces))[FACE]
+    p = SRC[FACE] + 3.0 * n                                        # 3 mm off the surface
+    m = icp.match(p, TARGET, normals=n, d_max=10.0)
+    ok = m.weights > 0
+    expected = np.exp(-m.distance[ok] ** 2 / (2 * 5.0 ** 2)) * np.sum(n[ok] * m.normals[ok], axis=1)
+    assert np.allclose(m.weights[ok], expected, atol=1e-9)
+    flipped = icp.match(p, TARGET, normals=-n, d_max=10.0)
+    assert (flipped.weights == 0).all()                            # opposite normals never match
+    far = icp.match(p, TARGET, normals=n, d_max=2.0)
+    assert (far.weights == 0).all()
+
+
+@settings(max_examples=6, deadline=None)
+@given(st.floats(-15.0, 15.0), st.integers(0, 1000))
+def test_rigid_icp_converges_from_rotations_up_to_15_degrees(angle, seed):
+    rng = np.random.default_rng(seed)
+    axis = rng.normal(size=3); axis /= np.linalg.norm(axis)
+    R0 = Rotation.from_rotvec(np.deg2rad(angle) * axis).as_matrix()
+    t0 = rng.uniform(-5, 5, 3)
+    moved = (SRC[FACE] - SRC[FACE].mean(0)) @ R0.T + SRC[FACE].mean(0) + t0
+    R, t, hist = icp.rigid_icp(moved, TARGET, iterations=60, point_to_plane=True, d_max=40.0)
+    err = np.linalg.norm(moved @ R.T + t - SRC[FACE], axis=1)
+    # The target is a 4k-vertex piecewise-linear sampling of the surface; its chord error biases the
+    # optimum by about 0.1 mm, which bounds how close the recovered alignment can get.
+    assert err.mean() < 0.2 and err.max() < 0.3, hist[-1]
+
+
+def test_point_to_point_icp_converges_more_slowly():
+    R0 = Rotation.from_rotvec(np.deg2rad(12.0) * np.array([0.0, 1.0, 0.0])).as_matrix()
+    moved = (SRC[FACE] - SRC[FACE].mean(0)) @ R0.T + SRC[FACE].mean(0) + np.array([2.0, -3.0, 1.0])
+    start = np.linalg.norm(moved - SRC[FACE], axis=1).mean()
+    R, t, hist = icp.rigid_icp(moved, TARGET, iterations=60, point_to_plane=False, d_max=40.0)
+    err = np.linalg.norm(moved @ R.T + t - SRC[FACE], axis=1).mean()
+    assert err < 0.05 * start and err < 1.0
+    d = [h["mean_distance"] for h in hist]
+    assert all(b <= a + 1e-9 for a, b in zip(d, d[1:]))          # ICP never increases its energy here
+
+
+def test_nonrigid_step_moves_the_template_onto_the_scan():
+    smile = np.asarray(sf.face(IDENT, TGT_TOP.uv, sf.one_hot("smile")), np.float64)
+    target = icp.make_target(smile, TGT_TOP.faces)
+    L = lp.row_normalized_laplacian(SRC, TEMPLATE.faces)
+    X = SRC.copy()
+    gt = np.asarray(sf.face(IDENT, TEMPLATE.uv, sf.one_hot("smile")), np.float64)
+    before = np.linalg.norm(X - gt, axis=1)[FACE].mean()
+    for plane in (False, True, True):
+        m = icp.match(X, target, normals=np.asarray(vertex_normals(X, TEMPLATE.faces)), d_max=10.0, tau_n=0.5)
+        X = icp.nonrigid_step(X, m, L, X, w_icp=1.0, w_laplacian=1.0, point_to_plane=plane)
+    after_scan = icp.match(X, target).distance[FACE].mean()
+    assert after_scan < 0.3 * icp.match(SRC, target).distance[FACE].mean()
+    assert np.isfinite(X).all() and before > 0.5
+
+
+def test_bad_inputs_raise():
+    with pytest.raises(ValueError):
+        icp.match(np.full((3, 3), np.nan), TARGET)
+    with pytest.raises(ValueError, match="no valid vertex"):
+        icp.make_target(TGT, TGT_TOP.faces, valid=np.zeros(len(TGT), bool))
+    m = icp.match(SRC, TARGET)
+    L = lp.row_normalized_laplacian(SRC, TEMPLATE.faces)
+    with pytest.raises(ValueError, match="landmark indices"):
+        icp.nonrigid_step(SRC, m, L, SRC, landmarks=[len(SRC)], landmark_targets=np.zeros((1, 3)))
