@@ -77,7 +77,7 @@ def factorize(A, *, method: str = "auto", sym_rtol: float | None = None, check: 
     for SPD). With ``method="cholmod"`` CHOLMOD then rejects a non-positive pivot (its "not
     positive definite" warning is printed by the C library), and with ``check=True`` one probe
     solve of a random vector must be finite with relative residual
-    ``‖Ax - r‖ / (‖A‖₁ ‖x‖ + ‖r‖) <= 1e-8``. The ``"jax"`` method stops after the diagonal test.
+    ``‖Ax - r‖∞ / (‖A‖∞ ‖x‖∞ + ‖r‖∞) <= 1e-8``. The ``"jax"`` method stops after the diagonal test.
     """
     if method not in _METHODS:
         raise ValueError(f"method must be one of {_METHODS}, got {method!r}")
@@ -109,6 +109,7 @@ def factorize(A, *, method: str = "auto", sym_rtol: float | None = None, check: 
         i = int(np.argmin(diag > 0))
         raise ValueError(f"factorize needs a positive definite matrix, but diagonal entry A[{i},{i}] = "
                          f"{diag[i]:.3g} is not positive")
+    A.sort_indices()  # canonical CSR: operator() builds a sorted BCOO from it
     host = _cholmod(A) if method == "cholmod" else None
     factor = Factor(n=n, dtype=in_dtype, method=method, matrix=A, _host=host)
     if check and method == "cholmod":
@@ -131,9 +132,13 @@ def solve(factor: Factor, b: Float[Array, "n *k"]) -> Float[Array, "n *k"]:
         raise ValueError(f"solve needs b of shape ({factor.n},) or ({factor.n}, k), got {b.shape}")
     if not jnp.issubdtype(b.dtype, jnp.floating):
         raise ValueError(f"solve needs a real floating b, got dtype {b.dtype}")
-    if b.ndim == 1:
-        return _solve(factor, b[:, None])[:, 0]
-    return _solve(factor, b)
+    b2 = b[:, None] if b.ndim == 1 else b
+    if factor.method == "cholmod" and not isinstance(b, jax.core.Tracer):
+        # Eager call (nothing traces it): solve directly, skipping a per-factor callback compile.
+        x = jnp.asarray(_host_solve(factor, np.asarray(b2)))
+    else:
+        x = _solve(factor, b2)
+    return x[:, 0] if b.ndim == 1 else x
 
 
 def operator(factor: Factor, dtype=None) -> lx.FunctionLinearOperator:
@@ -207,18 +212,19 @@ def _probe(factor: Factor) -> None:
     r = np.random.default_rng(0).standard_normal(factor.n)
     x = _host_solve(factor, r[:, None])[:, 0]
     A = factor.matrix
-    res = np.linalg.norm(A @ x - r)
-    bound = 1e-8 * (abs(A).sum(axis=0).max() * np.linalg.norm(x) + np.linalg.norm(r))
-    if not (np.all(np.isfinite(x)) and res <= bound):
-        raise ValueError(f"factorize: the factor fails a probe solve (relative residual "
-                         f"{res / max(bound / 1e-8, 1e-300):.3g} > 1e-8); the matrix is likely singular "
-                         f"or not positive definite")
+    # max-norms: no BLAS calls (numpy's threaded dot costs more here than the probe solve itself)
+    res = np.abs(A @ x - r).max()
+    scale = abs(A).sum(axis=1).max() * np.abs(x).max() + np.abs(r).max()
+    if not (np.all(np.isfinite(x)) and res <= 1e-8 * scale):
+        raise ValueError(f"factorize: the factor fails a probe solve (relative residual {res / scale:.3g} "
+                         f"> 1e-8); the matrix is likely singular or not positive definite")
 
 
 def _host_solve(factor: Factor, b: np.ndarray) -> np.ndarray:
     """CHOLMOD solve of ``b`` (*batch, n, k); batch dims come from vmap ("expand_dims")."""
     n, lead, k = factor.n, b.shape[:-2], b.shape[-1]
-    rhs = np.ascontiguousarray(np.moveaxis(b, -2, 0).reshape(n, -1), np.float64)
+    # a fresh writable C-order float64 copy: cholespy rejects read-only (JAX-owned) buffers
+    rhs = np.array(np.moveaxis(b, -2, 0).reshape(n, -1), dtype=np.float64, order="C", copy=True)
     x = np.zeros_like(rhs)
     if rhs.size:
         with factor._lock:
@@ -226,7 +232,22 @@ def _host_solve(factor: Factor, b: np.ndarray) -> np.ndarray:
     return np.moveaxis(x.reshape((n, *lead, k)), 0, -2).astype(b.dtype, copy=False)
 
 
+def _host_solve_bits(factor: Factor, bits) -> np.ndarray:
+    """:func:`_host_solve` on float64 data carried as uint32 pairs (*batch, n, k, 2)."""
+    b = np.ascontiguousarray(bits, np.uint32).view(np.float64)[..., 0]
+    x = np.ascontiguousarray(_host_solve(factor, b), np.float64)
+    return x.view(np.uint32).reshape(*x.shape, 2)
+
+
 def _apply(factor: Factor, b: Float[Array, "n k"]) -> Float[Array, "n k"]:
+    if factor.method == "cholmod" and b.dtype == jnp.float64:
+        # JAX converts callback operands and results to the callback thread's default dtypes, which
+        # a scoped `jax.enable_x64` does not reach (float64 would be rounded to float32): ship the
+        # float64 bits as uint32 pairs both ways.
+        out = jax.ShapeDtypeStruct((*b.shape, 2), jnp.uint32)
+        bits = jax.pure_callback(partial(_host_solve_bits, factor), out, jax.lax.bitcast_convert_type(b, jnp.uint32),
+                                 vmap_method="expand_dims")
+        return jax.lax.bitcast_convert_type(bits, jnp.float64)
     if factor.method == "cholmod":
         return jax.pure_callback(partial(_host_solve, factor), jax.ShapeDtypeStruct(b.shape, b.dtype), b,
                                  vmap_method="expand_dims")

@@ -1,0 +1,233 @@
+"""The multi-stage scan registration of spec 01 (Sec. 2.2-2.7).
+
+``register`` brings a template (a subject's registered neutral, V vertices) onto an expression scan:
+
+1. linear blendshape model + rigid fit to the scan's 3-D landmarks (Eq. 2.1);
+2. one Laplacian solve with landmark constraints and a strong Laplacian;
+3. twenty point-to-point non-rigid ICP steps;
+4. ten point-to-plane steps,
+
+with the regularisation relaxed over the iterations (the spec's Sec. 2.7 table, geometric
+interpolation of weights, linear of ``d_max``). Correspondences are recomputed before every ICP step
+and used only where both ends are valid (template mask; scan confidence, holes, scan border).
+``register_neutral`` is the neutral's entry point (landmarks and contours + Laplacian deformation,
+then the dense stages), ``register_subject`` registers all expressions of a subject from its neutral.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+import scipy.sparse as sp
+from tqdm.auto import tqdm
+
+from facejax.geometry import blendshapes as _bs
+from facejax.geometry import icp as _icp
+from facejax.geometry import laplacian as _lap
+from facejax.geometry import mesh as _mesh
+from facejax.geometry import rigid as _rigid
+
+__all__ = ["Stage", "Schedule", "DEFAULT_SCHEDULE", "Registration", "register", "register_neutral",
+           "register_subject"]
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One ICP stage: ``steps`` linear solves; weights go ``(start, end)`` geometrically, d_max linearly."""
+    steps: int
+    point_to_plane: bool
+    w_landmarks: float
+    w_icp: float
+    w_laplacian: tuple[float, float]
+    w_shape: tuple[float, float]
+    d_max: tuple[float, float]
+    tau_n: float
+
+    def at(self, k: int) -> dict:
+        f = k / max(self.steps - 1, 1)
+        geo = lambda ab: ab[0] * (ab[1] / ab[0]) ** f
+        return {"w_laplacian": geo(self.w_laplacian), "w_shape": geo(self.w_shape),
+                "d_max": self.d_max[0] + f * (self.d_max[1] - self.d_max[0])}
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """Stage 2's landmark and Laplacian weights, then the ICP stages (spec 01, Sec. 2.7 defaults)."""
+    landmark_weight: float = 100.0
+    laplacian_weight: float = 100.0
+    icp: tuple[Stage, ...] = field(default_factory=lambda: (
+        Stage(20, False, 10.0, 1.0, (50.0, 1.0), (10.0, 0.5), (10.0, 3.0), 0.5),
+        Stage(10, True, 10.0, 1.0, (1.0, 0.1), (0.5, 0.05), (3.0, 1.5), 0.7),
+    ))
+
+
+DEFAULT_SCHEDULE = Schedule()
+
+
+class Registration(NamedTuple):
+    """``verts`` (V, 3) the registered template; ``stages`` one dict of diagnostics per stage (name,
+    solves, energy terms, mean and 95th-percentile distance to the scan, valid correspondences);
+    ``stage_verts`` the mesh after each stage."""
+    verts: np.ndarray
+    stages: list
+    stage_verts: list
+
+
+def _distance_report(X, target, template_valid):
+    m = _icp.match(X, target, valid=template_valid, d_max=np.inf, tau_n=-1.0)
+    d = m.distance[m.weights > 0]
+    if len(d) == 0:
+        return {"mean_mm": float("nan"), "p95_mm": float("nan"), "matched": 0}
+    return {"mean_mm": float(d.mean()), "p95_mm": float(np.percentile(d, 95)), "matched": int(len(d))}
+
+
+def _energies(X, L, reference, landmark_index, landmarks, matches=None, point_to_plane=False,
+              shape_mask=None, shape_targets=None):
+    e = {"landmarks": float(np.sum((X[landmark_index] - landmarks) ** 2)),
+         "laplacian": float(np.sum((L @ X - L @ reference) ** 2))}
+    if matches is not None:
+        r = matches.points - X
+        e["icp"] = float(np.sum(matches.weights * (np.sum(r * matches.normals, 1) ** 2 if point_to_plane
+                                                   else np.sum(r * r, 1))))
+    if shape_mask is not None:
+        e["shape"] = float(np.sum((X[shape_mask] - shape_targets[shape_mask]) ** 2))
+    return e
+
+
+def _check_inputs(template, faces, landmarks, landmark_index, basis):
+    X = np.asarray(template, np.float64)
+    _mesh.validate(X, faces)
+    lm = np.asarray(landmarks, np.float64)
+    idx = np.asarray(landmark_index, np.int64)
+    if lm.ndim != 2 or lm.shape[1] != 3 or lm.shape[0] != idx.shape[0] or idx.ndim != 1:
+        raise ValueError(f"landmarks (L, 3) and landmark_index (L,) must agree, got {lm.shape} and {idx.shape}")
+    if not np.isfinite(lm).all():
+        raise ValueError(f"landmark {int(np.argmax(~np.isfinite(lm).all(1)))} is not finite")
+    if idx.size == 0 or idx.min() < 0 or idx.max() >= len(X):
+        raise ValueError(f"landmark indices must be in [0, {len(X)}), got {idx.min() if idx.size else 'none'}"
+                         f"..{idx.max() if idx.size else ''}")
+    if basis is not None:
+        b = np.asarray(basis)
+        if b.ndim != 3 or b.shape[1:] != X.shape:
+            raise ValueError(f"basis must be (B, {len(X)}, 3), got {b.shape}")
+    return X, lm, idx
+
+
+def _dense_stages(X, faces, L, target, lm, idx, template_valid, schedule, stages, stage_verts, progress):
+    shape_mask = ~template_valid
+    start = X.copy()
+    for s_i, stage in enumerate(schedule.icp):
+        matches = None
+        for k in tqdm(range(stage.steps), desc=f"stage {3 + s_i}", disable=not progress, leave=False):
+            p = stage.at(k)
+            normals = np.asarray(_mesh.vertex_normals(X, faces), np.float64)
+            matches = _icp.match(X, target, normals=normals, valid=template_valid, d_max=p["d_max"], tau_n=stage.tau_n)
+            if not (matches.weights > 0).any():
+                raise ValueError(f"stage {3 + s_i} step {k}: no valid correspondences (d_max {p['d_max']:.2f} mm); "
+                                 "is the template aligned with the scan?")
+            X_prev = X
+            X = _icp.nonrigid_step(X, matches, L, X_prev, w_icp=stage.w_icp, w_laplacian=p["w_laplacian"],
+                                   point_to_plane=stage.point_to_plane, landmarks=idx, landmark_targets=lm,
+                                   w_landmarks=stage.w_landmarks, shape_mask=shape_mask, shape_targets=start,
+                                   w_shape=p["w_shape"])
+        stages.append({"name": f"{3 + s_i}: {'point-to-plane' if stage.point_to_plane else 'point-to-point'} ICP",
+                       "solves": stage.steps, "valid_correspondences": int((matches.weights > 0).sum()),
+                       "energy": _energies(X, L, X_prev, idx, lm, matches, stage.point_to_plane, shape_mask, start),
+                       **_distance_report(X, target, template_valid)})
+        stage_verts.append(X.copy())
+    return X
+
+
+def register(template, faces, scan_verts, scan_faces, landmarks, landmark_index, basis=None, *,
+             template_valid=None, scan_valid=None, schedule: Schedule = DEFAULT_SCHEDULE,
+             laplacian: sp.spmatrix | None = None, progress: bool = False) -> Registration:
+    """Register ``template`` (V, 3) with ``faces`` onto a scan (``scan_verts`` (Vs, 3), ``scan_faces``).
+
+    landmarks: (L, 3) scan-frame 3-D landmarks, matched to template vertices ``landmark_index`` (L,);
+    basis: (B, V, 3) expression deltas for stage 1 (None: rigid only); template_valid: (V,) bool,
+    vertices that may take ICP constraints (the rest get shape preservation); scan_valid: (Vs,) bool
+    (low confidence, holes); laplacian: (V, V), default the row-normalised cotangent Laplacian of
+    the template rest pose. All in millimetres.
+    """
+    X0, lm, idx = _check_inputs(template, faces, landmarks, landmark_index, basis)
+    V = len(X0)
+    tv = np.ones(V, bool) if template_valid is None else np.asarray(template_valid, bool)
+    if tv.shape != (V,) or not tv.any():
+        raise ValueError(f"template_valid must be ({V},) with at least one True")
+    target = _icp.make_target(scan_verts, scan_faces, scan_valid)
+    L = _lap.row_normalized_laplacian(X0, faces) if laplacian is None else sp.csr_matrix(laplacian)
+    stages, stage_verts = [], []
+    # Stage 1: linear model + rigid (Eq. 2.1), or rigid only.
+    if basis is None:
+        R, t = (np.asarray(a, np.float64) for a in _rigid.kabsch(X0[idx], lm))
+        X1, w = X0 @ R.T + t, None
+    else:
+        fit = _bs.fit_to_landmarks(jnp.asarray(lm, jnp.float32), jnp.asarray(X0, jnp.float32),
+                                   jnp.asarray(basis, jnp.float32), jnp.asarray(idx))
+        X1, w = np.asarray(fit.mesh, np.float64), np.asarray(fit.w)
+    stages.append({"name": "1: linear model + rigid", "solves": 1, "weights": None if w is None else w.tolist(),
+                   "energy": _energies(X1, L, X1, idx, lm), **_distance_report(X1, target, tv)})
+    stage_verts.append(X1)
+    # Stage 2: landmarks + strong Laplacian around the stage-1 shape.
+    d = _lap.prepare(X1, faces, handles=idx, handle_weight=schedule.landmark_weight,
+                     laplacian_weight=schedule.laplacian_weight, laplacian=L)
+    X2 = np.asarray(_lap.apply(d, jnp.asarray(X1, jnp.float32), handle_targets=jnp.asarray(lm, jnp.float32)), np.float64)
+    stages.append({"name": "2: landmarks + strong Laplacian", "solves": 1,
+                   "energy": _energies(X2, L, X1, idx, lm), **_distance_report(X2, target, tv)})
+    stage_verts.append(X2)
+    X = _dense_stages(X2, faces, L, target, lm, idx, tv, schedule, stages, stage_verts, progress)
+    return Registration(X, stages, stage_verts)
+
+
+def register_neutral(template, faces, scan_verts, scan_faces, landmarks, landmark_index, *, contours=(),
+                     template_valid=None, scan_valid=None, schedule: Schedule = DEFAULT_SCHEDULE,
+                     contour_spacing_mm: float = 2.0, progress: bool = False) -> Registration:
+    """Neutral registration: similarity alignment on landmarks (Umeyama), a Laplacian deformation with
+    landmark and contour constraints (w = 100 each), then the dense ICP stages.
+
+    contours: pairs ``(template_vertex_path (P,), scan_polyline (M, 3))``; both are resampled to one
+    point per ``contour_spacing_mm`` of scan polyline by normalised arc length (spec 01, Sec. 2.2)."""
+    X0, lm, idx = _check_inputs(template, faces, landmarks, landmark_index, None)
+    V = len(X0)
+    tv = np.ones(V, bool) if template_valid is None else np.asarray(template_valid, bool)
+    target = _icp.make_target(scan_verts, scan_faces, scan_valid)
+    s, R, t = (np.asarray(a, np.float64) for a in _rigid.umeyama(X0[idx], lm))
+    X1 = s * X0 @ R.T + t
+    L = _lap.row_normalized_laplacian(X1, faces)
+    sels, pts = [], []
+    for path, polyline in contours:
+        poly = np.asarray(polyline, np.float64)
+        length = np.linalg.norm(np.diff(poly, axis=0), axis=1).sum()
+        n = max(2, int(np.ceil(length / contour_spacing_mm)) + 1)
+        sels.append(_lap.vertex_path_selection(X1, path, n))
+        pts.append(_lap.resample_polyline(poly, n))
+    sel = sp.vstack(sels).tocsr() if sels else None
+    d = _lap.prepare(X1, faces, handles=idx, handle_weight=100.0, contours=sel, contour_weight=100.0,
+                     laplacian_weight=1.0, laplacian=L)
+    X2 = np.asarray(_lap.apply(d, jnp.asarray(X1, jnp.float32), handle_targets=jnp.asarray(lm, jnp.float32),
+                               contour_targets=None if sel is None else jnp.asarray(np.concatenate(pts), jnp.float32)),
+                    np.float64)
+    stages = [{"name": "1: similarity on landmarks", "solves": 0, "scale": float(s), **_distance_report(X1, target, tv)},
+              {"name": "2: landmarks + contours + Laplacian", "solves": 1, **_distance_report(X2, target, tv)}]
+    stage_verts = [X1, X2]
+    X = _dense_stages(X2, faces, L, target, lm, idx, tv, schedule, stages, stage_verts, progress)
+    return Registration(X, stages, stage_verts)
+
+
+def register_subject(neutral, faces, scans, landmarks, landmark_index, basis=None, *, template_valid=None,
+                     schedule: Schedule = DEFAULT_SCHEDULE, progress: bool = True) -> list[Registration]:
+    """Register every expression scan of a subject starting from its registered ``neutral`` (V, 3).
+
+    scans: a list of ``(verts, faces, valid or None)``; landmarks: a list of (L, 3) per scan. The
+    neutral's Laplacian is built once and shared."""
+    if len(scans) != len(landmarks):
+        raise ValueError(f"got {len(scans)} scans but {len(landmarks)} landmark sets")
+    L = _lap.row_normalized_laplacian(np.asarray(neutral, np.float64), faces)
+    out = []
+    for (sv, sf_, valid), lm in tqdm(list(zip(scans, landmarks)), desc="expressions", disable=not progress):
+        out.append(register(neutral, faces, sv, sf_, lm, landmark_index, basis, template_valid=template_valid,
+                            scan_valid=valid, schedule=schedule, laplacian=L))
+    return out
