@@ -2,19 +2,25 @@
 
 The model is ``X(w) = neutral + sum_j w_j deltas_j`` in template topology. :func:`fit_to_landmarks`
 solves Eq. 2.1, ``min_{w,R,t} sum_i c_i |p_i - (R X(w)[l(i)] + t)|^2 + reg |w|^2`` with optional box
-bounds on ``w``, by the alternation of spec 01 section 2.3:
+bounds on ``w``, starting from the alternation of spec 01 section 2.3:
 
 1. fix (R, t): the residual is linear in w. Because R preserves lengths, the landmark term equals
-   ``|R^T (p_i - t) - X(w)[l(i)]|^2``, a bounded ridge least-squares problem in w alone, solved exactly
-   by a projected Newton method (:func:`_box_lstsq`);
+   ``|R^T (p_i - t) - X(w)[l(i)]|^2``, a bounded ridge least-squares problem in w alone;
 2. fix w: closed-form weighted Kabsch from the model landmarks to the targets.
 
-Each half-step minimises the objective exactly over its block, so the objective never increases, and
-both halves commute with a rigid motion of the targets: the whole fit is equivariant.
-Why not a generic solver: B (blendshapes) is small, so an exact active-set-style solve is cheap and
-hits the bounds exactly; projected gradient / ADMM (jaxopt's ProjectedGradient, BoxOSQP) converge only
-linearly on the ill-conditioned landmark Jacobians, and normal equations square their condition number,
-which float32 cannot afford. The Newton step uses a least-squares (SVD) solve on the free columns instead.
+Plain alternation converges only linearly (rigid motion and expression deltas such as the jaw are
+strongly coupled: 10 rounds leave weight errors of ~0.5 on SynthFaceDB). So each round first tries a
+Gauss-Newton step on the joint problem -- the same bounded solve over w plus a linearised rigid update
+(omega, tau), then Kabsch for (R, t) given the new w -- and keeps it if it lowers the energy; otherwise it
+takes the alternation step, which cannot raise it. Rounds are therefore monotone, converge
+quadratically near the solution (noise-free targets: exact in ~5 rounds), and commute with a rigid
+motion of the targets, so the fit is equivariant.
+
+The bounded solve (:func:`_box_lstsq`) is bounded-variable least squares, an active-set method like
+scipy's ``lsq_linear`` that spec 01 names: B is small, so it is cheap, exact, and lands on the bounds
+exactly. Projected gradient or ADMM (jaxopt's ProjectedGradient, BoxOSQP) converge only linearly on
+ill-conditioned landmark Jacobians, and normal equations square the condition number, which float32
+cannot afford; every step here is an SVD least-squares solve on the free columns instead.
 """
 
 from __future__ import annotations
@@ -35,7 +41,7 @@ __all__ = ["evaluate", "fit_to_landmarks", "FitResult"]
 class FitResult(NamedTuple):
     """Result of :func:`fit_to_landmarks`: blendweights ``w`` (B,), rotation ``R`` (3, 3), translation
     ``t`` (3,), the fitted mesh ``mesh = R X(w) + t`` (V, 3) in the target's frame, the weighted RMS
-    landmark residual ``residual_mm`` () and the number of alternation ``steps`` ()."""
+    landmark residual ``residual_mm`` () (mm, ridge term excluded) and the number of rounds ``steps`` ()."""
     w: Array
     R: Array
     t: Array
@@ -76,97 +82,139 @@ def evaluate(neutral: Float[Array, "V 3"], deltas: Float[Array, "B V 3"], w: Flo
 
 # ------------------------------------------------------------------------------------- bounded ridge LS
 
-def _box_lstsq(A, b, lo, hi, w0, max_iter: int):
-    """``argmin_{lo <= w <= hi} |A w - b|^2``: A (m, B), b (m,), bounds (B,), start w0 (B,).
+def _box_lstsq(A, b, lo, hi, x0, max_iter: int):
+    """``argmin_{lo <= x <= hi} |A x - b|^2``: A (m, n), b (m,), bounds (n,) (may be +-inf), start x0 (n,).
 
-    Projected Newton (Bertsekas 1982): variables at a bound whose gradient pushes outwards are held
-    there; the others take the exact least-squares step on their columns; an Armijo search along the
-    projection arc keeps every iterate feasible and decreasing. With the right active set one step is
-    exact, so this finishes in a few iterations and gives the unconstrained solution at once for
-    infinite bounds. Ridge terms are expected as extra rows of A.
+    Bounded-variable least squares (Stark & Parker 1995, the method behind scipy's ``lsq_linear(method=
+    "bvls")``), written with masks so shapes stay static. Start with every variable free; each round
+    takes the exact least-squares step on the free columns; if that leaves the box, walk to the first
+    bound on the way and fix the variables that reach one; once a step is feasible, free the fixed
+    variable whose gradient most strongly points into the box, or stop when none does (KKT point).
+    Exact in a finite number of rounds (one for an interior or unbounded solution). Ridge terms go in
+    as extra rows of A.
     """
-    def f(w):
-        r = A @ w - b
-        return r @ r
-
-    def proj(w):
-        return jnp.clip(w, lo, hi)
+    eps = jnp.finfo(A.dtype).eps
+    col = jnp.sqrt(jnp.sum(A * A, 0))
+    norm_a = jnp.sqrt(jnp.sum(col * col))
+    col = jnp.maximum(col, jnp.finfo(A.dtype).tiny)
+    can_move = lo < hi
 
     def body(state):
-        w, _, k = state
-        g = 2.0 * A.T @ (A @ w - b)
-        pg = jnp.abs(w - proj(w - g))                            # zero exactly at a KKT point
-        eps = jnp.minimum(1e-3, jnp.max(pg))
-        held = ((w <= lo + eps) & (g > 0)) | ((w >= hi - eps) & (g < 0))
-        free = ~held
-        Af = jnp.where(free[None, :], A, 0.0)
-        step_free = jnp.linalg.lstsq(Af, b - A @ w)[0]             # zero on held columns
-        diag = jnp.maximum(jnp.sum(A * A, 0), 1e-30)
-        d = jnp.where(free, step_free, -0.5 * g / diag)
-        f0 = f(w)
-
-        def ls_cond(s):
-            alpha, w_new, ok = s
-            return (~ok) & (alpha > 1e-6)
-
-        def ls_body(s):
-            alpha, _, _ = s
-            alpha = alpha * 0.5
-            w_new = proj(w + alpha * d)
-            return alpha, w_new, f0 - f(w_new) >= 1e-4 * (g @ (w - w_new))
-
-        w1 = proj(w + d)
-        ok1 = f0 - f(w1) >= 1e-4 * (g @ (w - w1))
-        _, w_new, ok = jax.lax.while_loop(ls_cond, ls_body, (jnp.ones((), w.dtype), w1, ok1))
-        moved = ok & jnp.any(w_new != w)
-        return jnp.where(moved, w_new, w), ~moved, k + 1
+        x, free, _, k = state
+        r = b - A @ x
+        d = jnp.linalg.lstsq(jnp.where(free[None, :], A, 0.0), r)[0]
+        d = jnp.where(free, d, 0.0)                               # min-norm: zero on fixed columns
+        z = x + d
+        feasible = jnp.all((z >= lo) & (z <= hi))
+        # Infeasible step: largest alpha keeping x + alpha d in the box; fix who lands on a bound.
+        ratio = jnp.where(z > hi, (hi - x) / jnp.where(d == 0, 1.0, d),
+                          jnp.where(z < lo, (lo - x) / jnp.where(d == 0, 1.0, d), jnp.inf))
+        first = jnp.argmin(ratio)
+        alpha = jnp.clip(ratio[first], 0.0, 1.0)
+        x_walk = jnp.clip(x + alpha * d, lo, hi)
+        x_walk = x_walk.at[first].set(jnp.where(d[first] > 0, hi[first], lo[first]))
+        at_bound = (x_walk <= lo) | (x_walk >= hi)
+        free_walk = free & ~at_bound & (jnp.arange(x.shape[0]) != first)
+        # Feasible step: KKT test on the fixed variables, per unit column norm so that barely
+        # identifiable weights (tiny columns) are judged fairly; the threshold is the rounding level.
+        x_ok = jnp.clip(z, lo, hi)
+        g = A.T @ (A @ x_ok - b) / col
+        tol = 100.0 * eps * (norm_a * jnp.sqrt(jnp.sum(x_ok * x_ok)) + jnp.sqrt(jnp.sum(b * b)))
+        pull = jnp.where(x_ok <= lo, -g, jnp.where(x_ok >= hi, g, 0.0))   # > 0: wants to move inwards
+        pull = jnp.where(free | ~can_move, -jnp.inf, pull)
+        j = jnp.argmax(pull)
+        release = pull[j] > tol
+        free_ok = free.at[j].set(free[j] | release)
+        x = jnp.where(feasible, x_ok, x_walk)
+        free = jnp.where(feasible, free_ok, free_walk)
+        return x, free, feasible & ~release, k + 1
 
     def cond(state):
-        _, stop, k = state
-        return (~stop) & (k < max_iter)
+        _, _, done, k = state
+        return (~done) & (k < max_iter)
 
-    w, _, _ = jax.lax.while_loop(cond, body, (proj(w0), jnp.zeros((), bool), 0))
-    return w
+    state = (jnp.clip(x0, lo, hi), can_move, jnp.zeros((), bool), 0)
+    return jax.lax.while_loop(cond, body, state)[0]
 
 
 # ----------------------------------------------------------------------------------------------- fit
+
+def _cross_matrix(a):
+    """[a]x for rows a (..., 3): [a]x b = a x b."""
+    z = jnp.zeros_like(a[..., 0])
+    return jnp.stack([jnp.stack([z, -a[..., 2], a[..., 1]], -1),
+                      jnp.stack([a[..., 2], z, -a[..., 0]], -1),
+                      jnp.stack([-a[..., 1], a[..., 0], z], -1)], -2)
+
 
 def _fit(target, neutral, deltas, idx, c, lo, hi, reg, R0, t0, max_steps, tol, qp_iter: int):
     dtype = target.dtype
     v = neutral[idx]                                   # (L, 3) neutral landmarks
     D = deltas[:, idx, :]                              # (B, L, 3)
-    nb = D.shape[0]
-    sc = jnp.sqrt(c)[:, None]
-    # Rows of the weighted design matrix, with the ridge as B extra rows.
-    A = jnp.concatenate([(sc[None] * D).reshape(nb, -1).T, jnp.sqrt(reg) * jnp.eye(nb, dtype=dtype)])
+    nb, nl = D.shape[0], D.shape[1]
+    sc = jnp.sqrt(c)[:, None, None]
     csum = jnp.sum(c)
+    ridge = jnp.sqrt(reg) * jnp.eye(nb, dtype=dtype)
+    inf6 = jnp.full((6,), jnp.inf, dtype)
+    lo_j, hi_j = jnp.concatenate([lo, -inf6]), jnp.concatenate([hi, inf6])
 
     def model(w):
         return v + jnp.einsum("b,blc->lc", w, D)
+
+    def energy(w, R, t):
+        r = model(w) @ R.T + t - target
+        return jnp.sum(c * jnp.sum(r * r, -1)) + reg * (w @ w)
 
     def rms(w, R, t):
         r = model(w) @ R.T + t - target
         return jnp.sqrt(jnp.sum(c * jnp.sum(r * r, -1)) / csum)
 
-    def w_step(w, R, t):
-        q = (target - t) @ R                           # R^T (p_i - t), row-wise
-        rhs = jnp.concatenate([(sc * (q - v)).reshape(-1), jnp.zeros((nb,), dtype)])
-        return _box_lstsq(A, rhs, lo, hi, w, qp_iter)
+    def finish(w):
+        R, t = rigid.kabsch(model(w), target, c)
+        return w, R, t, energy(w, R, t)
+
+    def solve(J, rhs, lo_, hi_, x0, lam):
+        # Rows: landmarks (3L) weighted by sqrt(c), the ridge on the B weight columns, and
+        # Levenberg-Marquardt damping lam |S (x - x0)|^2 with S the column norms (Marquardt scaling).
+        n = J.shape[-1]
+        A = jnp.concatenate([(sc * J).reshape(3 * nl, -1), jnp.pad(ridge, ((0, 0), (0, n - nb)))])
+        s = jnp.sqrt(lam) * jnp.sqrt(jnp.sum(A * A, 0))
+        A = jnp.concatenate([A, jnp.diag(s)])
+        b = jnp.concatenate([(sc[..., 0] * rhs).reshape(-1), jnp.zeros((nb,), dtype), s * x0])
+        return _box_lstsq(A, b, lo_, hi_, x0, qp_iter)
+
+    def alternate(w, R, t):
+        # Block step of spec 01: exact bounded ridge LS in w with (R, t) fixed (lengths are kept by R^T).
+        q = (target - t) @ R
+        return finish(solve(D.transpose(1, 2, 0), q - v, lo, hi, w, jnp.zeros((), dtype)))
 
     def body(state):
-        w, R, t, e_prev, _, k = state
-        w = w_step(w, R, t)
-        _, R, t = rigid._procrustes(model(w), target, c, False)
-        e = rms(w, R, t)
-        return w, R, t, e, e_prev, k + 1
+        w, R, t, e, lam, _, rms_now, _, k = state
+        # Joint Gauss-Newton step: a small rotation omega about the fitted points' centroid and a shift
+        # tau enter linearly; solve the bounded LS in (w, omega, tau), keep w, re-solve (R, t) exactly.
+        # Damping lam grows on rejection, so near-unidentifiable weight directions cannot take the
+        # step far outside the linearisation's validity twice in a row.
+        y = model(w) @ R.T + t
+        a = y - c @ y / csum
+        J = jnp.concatenate([jnp.einsum("ij,blj->lib", R, D), -_cross_matrix(a),
+                             jnp.broadcast_to(jnp.eye(3, dtype=dtype), (nl, 3, 3))], -1)
+        x0 = jnp.concatenate([w, jnp.zeros((6,), dtype)])
+        cand = finish(solve(J, target - v @ R.T - t, lo_j, hi_j, x0, lam)[:nb])
+        ok = cand[3] <= e
+        w, R, t, e = jax.lax.cond(ok, lambda: cand, lambda: alternate(w, R, t))
+        lam = jnp.where(ok, 0.1 * lam, jnp.maximum(10.0 * lam, 1e-6))
+        return w, R, t, e, lam, rms_now, rms(w, R, t), ok, k + 1
 
     def cond(state):
-        *_, e, e_prev, k = state
-        return (k < max_steps) & (jnp.abs(e_prev - e) >= tol)
+        *_, rms_prev, rms_now, ok, k = state
+        # A rejected Gauss-Newton round says nothing about convergence, so only accepted ones stop.
+        return (k < max_steps) & ((jnp.abs(rms_prev - rms_now) >= tol) | ~ok)
 
     w0 = jnp.clip(jnp.zeros((nb,), dtype), lo, hi)
     inf = jnp.asarray(jnp.inf, dtype)
-    w, R, t, e, _, k = jax.lax.while_loop(cond, body, (w0, R0, t0, inf, -inf, 0))
+    zero = jnp.zeros((), dtype)
+    state = (w0, R0, t0, energy(w0, R0, t0), zero, -inf, inf, jnp.ones((), bool), 0)
+    w, R, t, _, _, _, e, _, k = jax.lax.while_loop(cond, body, state)
     mesh = (neutral + jnp.einsum("b,bvc->vc", w, deltas)) @ R.T + t
     return FitResult(w, R, t, mesh, e, k)
 
@@ -207,10 +255,10 @@ def fit_to_landmarks(target: Float[Array, "L 3"], neutral: Float[Array, "V 3"], 
     bounds: ``(lo, hi)`` scalars or (B,) arrays (may hold +-inf), or None for unbounded weights;
     reg: Tikhonov weight on |w|^2 (spec default 1e-2 * L for real data; 0 for exact recovery).
     init: (R, t); default weighted Kabsch from the neutral's landmarks to the targets (with w = 0).
-    Alternates an exact bounded ridge solve for w and Kabsch for (R, t) (see the module docstring) for
-    at most ``max_steps`` rounds, stopping once the weighted RMS residual changes by less than ``tol``
-    mm between rounds (spec 01: 10 rounds, 1e-4 mm; the defaults here are tighter because each round
-    is cheap and coupled rigid/expression motion converges linearly).
+    Runs at most ``max_steps`` rounds (Gauss-Newton or alternation, see the module docstring),
+    stopping once the weighted RMS residual changes by less than ``tol`` mm between rounds (spec 01:
+    10 rounds, 1e-4 mm; the defaults are tighter because rounds are cheap and, near the solution,
+    quadratically convergent, so tightening costs one or two rounds).
 
     Returns a :class:`FitResult`. Shapes are static, so the fit jit-compiles once per (L, V, B).
     """
@@ -230,9 +278,10 @@ def fit_to_landmarks(target: Float[Array, "L 3"], neutral: Float[Array, "V 3"], 
             raise ValueError(f"landmark_index must lie in [0, {nv}), found range [{ii.min()}, {ii.max()}]")
     dtype = jnp.result_type(target.dtype, neutral.dtype, deltas.dtype, jnp.float32)
     target, neutral, deltas = target.astype(dtype), neutral.astype(dtype), deltas.astype(dtype)
-    _check_finite(neutral=neutral, deltas=deltas)
-    # Validates target (finite), weights and the landmark geometry (>= 3 non-collinear points).
-    _, target, c = rigid.check_correspondences(neutral[idx], target, weights)
+    _check_finite(target=target, neutral=neutral, deltas=deltas)
+    # Weights and the landmark geometry (>= 3 non-collinear points on both sides).
+    _, target, c = rigid.check_correspondences(neutral[idx], target, weights,
+                                               names=("neutral landmarks", "target"))
     lo, hi = _bounds(bounds, nb, dtype)
     if not isinstance(reg, jax.core.Tracer) and not (np.isfinite(reg) and float(reg) >= 0):
         raise ValueError(f"reg must be a finite number >= 0, got {reg!r}")
@@ -241,13 +290,13 @@ def fit_to_landmarks(target: Float[Array, "L 3"], neutral: Float[Array, "V 3"], 
     if not isinstance(tol, jax.core.Tracer) and not (float(tol) >= 0):
         raise ValueError(f"tol must be >= 0, got {tol!r}")
     if init is None:
-        _, R0, t0 = rigid._procrustes(neutral[idx], target, c, False)
+        R0, t0 = rigid.kabsch(neutral[idx], target, c)
     else:
         try:
             R0, t0 = init
         except (TypeError, ValueError):
             raise ValueError("init must be a pair (R (3, 3), t (3,))") from None
-        R0, t0 = rigid._check_rigid(R0, t0)
+        R0, t0 = rigid.check_rigid(R0, t0)
         R0, t0 = R0.astype(dtype), t0.astype(dtype)
     return _fit_jit(target, neutral, deltas, idx, c, lo, hi, jnp.asarray(reg, dtype), R0, t0,
-                    max_steps, jnp.asarray(tol, dtype), qp_iter=4 * nb + 10)
+                    max_steps, jnp.asarray(tol, dtype), qp_iter=4 * nb + 30)

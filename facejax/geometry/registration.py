@@ -19,6 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
@@ -65,6 +66,7 @@ class Schedule:
 
 
 DEFAULT_SCHEDULE = Schedule()
+_vertex_normals = jax.jit(_mesh.vertex_normals)     # compiled once per mesh size, then ~1 ms a call
 
 
 class Registration(NamedTuple):
@@ -123,7 +125,7 @@ def _dense_stages(X, faces, L, target, lm, idx, template_valid, schedule, stages
         matches = None
         for k in tqdm(range(stage.steps), desc=f"stage {3 + s_i}", disable=not progress, leave=False):
             p = stage.at(k)
-            normals = np.asarray(_mesh.vertex_normals(X, faces), np.float64)
+            normals = np.asarray(_vertex_normals(X, faces), np.float64)
             matches = _icp.match(X, target, normals=normals, valid=template_valid, d_max=p["d_max"], tau_n=stage.tau_n)
             if not (matches.weights > 0).any():
                 raise ValueError(f"stage {3 + s_i} step {k}: no valid correspondences (d_max {p['d_max']:.2f} mm); "

@@ -21,7 +21,7 @@ import optimistix as optx
 from jaxtyping import Array, Float
 
 __all__ = ["kabsch", "umeyama", "apply", "compose", "invert", "rotation_angle", "rotvec_to_matrix",
-           "robust_rigid", "LOSSES"]
+           "robust_rigid", "check_correspondences", "check_rigid", "LOSSES"]
 
 LOSSES = ("huber", "geman_mcclure")
 # Relative size of the second singular value of the centred points below which a point set counts as
@@ -51,14 +51,15 @@ def _spread_ok(x: np.ndarray, w: np.ndarray) -> bool:
     return bool(s[0] > 0 and s[1] > _COLLINEAR_RTOL * s[0])
 
 
-def check_correspondences(src, dst, weights=None, *, min_points: int = 3):
+def check_correspondences(src, dst, weights=None, *, min_points: int = 3, names=("src", "dst")):
     """Validate an (n, 3) / (n, 3) / (n,) correspondence set; returns ``(src, dst, w)`` as arrays with a
     common floating dtype (``w`` all ones when ``weights`` is None). Raises ValueError on bad shapes and,
     for concrete inputs, on non-finite values, negative or all-zero weights, fewer than ``min_points``
-    weighted points or (near-)collinear points."""
-    src, dst = _as_points(src, "src"), _as_points(dst, "dst")
+    weighted points or (near-)collinear points. ``names`` label src and dst in the messages."""
+    src, dst = _as_points(src, names[0]), _as_points(dst, names[1])
     if src.shape != dst.shape:
-        raise ValueError(f"src and dst must hold the same number of points, got {src.shape} and {dst.shape}")
+        raise ValueError(f"{names[0]} and {names[1]} must hold the same number of points, "
+                         f"got {src.shape} and {dst.shape}")
     dtype = jnp.result_type(src.dtype, dst.dtype)
     n = src.shape[0]
     if weights is None:
@@ -71,7 +72,7 @@ def check_correspondences(src, dst, weights=None, *, min_points: int = 3):
     if n < min_points:
         raise ValueError(f"need at least {min_points} non-collinear points, got {n}")
     if _concrete(src, dst, w):
-        for name, a in (("src", src), ("dst", dst), ("weights", w)):
+        for name, a in ((names[0], src), (names[1], dst), ("weights", w)):
             if not bool(jnp.all(jnp.isfinite(a))):
                 raise ValueError(f"{name} must be finite, found NaN or inf")
         wn = np.asarray(w, np.float64)
@@ -80,14 +81,15 @@ def check_correspondences(src, dst, weights=None, *, min_points: int = 3):
         k = int((wn > 0).sum())
         if k < min_points:
             raise ValueError(f"need at least {min_points} points with positive weight, found {k}")
-        for name, a in (("src", src), ("dst", dst)):
+        for name, a in ((names[0], src), (names[1], dst)):
             if not _spread_ok(np.asarray(a, np.float64), wn):
                 raise ValueError(f"{name} points (with positive weight) are collinear or coincident; "
                                  "a rotation needs at least 3 non-collinear points")
     return src.astype(dtype), dst.astype(dtype), w
 
 
-def _check_rigid(R, t):
+def check_rigid(R, t):
+    """Validate a rigid transform: R (3, 3) and t (3,); returns them as arrays."""
     R, t = jnp.asarray(R), jnp.asarray(t)
     if R.shape != (3, 3) or t.shape != (3,):
         raise ValueError(f"expected R (3, 3) and t (3,), got {R.shape} and {t.shape}")
@@ -118,6 +120,9 @@ def _procrustes(src, dst, w, with_scale: bool):
     return s, R, t
 
 
+_procrustes_jit = jax.jit(_procrustes, static_argnames=("with_scale",))
+
+
 def kabsch(src: Float[Array, "n 3"], dst: Float[Array, "n 3"], weights: Float[Array, "n"] | None = None
            ) -> tuple[Float[Array, "3 3"], Float[Array, "3"]]:
     """Weighted least-squares rigid transform: ``argmin_{R,t} sum_i w_i |R src_i + t - dst_i|^2``.
@@ -127,7 +132,7 @@ def kabsch(src: Float[Array, "n 3"], dst: Float[Array, "n 3"], weights: Float[Ar
     proper rotation, never a reflection) and t (3,). Batch with ``jax.vmap(kabsch)``.
     """
     src, dst, w = check_correspondences(src, dst, weights)
-    _, R, t = _procrustes(src, dst, w, False)
+    _, R, t = _procrustes_jit(src, dst, w, False)
     return R, t
 
 
@@ -139,7 +144,7 @@ def umeyama(src: Float[Array, "n 3"], dst: Float[Array, "n 3"], weights: Float[A
     Shapes as :func:`kabsch`; returns the scale s () > 0, R (3, 3) with det R = +1 and t (3,).
     """
     src, dst, w = check_correspondences(src, dst, weights)
-    return _procrustes(src, dst, w, True)
+    return _procrustes_jit(src, dst, w, True)
 
 
 # ------------------------------------------------------------------------------------------ transforms
@@ -149,21 +154,21 @@ def apply(R: Float[Array, "3 3"], t: Float[Array, "3"], x: Float[Array, "... 3"]
     x = jnp.asarray(x)
     if x.shape[-1:] != (3,):
         raise ValueError(f"points must have a last axis of 3, got shape {x.shape}")
-    R, t = _check_rigid(R, t)
+    R, t = check_rigid(R, t)
     return s * (x @ R.T) + t
 
 
 def compose(R1: Float[Array, "3 3"], t1: Float[Array, "3"], R2: Float[Array, "3 3"], t2: Float[Array, "3"]
             ) -> tuple[Float[Array, "3 3"], Float[Array, "3"]]:
     """The rigid transform "first (R2, t2), then (R1, t1)": x -> R1 (R2 x + t2) + t1 = (R1 R2, R1 t2 + t1)."""
-    R1, t1 = _check_rigid(R1, t1)
-    R2, t2 = _check_rigid(R2, t2)
+    R1, t1 = check_rigid(R1, t1)
+    R2, t2 = check_rigid(R2, t2)
     return R1 @ R2, R1 @ t2 + t1
 
 
 def invert(R: Float[Array, "3 3"], t: Float[Array, "3"]) -> tuple[Float[Array, "3 3"], Float[Array, "3"]]:
     """Inverse of a rigid transform: (R^T, -R^T t)."""
-    R, t = _check_rigid(R, t)
+    R, t = check_rigid(R, t)
     return R.T, -R.T @ t
 
 
@@ -256,7 +261,8 @@ _robust_solve_jit = jax.jit(_robust_solve, static_argnames=("loss", "max_steps",
 def robust_rigid(src: Float[Array, "n 3"], dst: Float[Array, "n 3"], weights: Float[Array, "n"] | None = None,
                  *, loss: str = "huber", scale: float = 1.0,
                  init: tuple[Float[Array, "3 3"], Float[Array, "3"]] | None = None, max_steps: int = 50,
-                 rtol: float = 1e-6, atol: float = 1e-6) -> tuple[Float[Array, "3 3"], Float[Array, "3"], dict]:
+                 rtol: float | None = None, atol: float | None = None
+                 ) -> tuple[Float[Array, "3 3"], Float[Array, "3"], dict]:
     """Rigid fit that ignores gross outliers: ``argmin_{R,t} sum_i w_i rho(|R src_i + t - dst_i|)``.
 
     src, dst: (n, 3); weights: (n,) >= 0 or None. ``loss``: ``"huber"`` (convex in the residual, so it
@@ -272,6 +278,10 @@ def robust_rigid(src: Float[Array, "n 3"], dst: Float[Array, "n 3"], weights: Fl
     along, not frozen as in IRLS), and its trust region guarantees monotone decrease of that single
     objective, so the usual convergence test is meaningful.
 
+    ``rtol``/``atol``: optimistix's Cauchy termination on the update (rad, point units) and the loss;
+    default 1e-8 in float64 and 1e-4 in float32, where rounding of the residual sums stops
+    Levenberg-Marquardt from certifying smaller steps (the fit itself is then still good to ~1e-5).
+
     Returns R (3, 3), t (3,) and ``info``: ``steps`` (LM steps, summed over stages), ``converged``
     (bool), ``loss`` (final robust objective), ``weights`` (n,) = w_i rho'(d_i)/d_i, the effective
     per-point weights in [0, w_i] (near 0 marks an outlier).
@@ -286,14 +296,17 @@ def robust_rigid(src: Float[Array, "n 3"], dst: Float[Array, "n 3"], weights: Fl
     if not isinstance(max_steps, numbers.Integral) or isinstance(max_steps, bool) or max_steps < 1:
         raise ValueError(f"max_steps must be a positive int, got {max_steps!r}")
     c = jnp.asarray(scale, src.dtype)
+    default_tol = 1e-8 if src.dtype == jnp.float64 else 1e-4
+    rtol = default_tol if rtol is None else float(rtol)
+    atol = default_tol if atol is None else float(atol)
     if init is None:
-        _, R0, t0 = _procrustes(src, dst, w, False)
+        _, R0, t0 = _procrustes_jit(src, dst, w, False)
     else:
         try:
             R0, t0 = init
         except (TypeError, ValueError):
             raise ValueError("init must be a pair (R (3, 3), t (3,))") from None
-        R0, t0 = _check_rigid(R0, t0)
+        R0, t0 = check_rigid(R0, t0)
         R0, t0 = R0.astype(src.dtype), t0.astype(src.dtype)
     steps = 0
     if init is None and loss == "geman_mcclure":
