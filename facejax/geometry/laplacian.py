@@ -194,11 +194,10 @@ def apply(d: Deformer, reference: Float[Array, "V 3"], *, handle_targets=None, h
 
 
 def deform(rest_verts, faces, *, handles=None, handle_targets=None, hard_handles=None, hard_targets=None,
-           reference=None, **kwargs) -> Float[Array, "V 3"]:
-    """One-shot Laplacian deformation: :func:`prepare` then :func:`apply` with ``reference`` defaulting
-    to the rest pose (so the surface keeps its rest differential coordinates)."""
-    d = prepare(rest_verts, faces, handles=handles, hard_handles=hard_handles,
-                **{k: v for k, v in kwargs.items() if k not in ("contour_targets", "shape_targets")})
+           contour_targets=None, shape_targets=None, reference=None, **prepare_kwargs) -> Float[Array, "V 3"]:
+    """One-shot Laplacian deformation: :func:`prepare` (with ``prepare_kwargs``) then :func:`apply`, with
+    ``reference`` defaulting to the rest pose (so the surface keeps its rest differential coordinates)."""
+    d = prepare(rest_verts, faces, handles=handles, hard_handles=hard_handles, **prepare_kwargs)
     ref = jnp.asarray(rest_verts, jnp.float32) if reference is None else reference
     return apply(d, ref, handle_targets=handle_targets, hard_targets=hard_targets,
-                 contour_targets=kwargs.get("contour_targets"), shape_targets=kwargs.get("shape_targets"))
+                 contour_targets=contour_targets, shape_targets=shape_targets)
