@@ -13,7 +13,9 @@ ours is faster), each with both methods' mean correspondence error over the face
 the exact ground truth; ``register_large`` (ours alone at ``--large`` vertices). ``cold_first_s`` is
 the first call in the process (jit compilation included); ``median_s`` is over ``--repeats`` calls
 after it. ``profile``: cProfile of one warm registration, top functions by own time, and
-``step_costs``: one correspondence search and one point-to-point / point-to-plane solve at ``--vertices``.
+``step_costs``: one correspondence search and one point-to-point / exact point-to-plane / projected
+point-to-plane solve, each with a fresh factorisation, at ``--vertices``; ``solver_deviation``: the
+default (warm-started CG, projected point-to-plane) against exact solves at every step.
 Issue 4's figures: >= 10x faster than nricp_sumner at 10k, lower mean error than both peers, and a
 50k-vertex registration in < 30 s.
 """
@@ -77,7 +79,22 @@ def step_costs(setup, case, repeats: int = 3) -> dict:
                                            landmark_targets=case.landmarks)
     t = lambda f: _harness.time_fn(f, warmup=0, repeats=repeats)["median_s"]
     return {"match_s": t(match), "point_to_point_step_s": t(lambda: solve(False)),
-            "point_to_plane_step_s": t(lambda: solve(True))}
+            "point_to_plane_step_s": t(lambda: solve(True)),
+            "projected_point_to_plane_step_s": t(lambda: solve("projected"))}
+
+
+def solver_deviation(setup, case, X_default) -> dict:
+    """The default solves (warm-started CG, projected point-to-plane) against exact ones (a fresh
+    factorisation per step, the 3V x 3V point-to-plane system): seconds, mean error, and how far the
+    final meshes are apart (mm)."""
+    import dataclasses
+
+    exact = dataclasses.replace(ex.reg.DEFAULT_SCHEDULE, warm_solver=False, point_to_plane_solve=True)
+    stages, seconds = ex.run_facejax(setup, case, exact)
+    gap = np.linalg.norm(stages[-1] - X_default, axis=1)
+    return {"exact_seconds": seconds, "exact_mean_error_mm": mean_error(stages[-1], setup, case),
+            "default_mean_error_mm": mean_error(X_default, setup, case),
+            "final_gap_max_mm": float(gap.max()), "final_gap_mean_mm": float(gap.mean())}
 
 
 def main(argv: list[str] | None = None):
@@ -133,6 +150,9 @@ def main(argv: list[str] | None = None):
     steps = None if args.no_profile or quick else step_costs(setup, case)
     if steps:
         print("one step: " + ", ".join(f"{k} {v:.3f}" for k, v in steps.items()), flush=True)
+    deviation = None if quick else solver_deviation(setup, case, X_ours)
+    if deviation:
+        print("exact solves: " + ", ".join(f"{k} {v:.4g}" for k, v in deviation.items()), flush=True)
     del setup, case
     if large:
         setup, case = problem(large)
@@ -160,7 +180,7 @@ def main(argv: list[str] | None = None):
                 "quick": quick, "targets": TARGETS, "verdict": verdict,
                 "scan": "SynthFaceDB scan, 2x template vertices before holes, default noise/holes/outliers/pose",
                 "error": "mean |X - gt| over the template's face region (|fx| < 70, -90 < fy < 80 mm)"}
-    record = {"settings": settings, "rows": rows}
+    record = {"settings": settings, "rows": rows, "solver_deviation": deviation}
     if profile:
         record["profile"] = {**profile, "step_costs": steps}
     return _harness.write_record(NAME, record, args.out)

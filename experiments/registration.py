@@ -112,12 +112,13 @@ def make_case(setup: Setup, subject: int, expression: str, scan_vertices: int, s
     return Case(setup.shapes[subject, 0], sc, gt[setup.landmark_index], gt)
 
 
-def run_facejax(setup: Setup, case: Case) -> tuple[list[np.ndarray], float]:
+def run_facejax(setup: Setup, case: Case, schedule: reg.Schedule = reg.DEFAULT_SCHEDULE
+                ) -> tuple[list[np.ndarray], float]:
     """The four-stage registration: (the mesh after each stage, 4 x (V, 3), wall seconds)."""
     t0 = time.perf_counter()
     r = reg.register(case.template, setup.faces, case.scan.verts, case.scan.faces, case.landmarks,
                      setup.landmark_index, setup.basis, template_valid=setup.template_valid,
-                     scan_valid=case.scan.confidence > SCAN_CONFIDENCE)
+                     scan_valid=case.scan.confidence > SCAN_CONFIDENCE, schedule=schedule)
     return [np.asarray(x, np.float64) for x in r.stage_verts], time.perf_counter() - t0
 
 

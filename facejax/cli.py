@@ -15,17 +15,12 @@ _PACKAGES = ("jax", "jaxlib", "optax", "optimistix", "lineax", "jaxopt", "numpy"
 
 
 def _mitsuba_variant() -> str:
-    """The first Mitsuba variant that renders a tiny scene, tried in a subprocess each: a broken LLVM
-    aborts the process rather than raising."""
-    import subprocess
-    code = ("import mitsuba as mi, sys; mi.set_variant(sys.argv[1]); "
-            "img = mi.render(mi.load_dict(mi.cornell_box()), spp=1); print(img.shape)")
-    for variant in ("llvm_ad_rgb", "scalar_rgb"):
-        try:
-            r = subprocess.run([sys.executable, "-c", code, variant], capture_output=True, text=True, timeout=120)
-        except subprocess.TimeoutExpired:
-            continue
-        if r.returncode == 0:
+    """The Mitsuba variant rendering uses here: ``llvm_ad_rgb`` if it renders a tiny scene in a
+    subprocess (a broken LLVM aborts the process rather than raising), else ``scalar_rgb``."""
+    from facejax.render import _mitsuba
+
+    for variant in (_mitsuba.PREFERRED, _mitsuba.FALLBACK):
+        if _mitsuba.probe(variant):
             return variant
     return "none"
 

@@ -33,7 +33,8 @@ class Target(NamedTuple):
 
 class Matches(NamedTuple):
     """Per source point: matched target ``points`` (n, 3), target ``normals`` (n, 3), ``weights`` (n,)
-    (0 = rejected) and ``distance`` (n,)."""
+    (0 = rejected) and ``distance`` (n,); invalid source points are not searched (zero point and
+    normal, infinite distance, weight 0)."""
     points: np.ndarray
     normals: np.ndarray
     weights: np.ndarray
@@ -60,8 +61,13 @@ def make_target(verts: Float[np.ndarray, "Vt 3"], faces, valid=None, *, exclude_
 def _weights(src_normals, tgt_normals, dist, ok, d_max, tau_n):
     cos = np.sum(src_normals * tgt_normals, axis=1) if src_normals is not None else np.ones(len(dist))
     ok = ok & (dist <= d_max) & (cos >= tau_n)
-    sigma = d_max / 2.0
-    return np.where(ok, np.exp(-dist ** 2 / (2 * sigma ** 2)) * np.maximum(cos, 0.0), 0.0)
+    w = np.zeros(len(dist))
+    if np.isfinite(d_max):
+        sigma = d_max / 2.0
+        w[ok] = np.exp(-dist[ok] ** 2 / (2 * sigma ** 2))
+    else:   # no distance limit: no distance fall-off either
+        w[ok] = 1.0
+    return w * np.maximum(cos, 0.0)
 
 
 def _check_source(points, normals, valid):
@@ -81,12 +87,17 @@ def match(points, target: Target, *, normals=None, valid=None, d_max: float = 10
     """Closest points on the target surface for source ``points`` (n, 3) with optional unit ``normals``
     and ``valid`` mask; a match counts only if all three vertices of the target triangle are valid."""
     p, n, ok = _check_source(points, normals, valid)
-    loc = _mesh.locate(p, target.index)
+    # only valid source points are searched (invalid ones get weight 0 and distance inf)
+    rows = np.flatnonzero(ok)
+    loc = _mesh.locate(p[rows], target.index)
     tri = target.index.faces[loc.face_ids]
     tn = np.einsum("kj,kjd->kd", loc.bary, target.normals[tri])
     tn /= np.maximum(np.linalg.norm(tn, axis=1, keepdims=True), 1e-12)
-    ok = ok & target.valid[tri].all(axis=1)
-    return Matches(loc.points, tn, _weights(n, tn, loc.distance, ok, d_max, tau_n), loc.distance)
+    points_, normals_ = np.zeros_like(p), np.zeros_like(p)
+    dist, good = np.full(len(p), np.inf), np.zeros(len(p), bool)
+    points_[rows], normals_[rows], dist[rows] = loc.points, tn, loc.distance
+    good[rows] = target.valid[tri].all(axis=1)
+    return Matches(points_, normals_, _weights(n, normals_, dist, good, d_max, tau_n), dist)
 
 
 def match_cloud(points, cloud, *, cloud_normals=None, cloud_valid=None, normals=None, valid=None,
@@ -131,7 +142,8 @@ def rigid_icp(points, target: Target, *, normals=None, valid=None, iterations: i
         if used.sum() < 6:
             raise ValueError(f"rigid ICP found only {int(used.sum())} valid matches; "
                              "increase d_max or start closer")
-        history.append({"mean_distance": float(np.average(m.distance, weights=m.weights)), "matches": int(used.sum())})
+        history.append({"mean_distance": float(np.average(m.distance[used], weights=m.weights[used])),
+                        "matches": int(used.sum())})
         if point_to_plane:
             dR, dt = _point_to_plane_rigid(p[used], m.points[used], m.normals[used], m.weights[used])
         else:
@@ -142,23 +154,42 @@ def rigid_icp(points, target: Target, *, normals=None, valid=None, iterations: i
     return R, t, history
 
 
+POINT_TO_PLANE_SOLVES = (False, True, "projected")
+
+
 def nonrigid_step(X, matches: Matches, laplacian: sp.spmatrix, reference, *, w_icp: float = 1.0,
-                  w_laplacian: float = 1.0, point_to_plane: bool = False, landmarks=None,
+                  w_laplacian: float = 1.0, point_to_plane: bool | str = False, landmarks=None,
                   landmark_targets=None, w_landmarks: float = 10.0, shape_mask=None, shape_targets=None,
-                  w_shape: float = 0.0) -> np.ndarray:
+                  w_shape: float = 0.0, laplacian_gram: sp.spmatrix | None = None,
+                  solver: _sparse.WarmSolver | None = None) -> np.ndarray:
     """One linear solve of the non-rigid ICP energy (spec 01, Sec. 2.6) for template positions
-    ``X`` (V, 3): ICP (point-to-point, or point-to-plane coupling x, y, z per vertex) + Laplacian
-    ``||L X - L reference||^2`` + landmarks + shape preservation on ``shape_mask``. Returns (V, 3)."""
+    ``X`` (V, 3): ICP + Laplacian ``||L X - L reference||^2`` + landmarks + shape preservation on
+    ``shape_mask``. Returns (V, 3).
+
+    point_to_plane: ``False`` point-to-point (a V x V system shared by x, y, z); ``True`` exact
+    point-to-plane (a 3V x 3V system, ``c n n^T`` blocks couple x, y, z per vertex); ``"projected"``
+    point-to-point towards ``q_i = x_i + n n^T (p_i - x_i)``, the current vertex projected onto the
+    target's tangent plane. Since ``||x - q||^2 = (n^T (x - p))^2 + ||P_t (x - x_i)||^2`` this is the
+    point-to-plane energy plus an equally weighted proximal term on tangential motion: the fixed points
+    (``x = x_i``) are those of point-to-plane and the system is the V x V one, about 10x cheaper to
+    factorise than the 3V x 3V one at 10k vertices. A step slides less far: repeated steps contract
+    the tangential gap to the exact solution by about ``c / (c + regulariser)`` each, so where the
+    regulariser is weak they are stiffer tangentially than exact point-to-plane. In the 10k-vertex
+    registration benchmark both give the same mean error to 1e-3 mm (``benchmarks/registration.py``).
+    laplacian_gram: ``L^T L`` if already computed; solver: a :class:`facejax.geometry.sparse.WarmSolver`
+    reused across steps (V x V forms) instead of a fresh factorisation per step.
+    """
     X = np.asarray(X, np.float64)
     V = len(X)
     L = sp.csr_matrix(laplacian)
     c = np.asarray(matches.weights, np.float64)
     if c.shape != (V,) or L.shape != (V, V):
         raise ValueError(f"matches and laplacian must be for {V} vertices, got {c.shape} and {L.shape}")
-    LtL = (L.T @ L).tocsr()
+    if point_to_plane not in POINT_TO_PLANE_SOLVES:
+        raise ValueError(f"point_to_plane must be one of {POINT_TO_PLANE_SOLVES}, got {point_to_plane!r}")
+    LtL = (L.T @ L).tocsr() if laplacian_gram is None else sp.csr_matrix(laplacian_gram)
     rhs = w_laplacian * (LtL @ np.asarray(reference, np.float64))
     diag = np.zeros(V)
-    lm_rows = np.zeros(0, np.int64)
     if landmarks is not None:
         lm_rows = np.asarray(landmarks, np.int64)
         lt = np.asarray(landmark_targets, np.float64)
@@ -172,15 +203,21 @@ def nonrigid_step(X, matches: Matches, laplacian: sp.spmatrix, reference, *, w_i
         sm = np.asarray(shape_mask, bool)
         diag[sm] += w_shape
         rhs[sm] += w_shape * np.asarray(shape_targets, np.float64)[sm]
-    if not point_to_plane:
-        A = w_laplacian * LtL + sp.diags(diag + w_icp * c)
-        rhs += (w_icp * c)[:, None] * matches.points
-        return np.asarray(_sparse.solve(_sparse.factorize(A, check=False), rhs))
-    nk = matches.normals
-    blocks = (w_icp * c)[:, None, None] * nk[:, :, None] * nk[:, None, :]      # (V, 3, 3) c n n^T
-    rows = np.repeat(np.arange(V) * 3, 9) + np.tile(np.repeat(np.arange(3), 3), V)
-    cols = np.repeat(np.arange(V) * 3, 9) + np.tile(np.tile(np.arange(3), 3), V)
-    B = sp.csr_matrix((blocks.ravel(), (rows, cols)), shape=(3 * V, 3 * V))
-    A = sp.kron(w_laplacian * LtL + sp.diags(diag), sp.identity(3)) + B
-    b = rhs.reshape(-1) + np.einsum("vij,vj->vi", blocks, matches.points).reshape(-1)
-    return np.asarray(_sparse.solve(_sparse.factorize(A.tocsr(), check=False), b)).reshape(V, 3)
+    if point_to_plane is True:
+        nk = matches.normals
+        blocks = (w_icp * c)[:, None, None] * nk[:, :, None] * nk[:, None, :]      # (V, 3, 3) c n n^T
+        rows = np.repeat(np.arange(V) * 3, 9) + np.tile(np.repeat(np.arange(3), 3), V)
+        cols = np.repeat(np.arange(V) * 3, 9) + np.tile(np.tile(np.arange(3), 3), V)
+        B = sp.csr_matrix((blocks.ravel(), (rows, cols)), shape=(3 * V, 3 * V))
+        A = sp.kron(w_laplacian * LtL + sp.diags(diag), sp.identity(3)) + B
+        b = rhs.reshape(-1) + np.einsum("vij,vj->vi", blocks, matches.points).reshape(-1)
+        return _sparse.solve_host(_sparse.factorize(A.tocsr(), check=False), b).reshape(V, 3)
+    q = matches.points
+    if point_to_plane == "projected":
+        n = matches.normals
+        q = X + n * np.sum((q - X) * n, axis=1, keepdims=True)
+    A = (w_laplacian * LtL + sp.diags(diag + w_icp * c)).tocsr()
+    rhs += (w_icp * c)[:, None] * q
+    if solver is not None:
+        return solver(A, rhs, X)
+    return _sparse.solve_host(_sparse.factorize(A, check=False), rhs)

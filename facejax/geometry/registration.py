@@ -30,6 +30,7 @@ from facejax.geometry import icp as _icp
 from facejax.geometry import laplacian as _lap
 from facejax.geometry import mesh as _mesh
 from facejax.geometry import rigid as _rigid
+from facejax.geometry import sparse as _sparse
 
 __all__ = ["Stage", "Schedule", "DEFAULT_SCHEDULE", "Registration", "register", "register_neutral",
            "register_subject"]
@@ -63,6 +64,11 @@ class Schedule:
         Stage(20, False, 10.0, 1.0, (50.0, 1.0), (10.0, 0.5), (10.0, 3.0), 0.5),
         Stage(10, True, 10.0, 1.0, (1.0, 0.1), (0.5, 0.05), (3.0, 1.5), 0.7),
     ))
+    # how point-to-plane steps are solved (see icp.nonrigid_step): "projected" (V x V, warm-started
+    # CG on a reused factor) or True (the exact 3V x 3V system, one factorisation per step)
+    point_to_plane_solve: bool | str = "projected"
+    # V x V steps: CG preconditioned by the last factor, refactorised when CG needs more steps
+    warm_solver: bool = True
 
 
 DEFAULT_SCHEDULE = Schedule()
@@ -121,8 +127,11 @@ def _check_inputs(template, faces, landmarks, landmark_index, basis):
 def _dense_stages(X, faces, L, target, lm, idx, template_valid, schedule, stages, stage_verts, progress):
     shape_mask = ~template_valid
     start = X.copy()
+    LtL = (L.T @ L).tocsr()
+    solver = _sparse.WarmSolver() if schedule.warm_solver else None
     for s_i, stage in enumerate(schedule.icp):
         matches = None
+        n_fac, n_it = (solver.factorizations, len(solver.iterations)) if solver else (0, 0)
         for k in tqdm(range(stage.steps), desc=f"stage {3 + s_i}", disable=not progress, leave=False):
             p = stage.at(k)
             normals = np.asarray(_vertex_normals(X, faces), np.float64)
@@ -132,11 +141,14 @@ def _dense_stages(X, faces, L, target, lm, idx, template_valid, schedule, stages
                                  "is the template aligned with the scan?")
             X_prev = X
             X = _icp.nonrigid_step(X, matches, L, X_prev, w_icp=stage.w_icp, w_laplacian=p["w_laplacian"],
-                                   point_to_plane=stage.point_to_plane, landmarks=idx, landmark_targets=lm,
-                                   w_landmarks=stage.w_landmarks, shape_mask=shape_mask, shape_targets=start,
-                                   w_shape=p["w_shape"])
+                                   point_to_plane=stage.point_to_plane and schedule.point_to_plane_solve,
+                                   landmarks=idx, landmark_targets=lm, w_landmarks=stage.w_landmarks,
+                                   shape_mask=shape_mask, shape_targets=start, w_shape=p["w_shape"],
+                                   laplacian_gram=LtL, solver=solver)
         stages.append({"name": f"{3 + s_i}: {'point-to-plane' if stage.point_to_plane else 'point-to-point'} ICP",
                        "solves": stage.steps, "valid_correspondences": int((matches.weights > 0).sum()),
+                       **({"factorizations": solver.factorizations - n_fac,
+                           "cg_iterations": solver.iterations[n_it:]} if solver else {}),
                        "energy": _energies(X, L, X_prev, idx, lm, matches, stage.point_to_plane, shape_mask, start),
                        **_distance_report(X, target, template_valid)})
         stage_verts.append(X.copy())

@@ -44,7 +44,7 @@ import scipy.sparse as sp
 from jax.experimental import sparse as jsparse
 from jaxtyping import Array, Float
 
-__all__ = ["Factor", "factorize", "solve", "operator", "CholmodSolver"]
+__all__ = ["Factor", "factorize", "solve", "solve_host", "operator", "CholmodSolver", "WarmSolver"]
 
 _METHODS = ("auto", "cholmod", "jax")
 
@@ -139,6 +139,85 @@ def solve(factor: Factor, b: Float[Array, "n *k"]) -> Float[Array, "n *k"]:
     else:
         x = _solve(factor, b2)
     return x[:, 0] if b.ndim == 1 else x
+
+
+def solve_host(factor: Factor, b: np.ndarray) -> np.ndarray:
+    """x = A⁻¹ b on the host for numpy ``b`` (n,) or (n, k), float64: no JAX dispatch (host loops)."""
+    b = np.asarray(b, np.float64)
+    if b.ndim not in (1, 2) or b.shape[0] != factor.n:
+        raise ValueError(f"solve_host needs b of shape ({factor.n},) or ({factor.n}, k), got {b.shape}")
+    x = _host_solve(factor, b[:, None] if b.ndim == 1 else b)
+    return x[:, 0] if b.ndim == 1 else x
+
+
+class WarmSolver:
+    """Solves a sequence of nearby SPD systems ``A_k x = b_k`` (host, numpy), e.g. the steps of
+    non-rigid ICP, whose matrices change only through weights.
+
+    Each call runs preconditioned conjugate gradients (one independent CG per column of ``b``)
+    preconditioned by the Cholesky factor of an earlier matrix of the sequence, starting from ``x0``
+    (e.g. the previous iterate), until ``‖b - A x‖ <= rtol ‖b - A x0‖`` per column: the residual is
+    measured against the step still to be taken, not against ``‖b‖``, which for positions mostly
+    measures the positions themselves. When CG has not converged after ``max_iterations`` steps,
+    the current ``A`` is factorised instead and solved directly; that factor preconditions the
+    following calls. A factorisation costs about as much as 40-50 CG steps at 10k unknowns (each
+    step is one solve with the factor and one product with ``A``), so ``max_iterations`` about 10
+    keeps both cheap. ``factorizations`` and ``iterations`` (per call; -1 = direct solve) record
+    what happened. In registration (rtol 1e-2) the final meshes are within 0.03 mm (max) of those
+    from exact solves at every step (``benchmarks/registration.py``, ``solver_deviation``).
+    """
+
+    def __init__(self, *, rtol: float = 1e-2, max_iterations: int = 10):
+        if not (rtol > 0 and max_iterations >= 0):
+            raise ValueError(f"need rtol > 0 and max_iterations >= 0, got {rtol}, {max_iterations}")
+        self.rtol, self.max_iterations = rtol, max_iterations
+        self.factor: Factor | None = None
+        self.factorizations = 0
+        self.iterations: list[int] = []
+
+    def __call__(self, A, b, x0=None) -> np.ndarray:
+        A = sp.csr_matrix(A, dtype=np.float64)
+        b = np.asarray(b, np.float64)
+        if b.ndim not in (1, 2) or b.shape[0] != A.shape[0] or A.shape[0] != A.shape[1]:
+            raise ValueError(f"WarmSolver needs square A (n, n) and b (n,) or (n, k), got {A.shape} and {b.shape}")
+        b2 = b[:, None] if b.ndim == 1 else b
+        if self.factor is not None and self.factor.n == A.shape[0]:
+            x0 = np.zeros_like(b2) if x0 is None else np.asarray(x0, np.float64).reshape(b2.shape)
+            x, it = _pcg(A, b2, x0, self.factor, self.rtol, self.max_iterations)
+            if x is not None:
+                self.iterations.append(it)
+                return x[:, 0] if b.ndim == 1 else x
+        self.factor = factorize(A, check=False)
+        self.factorizations += 1
+        self.iterations.append(-1)
+        x = _host_solve(self.factor, b2)
+        return x[:, 0] if b.ndim == 1 else x
+
+
+def _pcg(A, b, x, factor, rtol, max_iterations):
+    """Column-wise PCG from ``x``: (x, iterations), or (None, max_iterations) if not converged."""
+    x = np.array(x, np.float64, order="C")
+    r = np.ascontiguousarray(b - A @ x)
+    # relative to the starting residual: x0 is a good guess (the previous iterate), and ||b|| mostly
+    # measures the positions themselves, not the step still to be solved
+    stop = np.maximum(rtol * np.linalg.norm(r, axis=0), 1e-14 * np.linalg.norm(b, axis=0))
+    z = np.zeros_like(r)
+    with factor._lock:   # one CHOLMOD workspace; direct calls skip _host_solve's copies
+        for it in range(max_iterations + 1):
+            if np.all(np.einsum("ij,ij->j", r, r) <= stop * stop):
+                return x, it
+            if it == max_iterations:
+                break
+            factor._host.solve(r, z)
+            rz_new = np.einsum("ij,ij->j", r, z)
+            p = z.copy() if it == 0 else z + np.divide(rz_new, rz, out=np.zeros_like(rz), where=rz > 0) * p
+            rz = rz_new
+            Ap = A @ p
+            pAp = np.einsum("ij,ij->j", p, Ap)
+            alpha = np.divide(rz, pAp, out=np.zeros_like(rz), where=pAp > 0)
+            x += alpha * p
+            r -= alpha * Ap
+    return None, max_iterations
 
 
 def operator(factor: Factor, dtype=None) -> lx.FunctionLinearOperator:

@@ -9,6 +9,7 @@ from scipy.spatial.transform import Rotation
 from facejax.data import synthfaces as sf
 from facejax.geometry import icp, laplacian as lp
 from facejax.geometry.mesh import vertex_normals
+from facejax.geometry.sparse import WarmSolver
 
 IDENT = sf.sample_identity(jax.random.PRNGKey(5))
 TEMPLATE = sf.topology.grid_for(1500)
@@ -102,3 +103,26 @@ def test_bad_inputs_raise():
     L = lp.row_normalized_laplacian(SRC, TEMPLATE.faces)
     with pytest.raises(ValueError, match="landmark indices"):
         icp.nonrigid_step(SRC, m, L, SRC, landmarks=[len(SRC)], landmark_targets=np.zeros((1, 3)))
+
+
+def test_projected_point_to_plane_iterates_to_the_exact_point_to_plane_solution():
+    """With fixed correspondences and reference, repeating the projected (V x V) step converges to the
+    exact (3V x 3V) point-to-plane minimiser: the two share their fixed points."""
+    smile = np.asarray(sf.face(IDENT, TGT_TOP.uv, sf.one_hot("smile")), np.float64)
+    target = icp.make_target(smile, TGT_TOP.faces)
+    L = lp.row_normalized_laplacian(SRC, TEMPLATE.faces)
+    m = icp.match(SRC, target, normals=np.asarray(vertex_normals(SRC, TEMPLATE.faces)), d_max=10.0, tau_n=0.5)
+    # a stiff regulariser: tangential sliding then converges fast (each projected step contracts the
+    # tangential gap by about c / (c + regulariser), so with w_laplacian ~ 1 it takes hundreds of steps)
+    kw = dict(w_icp=1.0, w_laplacian=100.0, landmarks=np.arange(0, len(SRC), 10),
+              landmark_targets=SRC[::10] + 0.5)
+    exact = icp.nonrigid_step(SRC, m, L, SRC, point_to_plane=True, **kw)
+    X, solver = SRC.copy(), WarmSolver(rtol=1e-10, max_iterations=50)
+    gaps = []
+    for _ in range(60):
+        X = icp.nonrigid_step(X, m, L, SRC, point_to_plane="projected", solver=solver, **kw)
+        gaps.append(np.abs(X - exact).max())
+    assert gaps[0] > 0.1                                   # one projected step is not the exact step ...
+    assert gaps[-1] < 1e-6                                 # ... but the iteration reaches it
+    with pytest.raises(ValueError, match="point_to_plane"):
+        icp.nonrigid_step(SRC, m, L, SRC, point_to_plane="plane")

@@ -286,3 +286,41 @@ def test_benchmark_main_tiny(tmp_path):
     # A cached factor solve is >10x faster than a fresh SciPy factor-and-solve even at 2k vertices;
     # ratio < 1 leaves a wide margin for a loaded machine.
     assert rows["cached_solve"]["peer"]["name"] == "spsolve" and rows["cached_solve"]["ratio"] < 1
+
+
+def test_warm_solver_follows_a_drifting_sequence_of_systems(system):
+    """Nearby systems (the weights of an ICP schedule drifting) are solved by CG on an old factor to
+    the requested residual reduction, and refactorised only when CG stalls."""
+    A, _, B = system
+    n = A.shape[0]
+    rng = np.random.default_rng(1)
+    solver = sparse.WarmSolver(rtol=1e-6, max_iterations=30)
+    d0 = A.diagonal().mean()
+    x = np.zeros((n, 3))
+    for k in range(8):
+        Ak = (0.9 ** k * A + sp.diags(0.01 * d0 * rng.uniform(0.5, 1.0, n))).tocsr()
+        bk = Ak @ (B + 0.1 * k)
+        r0 = np.linalg.norm(bk - Ak @ x, axis=0)
+        x = solver(Ak, bk, x)
+        assert (np.linalg.norm(bk - Ak @ x, axis=0) <= 1e-6 * r0 * (1 + 1e-6)).all()
+        assert _rel(x, spla.spsolve(Ak.tocsc(), bk)) < 1e-6
+    assert solver.iterations[0] == -1                      # the first call has nothing to warm-start from
+    assert 1 <= solver.factorizations < 8 and max(solver.iterations) <= 25
+    assert solver.factorizations == sum(i == -1 for i in solver.iterations)
+
+
+def test_warm_solver_refactorises_when_the_system_changes_too_much(system):
+    A, _, B = system
+    solver = sparse.WarmSolver(rtol=1e-8, max_iterations=3)
+    solver(A, B)
+    far = (1e-4 * A + sp.eye(A.shape[0])).tocsr()          # a very different matrix: CG cannot finish in 3
+    x = solver(far, B)
+    assert solver.iterations == [-1, -1] and _rel(x, spla.spsolve(far.tocsc(), B)) < 1e-8
+
+
+def test_warm_solver_rejects_bad_shapes(system):
+    A, _, B = system
+    with pytest.raises(ValueError, match="square"):
+        sparse.WarmSolver()(A, B[:-1])
+    with pytest.raises(ValueError, match="rtol"):
+        sparse.WarmSolver(rtol=0.0)
