@@ -1,0 +1,110 @@
+"""Two-layer skin rendering: energy sanity, analytic irradiance, outputs, determinism, bad input."""
+
+import numpy as np
+import pytest
+import trimesh
+
+from facejax.geometry.mesh import vertex_normals
+from facejax.render import camera, skin
+
+R_MM = 60.0
+SPHERE = trimesh.creation.icosphere(subdivisions=4, radius=R_MM)
+V, F = np.asarray(SPHERE.vertices, np.float64), np.asarray(SPHERE.faces, np.int64)
+WHITE_ENV = {"type": "constant", "radiance": {"type": "rgb", "value": [1.0, 1.0, 1.0]}}
+CAM = camera.camera(64, 64, eye=(0.0, 0.0, 700.0), target=(0.0, 0.0, 0.0), fov_deg=15.0)
+
+
+def test_white_lambertian_sphere_under_uniform_light_renders_to_one():
+    """Zero specular and zero diffusion: Lambertian, so radiance = albedo * E / pi = 1 (within 2%)."""
+    r = skin.render(V, F, CAM, albedo=1.0, specular=0.0, envmap=WHITE_ENV, spp=16, diffusion=False,
+                    irradiance_samples=256)
+    inside = r.mask > 0.999
+    assert inside.sum() > 500
+    assert abs(r.linear[inside].mean() - 1.0) < 0.02
+    assert np.percentile(np.abs(r.linear[inside] - 1.0), 95) < 0.05
+    np.testing.assert_allclose(r.irradiance.mean(0), np.pi, rtol=0.01)
+
+
+def test_point_light_irradiance_matches_inverse_square_law():
+    light = np.array([0.0, 0.0, 400.0])
+    E = skin.irradiance(V, F, lights=[{"type": "point", "position": light.tolist(),
+                                       "intensity": {"type": "rgb", "value": [1e5, 1e5, 1e5]}}], samples=8)
+    n = np.asarray(vertex_normals(V, F), np.float64)       # the renderer shades with the mesh's normals
+    to_light = light - V
+    d = np.linalg.norm(to_light, axis=1)
+    expected = 1e5 * np.maximum(np.sum(n * to_light, 1) / d, 0.0) / d ** 2
+    lit = expected > 0.05 * expected.max()
+    np.testing.assert_allclose(E[lit, 0], expected[lit], rtol=0.03)
+    assert np.all(E[V[:, 2] < -5.0] == 0.0)                     # the far side is in shadow
+
+
+def test_occluder_casts_a_shadow():
+    light = {"type": "directional", "direction": [0.0, 0.0, -1.0], "irradiance": {"type": "rgb", "value": [1.0] * 3}}
+    from facejax.render import _mitsuba
+    mi = _mitsuba.mi()
+    E_open = skin.irradiance(V, F, lights=[light], samples=4)
+    front = V[:, 2] > 0.5 * R_MM
+    np.testing.assert_allclose(E_open[front, 0], np.asarray(vertex_normals(V, F))[front, 2], rtol=1e-3)  # cos
+    # a 40 x 40 mm card 100 mm in front of the sphere shadows the vertices right behind it
+    card = {"card": {"type": "rectangle", "to_world": mi.ScalarTransform4f().translate([0.0, 0.0, 160.0])
+                     .scale([20.0, 20.0, 1.0])}}
+    E = skin.irradiance(V, F, lights=[light], samples=4, occluders=card)
+    behind = front & (np.abs(V[:, 0]) < 15) & (np.abs(V[:, 1]) < 15)
+    beside = front & ((np.abs(V[:, 0]) > 25) | (np.abs(V[:, 1]) > 25))
+    assert behind.sum() > 10 and np.all(E[behind] == 0.0)
+    np.testing.assert_allclose(E[beside], E_open[beside])
+
+
+def test_outputs_and_determinism():
+    kw = dict(albedo=np.full((len(V), 3), 0.5), specular=0.3, envmap=WHITE_ENV, spp=1, irradiance_samples=4,
+              diffusion=False)
+    a = skin.render(V, F, CAM, seed=3, uv=np.zeros((len(V), 2)) + 0.25, **kw)
+    b = skin.render(V, F, CAM, seed=3, uv=np.zeros((len(V), 2)) + 0.25, **kw)
+    c = skin.render(V, F, CAM, seed=4, uv=np.zeros((len(V), 2)) + 0.25, **kw)
+    assert np.array_equal(a.linear, b.linear) and not np.array_equal(a.linear, c.linear)
+    assert a.linear.shape == a.srgb.shape == a.normals.shape == a.position.shape == (64, 64, 3)
+    assert a.mask.shape == a.depth.shape == (64, 64) and a.uv.shape == (64, 64, 2)
+    assert 0.0 <= a.mask.min() and a.mask.max() <= 1.0 and 0.0 <= a.srgb.min() and a.srgb.max() <= 1.0
+    centre = (32, 32)
+    assert a.mask[centre] == 1.0
+    assert abs(a.depth[centre] - (700.0 - R_MM)) < 1.0              # ray distance to the sphere's front
+    np.testing.assert_allclose(a.normals[centre], [0, 0, 1], atol=0.05)
+    np.testing.assert_allclose(a.position[centre], [0, 0, R_MM], atol=1.0)
+    np.testing.assert_allclose(a.uv[centre], [0.25, 0.25], atol=1e-4)
+    assert a.mask[0, 0] == 0.0 and a.depth[0, 0] == 0.0
+
+
+def test_specular_layer_adds_a_highlight_and_fresnel_stays_small():
+    light = [{"type": "point", "position": [0.0, 0.0, 700.0], "intensity": {"type": "rgb", "value": [3e5] * 3}}]
+    kw = dict(albedo=0.4, lights=light, spp=16, irradiance_samples=4, diffusion=False)
+    dull = skin.render(V, F, CAM, specular=0.0, **kw)
+    shiny = skin.render(V, F, CAM, specular=1.0, **kw)
+    gain = shiny.linear[30:34, 30:34].mean() / dull.linear[30:34, 30:34].mean()
+    assert gain > 1.1                                         # a highlight where light, normal and eye align
+    edge = (dull.mask > 0.999) & (np.hypot(*np.mgrid[-32:32, -32:32] + 0.5) < 8)
+    assert shiny.linear[edge].mean() >= 0.9 * dull.linear[edge].mean()
+    assert skin.fresnel_schlick(1.0) == pytest.approx(skin.F0) and skin.fresnel_schlick(0.0) == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("change, message", [
+    (dict(verts=np.full_like(V, np.nan)), "finite|NaN|non-finite"),
+    (dict(albedo=np.ones((3, 3))), "albedo"),
+    (dict(albedo=1.5), "albedo"),
+    (dict(cam=camera.camera(64, 64, eye=(0.0, 0.0, 700.0), target=(0.0, 0.0, 1400.0))), "looks away"),
+    (dict(envmap=None), "nothing lights"),
+    (dict(roughness=0.0), "roughness"),
+    (dict(uv=np.zeros((3, 2))), "uv"),
+])
+def test_bad_input_raises(change, message):
+    kw = dict(verts=V, faces=F, cam=CAM, albedo=0.5, envmap=WHITE_ENV, spp=1, irradiance_samples=2, diffusion=False)
+    kw.update(change)
+    with pytest.raises(ValueError, match=message):
+        skin.render(**kw)
+
+
+def test_skin_render_benchmark_quick(tmp_path):
+    from benchmarks import skin_render
+
+    path = skin_render.main(["--quick", "--spp", "4", "--out", str(tmp_path)])
+    row = __import__("json").loads(path.read_text())["rows"][0]
+    assert row["skin_pixels"] > 1000 and set(row["passes_s"]) == {"irradiance", "diffusion", "camera", "mask_and_aovs"}
