@@ -28,6 +28,7 @@ def main(argv: list[str] | None = None):
     p.add_argument("--size", type=int, default=None)
     p.add_argument("--spp", type=int, default=64)
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--image", default=None, help="also save the sRGB render as this PNG")
     args = p.parse_args(argv)
     V = args.vertices or (5000 if args.quick else 50000)
     size = args.size or (128 if args.quick else 512)
@@ -43,6 +44,10 @@ def main(argv: list[str] | None = None):
     cold = time.perf_counter() - t0
     timing = _harness.time_fn(go, warmup=0, repeats=1 if args.quick else args.repeats)
     passes = go().seconds
+    if args.image:
+        from PIL import Image
+
+        Image.fromarray(np.round(first.srgb * 255).astype(np.uint8)).save(args.image)
     sizes = {"vertices": len(verts), "width": size, "height": size, "spp": args.spp}
     r = _harness.row("skin_render", sizes, timing, cold_first_s=cold, passes_s=passes,
                      variant=_mitsuba.variant(), meets_target=timing["median_s"] < TARGET_SECONDS,
