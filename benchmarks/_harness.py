@@ -143,3 +143,8 @@ def parser(name: str, description: str) -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="small sizes only, for a fast check")
     p.add_argument("--out", default=None, help=f"output folder for {name}.json (default {RESULTS_DIR})")
     return p
+
+
+def sizes(arg: str | None, full, quick, is_quick: bool) -> list[int]:
+    """Problem sizes: the comma-separated ``--sizes`` value if given, else the quick or full list."""
+    return [int(x) for x in arg.split(",")] if arg else list(quick if is_quick else full)

@@ -56,7 +56,7 @@ def main(argv: list[str] | None = None):
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--max-seconds", type=float, default=15.0, help="timing budget per function and size")
     args = p.parse_args(argv)
-    sizes = [int(s) for s in args.sizes.split(",")] if args.sizes else (QUICK_SIZES if args.quick else SIZES)
+    sizes = _harness.sizes(args.sizes, SIZES, QUICK_SIZES, args.quick)
     timing = dict(repeats=args.repeats, max_seconds=args.max_seconds, warmup=1)
 
     rows = []

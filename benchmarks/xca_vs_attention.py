@@ -30,7 +30,7 @@ def main(argv: list[str] | None = None):
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("--max-seconds", type=float, default=5.0, help="timing budget per function and size")
     args = p.parse_args(argv)
-    sizes = [int(s) for s in args.sizes.split(",")] if args.sizes else (QUICK_SIZES if args.quick else SIZES)
+    sizes = _harness.sizes(args.sizes, SIZES, QUICK_SIZES, args.quick)
 
     k_att, k_xca, k_x = jax.random.split(jax.random.PRNGKey(0), 3)
     p_att = attention.init(k_att, args.dim, heads=args.heads)

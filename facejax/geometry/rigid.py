@@ -20,7 +20,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float
 
-__all__ = ["kabsch", "umeyama", "apply", "compose", "invert", "rotation_angle", "rotvec_to_matrix",
+__all__ = ["kabsch", "umeyama", "irls_weight", "apply", "compose", "invert", "rotation_angle", "rotvec_to_matrix",
            "robust_rigid", "check_correspondences", "check_rigid", "LOSSES"]
 
 LOSSES = ("huber", "geman_mcclure")
@@ -220,8 +220,9 @@ def _robust_factor(sq, loss: str, c):
     return jnp.where(big, jnp.sqrt(jnp.maximum(2.0 * c / d - (c / d) ** 2, 0.0)), 1.0)
 
 
-def _irls_weight(sq, loss: str, c):
-    """rho'(d) / d in [0, 1]: the weight each point gets at the solution (small = treated as outlier)."""
+def irls_weight(sq, loss: str, c):
+    """rho'(d) / d in [0, 1] for squared residuals ``sq`` and scale ``c``: the weight each point gets in
+    iteratively reweighted least squares (small = treated as outlier); ``loss`` "huber" or "geman_mcclure"."""
     if loss == "geman_mcclure":
         return 1.0 / (1.0 + sq / (c * c)) ** 2
     return jnp.minimum(1.0, c / jnp.sqrt(jnp.maximum(sq, 1e-30)))
@@ -251,7 +252,7 @@ def _robust_solve(src, dst, w, R0, t0, loss: str, c, max_steps, rtol, atol):
     sq = jnp.sum(r * r, -1)
     info = {"steps": sol.stats["num_steps"], "converged": sol.result == optx.RESULTS.successful,
             "loss": jnp.sum(w * sq * _robust_factor(sq, loss, c) ** 2) / 2.0,
-            "weights": w * _irls_weight(sq, loss, c)}
+            "weights": w * irls_weight(sq, loss, c)}
     return R, t, info
 
 

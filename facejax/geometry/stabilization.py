@@ -77,7 +77,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from facejax.geometry import rigid
-from facejax.geometry.rigid import _irls_weight
+
 
 __all__ = ["Stabilization", "stable_weights", "stabilize", "stabilize_sequence", "apply_transforms", "ROBUST"]
 
@@ -173,8 +173,8 @@ def _irls(loss, sq, c, huber_now=False):
     if loss is None:
         return jnp.ones_like(sq)
     if loss == "huber":
-        return _irls_weight(sq, "huber", c)
-    return jnp.where(huber_now, _irls_weight(sq, "huber", c), _irls_weight(sq, "geman_mcclure", c))
+        return rigid.irls_weight(sq, "huber", c)
+    return jnp.where(huber_now, rigid.irls_weight(sq, "huber", c), rigid.irls_weight(sq, "geman_mcclure", c))
 
 
 def _gn_step(R, t, x, y, w, skull, loss, c, huber_now):
@@ -227,7 +227,7 @@ def _stabilize(X, y, w, s, n, h, tau, c, lam, *, loss, use_skull, consensus, ite
 
     def gate(worst):
         """Consensus factor: Geman-McClure weight of a vertex's worst residual over all expressions."""
-        g = w * _irls_weight(worst * worst, "geman_mcclure", c)
+        g = w * rigid.irls_weight(worst * worst, "geman_mcclure", c)
         g = jnp.maximum(g, 1e-12 * jnp.max(w))     # if everything moved, weights stay relative, never all 0
         return jnp.where(w > 0, g, 0.0)
 
@@ -302,26 +302,8 @@ def _prepare(frames, reference, weights, skull, thickness, robust, scale, skull_
         if not isinstance(value, numbers.Integral) or isinstance(value, bool) or value < (label == "iterations"):
             raise ValueError(f"{label} must be an int >= {int(label == 'iterations')}, got {value!r}")
 
-    if weights is None:
-        w = jnp.ones((V,), dtype)
-    else:
-        w = jnp.asarray(weights)
-        if w.shape != (V,):
-            raise ValueError(f"weights must have shape ({V},) to match the vertices, got {w.shape}")
-        w = w.astype(dtype)
-        _check_finite("weights", w)
-    if _concrete(w, y):
-        wn = np.asarray(w, np.float64)
-        if (wn < 0).any():
-            raise ValueError(f"weights must be non-negative, found min {wn.min()}")
-        k = int((wn > 0).sum())
-        if k < 3:
-            raise ValueError(f"need at least 3 vertices with positive weight, found {k}")
-        yc = np.asarray(y, np.float64)[wn > 0]
-        sv = np.linalg.svd((yc - yc.mean(0)) * np.sqrt(wn[wn > 0])[:, None], compute_uv=False)
-        if not sv[1] > 1e-6 * sv[0]:
-            raise ValueError("the positively weighted reference vertices are collinear or coincident; "
-                             "a rotation needs at least 3 non-collinear points")
+    # weights: shape, finite, non-negative, >= 3 positive, reference not collinear where weighted
+    _, _, w = rigid.check_correspondences(y, y, weights, names=("reference", "reference"))
 
     if skull is None:
         if thickness is not None:

@@ -133,13 +133,16 @@ def irradiance(verts: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"], *
     vertex, half from the emitters and half cosine-weighted, combined by the balance heuristic
     (uniform lighting and unoccluded vertices: exact for the cosine half); ``specular``: scalar or
     (V,) intensity ``rho_s`` of the Fresnel loss ``1 - rho_s F(n.l)``; ``occluders``: extra Mitsuba
-    shapes (dict of name -> shape dict) that cast shadows. Deterministic for a fixed ``seed``.
+    shapes (dict of name -> shape dict) that cast shadows; normals: (V, 3) unit vertex normals (default
+    the mesh's area-weighted ones). Deterministic for a fixed ``seed``.
     """
     v, f, _ = _check_mesh(verts, faces, None)
     if int(samples) != samples or samples < 2:
         raise ValueError(f"samples must be an integer >= 2, got {samples}")
     rho = _per_vertex("specular", specular, len(v), 1, 0.0, 1.0)[:, 0]
     n = np.asarray(_mesh.vertex_normals(v, f), np.float64) if normals is None else np.asarray(normals, np.float64)
+    if n.shape != v.shape or not np.isfinite(n).all():
+        raise ValueError(f"normals must be finite ({len(v)}, 3), got shape {n.shape}")
     mi = _mitsuba.mi()
     import drjit as dr
 
@@ -151,7 +154,6 @@ def irradiance(verts: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"], *
                               **(occluders or {}), **_emitters(envmap, lights)})
     half = int(samples) // 2
     rng = np.random.default_rng(seed)
-    total = np.zeros((len(v), 3))
     p = np.repeat(v + _OFFSET_MM * n, half, axis=0)
     nn = np.repeat(n, half, axis=0)
     rho_s = np.repeat(rho, half)
@@ -229,7 +231,9 @@ def render(verts: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"], cam: 
     emitters = _emitters(envmap, lights)
     seconds = {}
     t0 = time.perf_counter()
-    E = irradiance(v, f, envmap=envmap, lights=lights, samples=irradiance_samples, seed=seed, specular=rho)
+    normals = np.asarray(_mesh.vertex_normals(v, f), np.float64)
+    E = irradiance(v, f, envmap=envmap, lights=lights, samples=irradiance_samples, seed=seed, specular=rho,
+                   normals=normals)
     seconds["irradiance"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     if diffusion is False:
@@ -239,7 +243,6 @@ def render(verts: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"], cam: 
         D = _diffusion.apply(prepared, E, A)
     seconds["diffusion"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    normals = np.asarray(_mesh.vertex_normals(v, f), np.float64)
     eye = np.linalg.inv(np.asarray(cam.world_to_camera, np.float64))[:3, 3]
     view = eye - v
     view /= np.linalg.norm(view, axis=1, keepdims=True)

@@ -232,26 +232,19 @@ def test_read_mesh_other_errors(tmp_path):
     missing = tmp_path / "nope.obj"
     with raises_with_path(missing):
         F.read_mesh(missing)
-    stl = tmp_path / "m.stl"
-    stl.write_text("solid x\nendsolid x\n")
-    with raises_with_path(stl, "obj or .ply"):
-        F.read_mesh(stl)
-    points = tmp_path / "points.obj"
-    points.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")
-    with raises_with_path(points, "no faces"):
-        F.read_mesh(points)
-    text = tmp_path / "text.obj"
-    text.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 x\n")
-    with raises_with_path(text, "line 4"):
-        F.read_mesh(text)
-    dropped = tmp_path / "dropped.obj"  # trimesh drops the unreferenced last vertex here
-    dropped.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 5 5 5\nvt 0 0\nf 1/1 2/1 3/1\n")
-    with raises_with_path(dropped, "expected 4 vertices"):
-        F.read_mesh(dropped)
-    not_ply = tmp_path / "bad.ply"
-    not_ply.write_text("hello\n")
-    with raises_with_path(not_ply, "PLY"):
-        F.read_mesh(not_ply)
+    cases = [
+        ("m.stl", "solid x\nendsolid x\n", "obj or .ply"),
+        ("points.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\n", "no faces"),
+        ("text.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 x\n", "line 4"),
+        # trimesh drops the unreferenced last vertex here
+        ("dropped.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 5 5 5\nvt 0 0\nf 1/1 2/1 3/1\n", "expected 4 vertices"),
+        ("bad.ply", "hello\n", "PLY"),
+    ]
+    for name, text, message in cases:
+        path = tmp_path / name
+        path.write_text(text)
+        with raises_with_path(path, message):
+            F.read_mesh(path)
 
 
 def test_write_mesh_validates(tmp_path):

@@ -305,7 +305,8 @@ def test_warm_solver_follows_a_drifting_sequence_of_systems(system):
         assert (np.linalg.norm(bk - Ak @ x, axis=0) <= 1e-6 * r0 * (1 + 1e-6)).all()
         assert _rel(x, spla.spsolve(Ak.tocsc(), bk)) < 1e-6
     assert solver.iterations[0] == -1                      # the first call has nothing to warm-start from
-    assert 1 <= solver.factorizations < 8 and max(solver.iterations) <= 25
+    # warm CG does the work: at most one refactorisation, and at least 6 of the 8 calls solved by CG
+    assert solver.factorizations <= 2 and sum(i > 0 for i in solver.iterations) >= 6
     assert solver.factorizations == sum(i == -1 for i in solver.iterations)
 
 

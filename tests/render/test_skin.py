@@ -1,5 +1,7 @@
 """Two-layer skin rendering: energy sanity, analytic irradiance, outputs, determinism, bad input."""
 
+import json
+
 import numpy as np
 import pytest
 import trimesh
@@ -106,5 +108,5 @@ def test_skin_render_benchmark_quick(tmp_path):
     from benchmarks import skin_render
 
     path = skin_render.main(["--quick", "--spp", "4", "--out", str(tmp_path)])
-    row = __import__("json").loads(path.read_text())["rows"][0]
+    row = json.loads(path.read_text())["rows"][0]
     assert row["skin_pixels"] > 1000 and set(row["passes_s"]) == {"irradiance", "diffusion", "camera", "mask_and_aovs"}
