@@ -34,11 +34,14 @@ from facejax.render import _mitsuba
 from facejax.render import camera as _camera
 from facejax.render import diffusion as _diffusion
 
-__all__ = ["SKIN_IOR", "F0", "fresnel_schlick", "SkinRender", "irradiance", "render", "srgb"]
+__all__ = ["SKIN_IOR", "F0", "LABEL_NAMES", "fresnel_schlick", "SkinRender", "irradiance", "render", "srgb",
+           "sample_texture"]
 
 SKIN_IOR = 1.4
 F0 = ((SKIN_IOR - 1.0) / (SKIN_IOR + 1.0)) ** 2          # 0.0278, d'Eon & Luebke's 0.028
 _OFFSET_MM = 0.05                                         # ray origins off the surface (self-hits)
+# per-pixel segmentation labels: index into this tuple (0 wherever nothing is hit)
+LABEL_NAMES = ("background", "skin", "brows", "eyes", "inner_mouth", "hair", "clothing")
 
 
 def fresnel_schlick(cos, f0: float = F0):
@@ -57,7 +60,9 @@ class SkinRender(NamedTuple):
     """One render: ``linear`` (H, W, 3) radiance, ``srgb`` (H, W, 3) in [0, 1] after ``exposure``,
     ``mask`` (H, W) skin coverage in [0, 1], ``depth`` (H, W) mm along the ray (0 off the skin),
     ``normals`` and ``position`` (H, W, 3) world space, ``uv`` (H, W, 2), per-vertex ``irradiance``
-    and ``radiosity`` (V, 3) (after diffusion), and ``seconds`` per pass."""
+    and ``radiosity`` (V, 3) (after diffusion), ``labels`` (H, W) int indices into
+    :data:`LABEL_NAMES` (one sample per pixel), ``landmarks`` (N, 2) pixels and ``landmarks_visible``
+    (N,) bool of the given 3-D landmarks (None without them), and ``seconds`` per pass."""
     linear: np.ndarray
     srgb: np.ndarray
     mask: np.ndarray
@@ -67,6 +72,9 @@ class SkinRender(NamedTuple):
     uv: np.ndarray
     irradiance: np.ndarray
     radiosity: np.ndarray
+    labels: np.ndarray
+    landmarks: np.ndarray | None
+    landmarks_visible: np.ndarray | None
     seconds: dict
 
 
@@ -80,9 +88,9 @@ def _per_vertex(name: str, x, n: int, channels: int, lo: float = 0.0, hi: float 
     return np.ascontiguousarray(a, np.float64)
 
 
-def _write_ply(path: Path, verts, faces, uv, attrs: dict) -> None:
-    """Binary PLY with positions, UVs and RGB attributes ``<name>_r/g/b`` (Mitsuba loads each as the
-    mesh attribute ``vertex_<name>_color``)."""
+def _write_ply(path: Path, verts, faces, uv, attrs: dict, face_attrs: dict | None = None) -> None:
+    """Binary PLY with positions, UVs and RGB attributes ``<name>_r/g/b`` per vertex (Mitsuba loads each
+    as the mesh attribute ``vertex_<name>_color``) and per face (``face_<name>_color``)."""
     cols = {"x": verts[:, 0], "y": verts[:, 1], "z": verts[:, 2]}
     if uv is not None:
         cols.update(u=uv[:, 0], v=uv[:, 1])
@@ -91,11 +99,15 @@ def _write_ply(path: Path, verts, faces, uv, attrs: dict) -> None:
     vert = np.empty(len(verts), dtype=[(k, "<f4") for k in cols])
     for k, c in cols.items():
         vert[k] = c
-    face = np.empty(len(faces), dtype=[("n", "u1"), ("i", "<i4", (3,))])
+    fcols = {f"{k}_{c}": a[:, i] for k, a in (face_attrs or {}).items() for i, c in enumerate("rgb")}
+    face = np.empty(len(faces), dtype=[("n", "u1"), ("i", "<i4", (3,))] + [(k, "<f4") for k in fcols])
     face["n"], face["i"] = 3, faces
+    for k, c in fcols.items():
+        face[k] = c
     header = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(verts)}\n"
               + "".join(f"property float {k}\n" for k in cols)
-              + f"element face {len(faces)}\nproperty list uchar int vertex_indices\nend_header\n")
+              + f"element face {len(faces)}\nproperty list uchar int vertex_indices\n"
+              + "".join(f"property float {k}\n" for k in fcols) + "end_header\n")
     with open(path, "wb") as fh:
         fh.write(header.encode())
         fh.write(vert.tobytes())
@@ -185,10 +197,11 @@ def irradiance(verts: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"], *
     return np.maximum(total, 0.0)
 
 
-def _camera_scenes(mi, ply: Path, spec: np.ndarray, sensor: dict, emitters: dict, roughness: float
-                   ) -> tuple[dict, dict]:
+def _camera_scenes(mi, ply: Path, spec: np.ndarray, sensor: dict, emitters: dict, roughness: float,
+                   extras: dict) -> tuple[dict, dict]:
     """The beauty scene (path tracer, emitters visible behind the skin) and the coverage + AOV scene
-    (the skin alone emitting 1: its image is exactly the antialiased skin mask)."""
+    (the skin alone emitting 1, the extra shapes black: its image is exactly the antialiased mask of
+    the visible skin)."""
     coat = {"type": "roughplastic", "distribution": "beckmann", "alpha": float(roughness), "int_ior": SKIN_IOR,
             "ext_ior": 1.0, "diffuse_reflectance": {"type": "rgb", "value": [0.0, 0.0, 0.0]}, "nonlinear": False}
     black = {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.0, 0.0, 0.0]}}
@@ -198,30 +211,90 @@ def _camera_scenes(mi, ply: Path, spec: np.ndarray, sensor: dict, emitters: dict
     skin.add_attribute("vertex_specular", 1, np.asarray(spec, np.float32))
     skin.set_bsdf(mi.load_dict({"type": "blendbsdf", "weight": {"type": "mesh_attribute", "name": "vertex_specular"},
                                 "black": black, "coat": coat}))
-    beauty = {"type": "scene", "skin": skin, "sensor": sensor, **emitters,
+    beauty = {"type": "scene", "skin": skin, "sensor": sensor, **emitters, **extras,
               "integrator": {"type": "path", "max_depth": 3}}
-    cover = {"type": "scene", "sensor": sensor,
-             "skin": {"type": "ply", "filename": str(ply), "bsdf": black,
-                      "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [1.0, 1.0, 1.0]}}},
+    # coverage: the skin emits red, the extras green, so R is the visible skin's coverage and R + G
+    # that of any surface (for averaging the AOVs)
+    glowing = lambda d, radiance: {**{a: b for a, b in d.items() if a != "emitter"}, "bsdf": black,
+                                   "emitter": {"type": "area", "radiance": radiance}}
+    rgb = lambda *c: {"type": "rgb", "value": list(c)}
+    cover = {"type": "scene", "sensor": sensor, **{k: glowing(d, rgb(0.0, 1.0, 0.0)) for k, d in extras.items()},
+             "skin": glowing({"type": "ply", "filename": str(ply)}, rgb(1.0, 0.0, 0.0)),
              "integrator": {"type": "aov", "aovs": "dd:depth,nn:sh_normal,pp:position,uv:uv",
                             "image": {"type": "path", "max_depth": 1}}}
     return beauty, cover
 
 
+def _label_scene(ply: Path, sensor: dict, extras: dict, extra_labels: dict) -> dict:
+    """Every surface emits its label index (the skin per face), so one sample per pixel reads it back."""
+    black = {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.0, 0.0, 0.0]}}
+    shapes = {k: {**{a: b for a, b in d.items() if a != "emitter"}, "bsdf": black,
+                  "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [float(extra_labels[k])] * 3}}}
+              for k, d in extras.items()}
+    skin = {"type": "ply", "filename": str(ply), "bsdf": black,
+            "emitter": {"type": "area", "radiance": {"type": "mesh_attribute", "name": "face_label_color"}}}
+    return {"type": "scene", "sensor": sensor, "skin": skin, **shapes, "integrator": {"type": "path", "max_depth": 1}}
+
+
+def sample_texture(texture: Float[np.ndarray, "H W C"], uv: Float[np.ndarray, "V 2"]) -> np.ndarray:
+    """Bilinear lookup of ``texture`` (H, W, C) at ``uv`` (V, 2) in [0, 1]^2; ``v = 1`` is the top row
+    (the OBJ / OpenGL convention), texel centres at ``(i + 0.5) / size``, clamped at the borders."""
+    from scipy.ndimage import map_coordinates
+
+    tex = np.asarray(texture, np.float64)
+    if tex.ndim != 3 or min(tex.shape[:2]) < 1 or not np.isfinite(tex).all():
+        raise ValueError(f"texture must be a finite (H, W, C) image, got shape {tex.shape}")
+    H, W = tex.shape[:2]
+    uv = np.asarray(uv, np.float64)
+    cols, rows = uv[:, 0] * W - 0.5, (1.0 - uv[:, 1]) * H - 0.5
+    return np.stack([map_coordinates(tex[..., c], [rows, cols], order=1, mode="nearest")
+                     for c in range(tex.shape[2])], axis=1)
+
+
+def _face_labels(vertex_labels: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Per-face label: the one at least two of its vertices share, else its first vertex's."""
+    a, b, c = (vertex_labels[faces[:, k]] for k in range(3))
+    return np.where((a == b) | (a == c), a, np.where(b == c, b, a))
+
+
+def _occluded(mi, scene, eye: np.ndarray, points: np.ndarray, tolerance_mm: float = 0.5) -> np.ndarray:
+    """True where a surface of ``scene`` lies between ``eye`` and a point (ignoring the last
+    ``tolerance_mm``, where the point's own surface is)."""
+    d = points - eye
+    dist = np.linalg.norm(d, axis=1)
+    ray = mi.Ray3f(mi.Point3f(*(np.full(len(points), e, np.float32) for e in eye)), mi.Vector3f((d / dist[:, None]).T))
+    ray.maxt = mi.Float(np.maximum(dist - tolerance_mm, 0.0))
+    return np.asarray(scene.ray_test(ray), bool)
+
+
 def render(verts: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"], cam: _camera.Camera, *, albedo,
            uv=None, specular=0.5, roughness: float = 0.3, envmap: dict | None = None, lights=(), spp: int = 64,
            irradiance_samples: int = 128, diffusion: bool | _diffusion.SkinDiffusion = True, seed: int = 0,
-           exposure: float = 1.0, check_visible: bool = True) -> SkinRender:
+           exposure: float = 1.0, check_visible: bool = True, extras: dict | None = None,
+           extra_labels: dict | None = None, skin_labels=None, landmarks=None) -> SkinRender:
     """Render skin (V vertices, mm) from ``cam`` (:mod:`facejax.render.camera`).
 
-    albedo: (V, 3) linear diffuse albedo in [0, 1]; specular: scalar or (V,) intensity ``rho_s`` in
-    [0, 1]; roughness: Beckmann ``m`` of the coating; envmap / lights: Mitsuba emitter dicts
+    albedo: (V, 3) linear diffuse albedo in [0, 1] per vertex, or an (H, W, 3) UV texture sampled at
+    the vertices' ``uv`` (:func:`sample_texture`; detail finer than the mesh is lost, since lighting
+    and diffusion live on the vertices); specular: scalar or (V,) intensity ``rho_s`` in [0, 1];
+    roughness: Beckmann ``m`` of the coating; envmap / lights: Mitsuba emitter dicts
     (:mod:`facejax.render.lighting`); diffusion: True (d'Eon's profile on this mesh), False (none:
     Lambertian diffuse layer), or a prepared :class:`facejax.render.diffusion.SkinDiffusion` to reuse
-    across frames of one mesh; uv: (V, 2) for the UV output. The environment shows behind the skin;
-    ``mask`` (the skin's own coverage render) says where the skin is. Deterministic for a fixed ``seed``.
+    across frames of one mesh; uv: (V, 2), for textures and the UV output; extras: further Mitsuba
+    shape dicts (name -> dict with its own ``bsdf``; eyes, teeth, hair, clothing, a backdrop) that
+    are rendered, shadow the skin and hide it where they are in front, labelled by ``extra_labels``
+    (name -> a name in :data:`LABEL_NAMES`, default "background"); skin_labels: (V,) indices into
+    :data:`LABEL_NAMES` for skin regions (default all "skin"; e.g. from
+    ``facejax.data.synthfaces.layout.regions``); landmarks: (N, 3) points to project, visible when in
+    front of the camera, inside the image and not hidden by any surface. The environment shows
+    behind everything; ``mask`` (the visible skin's own coverage) says where the skin is; depth,
+    normals and position are those of the first surface hit. Deterministic for a fixed ``seed``.
     """
     v, f, uv = _check_mesh(verts, faces, uv)
+    if np.ndim(albedo) == 3:
+        if uv is None:
+            raise ValueError("an albedo texture needs the mesh's uv (V, 2)")
+        albedo = sample_texture(albedo, uv)
     A = _per_vertex("albedo", albedo, len(v), 3, 0.0, 1.0)
     rho = _per_vertex("specular", specular, len(v), 1, 0.0, 1.0)[:, 0]
     if not (np.isfinite(roughness) and 0.0 < roughness <= 1.0):
@@ -229,11 +302,25 @@ def render(verts: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"], cam: 
     if check_visible:
         _camera.check_sees(cam, v)
     emitters = _emitters(envmap, lights)
+    extras = {} if extras is None else dict(extras)
+    for name, shape in extras.items():
+        if not isinstance(shape, dict) or "type" not in shape or name in ("skin", "sensor", "integrator"):
+            raise ValueError(f"extra {name!r} must be a Mitsuba shape dict under a name other than skin/sensor")
+    extra_labels = dict(extra_labels or {})
+    if set(extra_labels) - set(extras) or set(extra_labels.values()) - set(LABEL_NAMES):
+        raise ValueError(f"extra_labels must map names of extras to one of {LABEL_NAMES}, got {extra_labels}")
+    label_ids = {k: LABEL_NAMES.index(extra_labels.get(k, "background")) for k in extras}
+    vl = np.ones(len(v), np.int64) if skin_labels is None else np.asarray(skin_labels)
+    if vl.shape != (len(v),) or not np.issubdtype(vl.dtype, np.integer) or vl.min() < 0 or vl.max() >= len(LABEL_NAMES):
+        raise ValueError(f"skin_labels must be ({len(v)},) ints in [0, {len(LABEL_NAMES)})")
+    lm = None if landmarks is None else np.asarray(landmarks, np.float64)
+    if lm is not None and (lm.ndim != 2 or lm.shape[1] != 3 or not np.isfinite(lm).all()):
+        raise ValueError(f"landmarks must be finite (N, 3), got shape {lm.shape}")
     seconds = {}
     t0 = time.perf_counter()
     normals = np.asarray(_mesh.vertex_normals(v, f), np.float64)
     E = irradiance(v, f, envmap=envmap, lights=lights, samples=irradiance_samples, seed=seed, specular=rho,
-                   normals=normals)
+                   normals=normals, occluders=extras)
     seconds["irradiance"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     if diffusion is False:
@@ -250,17 +337,26 @@ def render(verts: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"], cam: 
     mi = _mitsuba.mi()
     with tempfile.TemporaryDirectory() as tmp:
         ply = Path(tmp) / "skin.ply"
-        _write_ply(ply, v, f, uv, {"exit": exit_radiance})
+        _write_ply(ply, v, f, uv, {"exit": exit_radiance},
+                   {"label": np.repeat(_face_labels(vl, f)[:, None].astype(np.float64), 3, 1)})
         sensor = _camera.to_mitsuba(cam, spp, seed=seed)
-        beauty, cover = (mi.load_dict(d) for d in _camera_scenes(mi, ply, rho, sensor, emitters, roughness))
+        beauty, cover = (mi.load_dict(d) for d in _camera_scenes(mi, ply, rho, sensor, emitters, roughness, extras))
+        labels_scene = mi.load_dict(_label_scene(ply, _camera.to_mitsuba(cam, 1, seed=seed), extras, label_ids))
     rgb = np.asarray(mi.render(beauty, seed=seed), np.float64)
     seconds["camera"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     aov = np.asarray(mi.render(cover, seed=seed), np.float64)
-    seconds["mask_and_aovs"] = time.perf_counter() - t0
+    labels = np.rint(np.asarray(mi.render(labels_scene, seed=seed), np.float64)[..., 0]).astype(np.int32)
     mask = aov[..., 0]
-    # AOVs are averages over a pixel's samples, misses counting 0: divide by coverage for surface values
-    inside = np.where(mask > 0, mask, 1.0)[..., None]
+    # AOVs are averages over a pixel's samples, misses counting 0: divide by any surface's coverage
+    covered = aov[..., 0] + aov[..., 1]
+    inside = np.where(covered > 0, covered, 1.0)[..., None]
     depth, nrm, pos, uvs = (aov[..., 3:4] / inside)[..., 0], aov[..., 4:7] / inside, aov[..., 7:10] / inside, \
         aov[..., 10:12] / inside
-    return SkinRender(rgb, srgb(rgb * exposure), mask, depth, nrm, pos, uvs, E, D, seconds)
+    lm_px = lm_vis = None
+    if lm is not None:
+        px, _, vis = _camera.project(lm, cam)
+        lm_px = np.asarray(px, np.float64)
+        lm_vis = np.asarray(vis, bool) & ~_occluded(mi, cover, eye, lm)
+    seconds["mask_labels_aovs"] = time.perf_counter() - t0
+    return SkinRender(rgb, srgb(rgb * exposure), mask, depth, nrm, pos, uvs, E, D, labels, lm_px, lm_vis, seconds)

@@ -109,4 +109,72 @@ def test_skin_render_benchmark_quick(tmp_path):
 
     path = skin_render.main(["--quick", "--spp", "4", "--out", str(tmp_path)])
     row = json.loads(path.read_text())["rows"][0]
-    assert row["skin_pixels"] > 1000 and set(row["passes_s"]) == {"irradiance", "diffusion", "camera", "mask_and_aovs"}
+    assert row["skin_pixels"] > 1000 and set(row["passes_s"]) == {"irradiance", "diffusion", "camera", "mask_labels_aovs"}
+
+
+def test_extra_shapes_hide_and_shadow_the_skin():
+    from facejax.render import _mitsuba
+    mi = _mitsuba.mi()
+    card = {"card": {"type": "rectangle", "to_world": mi.ScalarTransform4f().translate([0.0, 0.0, 200.0])
+                     .scale([10.0, 10.0, 1.0]),
+                     "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.9, 0.1, 0.1]}}}}
+    sun = {"type": "directional", "direction": [0.0, 0.0, -1.0], "irradiance": {"type": "rgb", "value": [2.0] * 3}}
+    kw = dict(albedo=0.5, specular=0.0, envmap=WHITE_ENV, lights=[sun], spp=4, irradiance_samples=64, diffusion=False)
+    plain = skin.render(V, F, CAM, **kw)
+    carded = skin.render(V, F, CAM, extras=card, **kw)
+    assert plain.mask[32, 32] == 1.0 and carded.mask[32, 32] == 0.0          # the card hides the skin
+    assert carded.linear[32, 32, 0] > 3 * carded.linear[32, 32, 2]           # and is seen, red
+    assert abs(carded.depth[32, 32] - 500.0) < 1.0                           # first surface: the card
+    assert carded.mask[5:10, 32].max() == 0.0 or carded.mask.sum() > 0.8 * plain.mask.sum()
+    behind = (V[:, 2] > 0.9 * R_MM) & (np.hypot(V[:, 0], V[:, 1]) < 5.0)
+    # in the card's shadow the sun's 2 (times cos ~ 1) is missing
+    assert carded.irradiance[behind, 0].mean() < plain.irradiance[behind, 0].mean() - 1.5
+    with pytest.raises(ValueError, match="extra"):
+        skin.render(V, F, CAM, extras={"skin": {"type": "sphere"}}, **kw)
+
+
+def test_labels_and_landmarks():
+    from facejax.render import _mitsuba
+    mi = _mitsuba.mi()
+    halves = np.where(V[:, 0] > 0, skin.LABEL_NAMES.index("brows"), skin.LABEL_NAMES.index("skin"))
+    under = np.array([0.0, -R_MM * np.sin(0.73), R_MM * np.cos(0.73)])   # on the sphere ...
+    card_centre = [0.0, under[1] * 500.0 / (700.0 - under[2]), 200.0]     # ... right behind the card's centre
+    card = {"card": {"type": "rectangle", "to_world": mi.ScalarTransform4f().translate(card_centre)
+                     .scale([8.0, 8.0, 1.0]), "bsdf": {"type": "diffuse"}}}
+    points = np.array([[0.0, 0.0, R_MM], [0.0, 0.0, -R_MM], under, [500.0, 0.0, 0.0]])
+    r = skin.render(V, F, CAM, albedo=0.5, envmap=WHITE_ENV, spp=1, irradiance_samples=2, diffusion=False,
+                    extras=card, extra_labels={"card": "clothing"}, skin_labels=halves, landmarks=points)
+    names = np.asarray(skin.LABEL_NAMES)
+    assert names[r.labels[32, 40]] == "brows" and names[r.labels[32, 24]] == "skin"      # +x is image-right
+    assert names[r.labels[0, 0]] == "background"
+    px, _, _ = camera.project(points, CAM)
+    np.testing.assert_allclose(r.landmarks, np.asarray(px))
+    card_px = np.asarray(camera.project(np.array([card_centre]), CAM)[0])[0].astype(int)
+    assert names[r.labels[card_px[1], card_px[0]]] == "clothing"
+    assert r.landmarks_visible.tolist() == [True, False, False, False]   # front; behind the sphere; under the card; outside
+    assert set(np.unique(r.labels)) <= set(range(len(names)))
+    with pytest.raises(ValueError, match="extra_labels"):
+        skin.render(V, F, CAM, albedo=0.5, envmap=WHITE_ENV, spp=1, extras=card, extra_labels={"card": "hat"})
+    with pytest.raises(ValueError, match="skin_labels"):
+        skin.render(V, F, CAM, albedo=0.5, envmap=WHITE_ENV, spp=1, skin_labels=np.full(len(V), 9))
+
+
+def test_albedo_texture_is_sampled_at_the_vertex_uvs():
+    tex = np.zeros((4, 8, 3))
+    tex[..., 0] = np.arange(8)[None, :]                                  # red = column index
+    tex[..., 1] = np.arange(4)[::-1, None]                               # green = 3 - row: v up
+    uv = np.array([[0.5 / 8, 0.5 / 4], [1.0, 1.0], [0.5, 0.5]])
+    got = skin.sample_texture(tex, uv)
+    np.testing.assert_allclose(got[:, 0], [0.0, 7.0, 3.5])
+    np.testing.assert_allclose(got[:, 1], [0.0, 3.0, 1.5])
+    uv_sphere = np.stack([(V[:, 0] / R_MM + 1) / 2, np.full(len(V), 0.5)], 1)
+    colours = np.zeros((2, 2, 3))
+    colours[:, 0] = [0.8, 0.1, 0.1]
+    colours[:, 1] = [0.1, 0.1, 0.8]
+    r = skin.render(V, F, CAM, albedo=colours, uv=uv_sphere, envmap=WHITE_ENV, spp=4, irradiance_samples=8,
+                    diffusion=False, specular=0.0)
+    assert r.linear[32, 20, 0] > 2 * r.linear[32, 20, 2] and r.linear[32, 44, 2] > 2 * r.linear[32, 44, 0]
+    with pytest.raises(ValueError, match="needs the mesh's uv"):
+        skin.render(V, F, CAM, albedo=colours, envmap=WHITE_ENV, spp=1)
+    with pytest.raises(ValueError, match="texture"):
+        skin.sample_texture(np.zeros((4, 0, 3)), uv)

@@ -8,7 +8,7 @@ from jaxtyping import Array, Float
 
 from facejax.data.synthfaces import layout as L
 from facejax.data.synthfaces import surface
-from facejax.data.synthfaces._fields import gauss2, sigmoid, smoothstep
+from facejax.data.synthfaces._fields import gauss2, smoothstep
 from facejax.data.synthfaces.expressions import INDEX, soft_clip
 
 __all__ = ["albedo"]
@@ -41,12 +41,11 @@ def albedo(ident: dict, uv: Float[Array, "V 2"], b: Float[Array, "24"] | None = 
     relief = surface.lip_relief(ident, fx, fy) / jnp.maximum(ident["lip_thickness"], 1e-3)
     lip = jnp.clip(relief / 3.0, 0.0, 1.0)
     col = col * (1.0 - 0.35 * lip[..., None]) + lip[..., None] * jnp.array([0.12, 0.0, 0.01]) * (1.0 - 0.7 * ident["skin_tone"])
-    seam = jnp.exp(-(((fy - L.lip_line(jnp.clip(fx, -30, 30))) / 2.2) ** 2)) * jnp.exp(-((fx / L.MOUTH_HALF_WIDTH) ** 4))
+    seam = L.mouth_seam_weight(fx, fy)
     col = col * (1.0 - 0.85 * seam[..., None])                                         # the mouth's inside
-    brow_y = 44.0 + 3.0 * (1.0 - ((afx - 32.0) / 18.0) ** 2)
-    brow = sigmoid((4.5 - jnp.abs(fy - brow_y)) / 0.8) * sigmoid((18.0 - jnp.abs(afx - 32.0)) / 1.5)
+    brow = L.brow_weight(fx, fy)
     col = col + (0.8 * brow)[..., None] * (_HAIR - col)
-    inside = sigmoid((L.lid_upper(fx) - fy) / 0.3) * sigmoid((fy - L.lid_lower(fx)) / 0.3) * (jnp.abs(afx - L.EYE[0]) < L.EYE_HALF_WIDTH)
+    inside = L.eye_opening_weight(fx, fy)
     r_iris = jnp.hypot(afx - L.EYE[0], fy - L.EYE[1])
     iris_col = jnp.array([0.06, 0.03, 0.015]) + ident["iris"] * jnp.array([0.05, 0.12, 0.25])
     eye = jnp.where((r_iris < 5.5)[..., None], jnp.where((r_iris < 2.2)[..., None], 0.01, iris_col), jnp.array([0.7, 0.66, 0.62]))

@@ -12,8 +12,11 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+from facejax.data.synthfaces._fields import sigmoid
+
 __all__ = ["DOMAIN_MM", "FX_MAX", "FY_MIN", "FY_MAX", "uv_to_face", "face_to_uv", "EYE", "MOUTH_Y",
-           "lid_upper", "lid_lower", "lip_line"]
+           "lid_upper", "lid_lower", "lip_line", "brow_weight", "eye_opening_weight", "mouth_seam_weight",
+           "REGIONS", "regions"]
 
 FX_MAX = 140.0            # half-width of the domain (arc length, mm): past the ears
 FY_MIN, FY_MAX = -150.0, 95.0   # neck base to the upper forehead (mm)
@@ -56,3 +59,34 @@ def lid_lower(fx):
 def lip_line(fx):
     """The line where the lips meet (mm); corners slightly raised."""
     return MOUTH_Y + 1.5 * (fx / MOUTH_HALF_WIDTH) ** 2
+
+
+def brow_weight(fx, fy):
+    """How much of a brow is at face coordinates (fx, fy): about 1 on the brows, 0 elsewhere."""
+    afx = jnp.abs(fx)
+    brow_y = 44.0 + 3.0 * (1.0 - ((afx - 32.0) / 18.0) ** 2)
+    return sigmoid((4.5 - jnp.abs(fy - brow_y)) / 0.8) * sigmoid((18.0 - jnp.abs(afx - 32.0)) / 1.5)
+
+
+def eye_opening_weight(fx, fy):
+    """About 1 between the eyelids (where the eye shows), 0 elsewhere."""
+    return (sigmoid((lid_upper(fx) - fy) / 0.3) * sigmoid((fy - lid_lower(fx)) / 0.3)
+            * (jnp.abs(jnp.abs(fx) - EYE[0]) < EYE_HALF_WIDTH))
+
+
+def mouth_seam_weight(fx, fy):
+    """About 1 along the lip line (the mouth's inside seen between the lips), 0 elsewhere."""
+    return (jnp.exp(-(((fy - lip_line(jnp.clip(fx, -30, 30))) / 2.2) ** 2))
+            * jnp.exp(-((fx / MOUTH_HALF_WIDTH) ** 4)))
+
+
+REGIONS = ("skin", "brows", "eyes", "inner_mouth")
+
+
+def regions(uv) -> np.ndarray:
+    """Region index (V,) int into :data:`REGIONS` of each UV point: where a weight above exceeds 0.5."""
+    fx, fy = uv_to_face(jnp.asarray(uv))
+    out = np.zeros(np.shape(fx), np.int32)
+    for k, weight in ((1, brow_weight), (2, eye_opening_weight), (3, mouth_seam_weight)):
+        out[np.asarray(weight(fx, fy)) > 0.5] = k
+    return out
