@@ -197,20 +197,28 @@ def irradiance(verts: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"], *
     return np.maximum(total, 0.0)
 
 
-def _camera_scenes(mi, ply: Path, spec: np.ndarray, sensor: dict, emitters: dict, roughness: float,
+def _camera_scenes(mi, ply: Path, spec: np.ndarray, sensor: dict, emitters: dict, roughness: np.ndarray,
                    extras: dict) -> tuple[dict, dict]:
     """The beauty scene (path tracer, emitters visible behind the skin) and the coverage + AOV scene
     (the skin alone emitting 1, the extra shapes black: its image is exactly the antialiased mask of
     the visible skin)."""
-    coat = {"type": "roughplastic", "distribution": "beckmann", "alpha": float(roughness), "int_ior": SKIN_IOR,
-            "ext_ior": 1.0, "diffuse_reflectance": {"type": "rgb", "value": [0.0, 0.0, 0.0]}, "nonlinear": False}
+    coat = lambda m: {"type": "roughplastic", "distribution": "beckmann", "alpha": float(m), "int_ior": SKIN_IOR,
+                      "ext_ior": 1.0, "diffuse_reflectance": {"type": "rgb", "value": [0.0, 0.0, 0.0]},
+                      "nonlinear": False}
     black = {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.0, 0.0, 0.0]}}
     skin = mi.load_dict({"type": "ply", "filename": str(ply), "emitter": {
         "type": "area", "radiance": {"type": "mesh_attribute", "name": "vertex_exit_color"}}})
-    # a one-channel attribute for the blend weight (the PLY loader only makes RGB attributes)
+    # one-channel attributes for the blend weights (the PLY loader only makes RGB attributes)
     skin.add_attribute("vertex_specular", 1, np.asarray(spec, np.float32))
+    lo, hi = float(roughness.min()), float(roughness.max())
+    if hi - lo < 1e-6:
+        lobe = coat(lo)
+    else:   # a roughness map: the lobes of the smoothest and roughest value, mixed per vertex
+        skin.add_attribute("vertex_roughness_mix", 1, ((roughness - lo) / (hi - lo)).astype(np.float32))
+        lobe = {"type": "blendbsdf", "weight": {"type": "mesh_attribute", "name": "vertex_roughness_mix"},
+                "smooth": coat(lo), "rough": coat(hi)}
     skin.set_bsdf(mi.load_dict({"type": "blendbsdf", "weight": {"type": "mesh_attribute", "name": "vertex_specular"},
-                                "black": black, "coat": coat}))
+                                "black": black, "coat": lobe}))
     beauty = {"type": "scene", "skin": skin, "sensor": sensor, **emitters, **extras,
               "integrator": {"type": "path", "max_depth": 3}}
     # coverage: the skin emits red, the extras green, so R is the visible skin's coverage and R + G
@@ -277,7 +285,9 @@ def render(verts: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"], cam: 
     albedo: (V, 3) linear diffuse albedo in [0, 1] per vertex, or an (H, W, 3) UV texture sampled at
     the vertices' ``uv`` (:func:`sample_texture`; detail finer than the mesh is lost, since lighting
     and diffusion live on the vertices); specular: scalar or (V,) intensity ``rho_s`` in [0, 1];
-    roughness: Beckmann ``m`` of the coating; envmap / lights: Mitsuba emitter dicts
+    roughness: Beckmann ``m`` of the coating, scalar or (V,) (a map: the smoothest and the roughest
+    lobe mixed per vertex, an approximation of a lobe of in-between roughness); envmap / lights:
+    Mitsuba emitter dicts
     (:mod:`facejax.render.lighting`); diffusion: True (d'Eon's profile on this mesh), False (none:
     Lambertian diffuse layer), or a prepared :class:`facejax.render.diffusion.SkinDiffusion` to reuse
     across frames of one mesh; uv: (V, 2), for textures and the UV output; extras: further Mitsuba
@@ -297,8 +307,7 @@ def render(verts: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"], cam: 
         albedo = sample_texture(albedo, uv)
     A = _per_vertex("albedo", albedo, len(v), 3, 0.0, 1.0)
     rho = _per_vertex("specular", specular, len(v), 1, 0.0, 1.0)[:, 0]
-    if not (np.isfinite(roughness) and 0.0 < roughness <= 1.0):
-        raise ValueError(f"roughness must be in (0, 1], got {roughness}")
+    m = _per_vertex("roughness", roughness, len(v), 1, 1e-3, 1.0)[:, 0]
     if check_visible:
         _camera.check_sees(cam, v)
     emitters = _emitters(envmap, lights)
@@ -340,7 +349,7 @@ def render(verts: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"], cam: 
         _write_ply(ply, v, f, uv, {"exit": exit_radiance},
                    {"label": np.repeat(_face_labels(vl, f)[:, None].astype(np.float64), 3, 1)})
         sensor = _camera.to_mitsuba(cam, spp, seed=seed)
-        beauty, cover = (mi.load_dict(d) for d in _camera_scenes(mi, ply, rho, sensor, emitters, roughness, extras))
+        beauty, cover = (mi.load_dict(d) for d in _camera_scenes(mi, ply, rho, sensor, emitters, m, extras))
         labels_scene = mi.load_dict(_label_scene(ply, _camera.to_mitsuba(cam, 1, seed=seed), extras, label_ids))
     rgb = np.asarray(mi.render(beauty, seed=seed), np.float64)
     seconds["camera"] = time.perf_counter() - t0

@@ -95,6 +95,7 @@ def test_specular_layer_adds_a_highlight_and_fresnel_stays_small():
     (dict(cam=camera.camera(64, 64, eye=(0.0, 0.0, 700.0), target=(0.0, 0.0, 1400.0))), "looks away"),
     (dict(envmap=None), "nothing lights"),
     (dict(roughness=0.0), "roughness"),
+    (dict(roughness=np.full(5, 0.3)), "roughness"),
     (dict(uv=np.zeros((3, 2))), "uv"),
 ])
 def test_bad_input_raises(change, message):
@@ -178,3 +179,16 @@ def test_albedo_texture_is_sampled_at_the_vertex_uvs():
         skin.render(V, F, CAM, albedo=colours, envmap=WHITE_ENV, spp=1)
     with pytest.raises(ValueError, match="texture"):
         skin.sample_texture(np.zeros((4, 0, 3)), uv)
+
+
+def test_roughness_map_sharpens_the_highlight_where_smooth():
+    light = [{"type": "point", "position": [0.0, 0.0, 700.0], "intensity": {"type": "rgb", "value": [3e5] * 3}}]
+    kw = dict(albedo=0.0, lights=light, spp=16, irradiance_samples=2, diffusion=False, specular=1.0)
+    smooth, rough = (skin.render(V, F, CAM, roughness=m, **kw) for m in (0.15, 0.6))
+    left = V[:, 0] < 0
+    mixed = skin.render(V, F, CAM, roughness=np.where(left, 0.15, 0.6), **kw)
+    peak = lambda r, cols: r.linear[30:34, cols].mean()
+    assert peak(smooth, slice(30, 34)) > 2 * peak(rough, slice(30, 34))          # a sharper, higher peak
+    # just left of the centre the map's smooth side matches the smooth render, right of it the rough one
+    np.testing.assert_allclose(peak(mixed, slice(29, 31)), peak(smooth, slice(29, 31)), rtol=0.15)
+    np.testing.assert_allclose(peak(mixed, slice(34, 36)), peak(rough, slice(34, 36)), rtol=0.15)
