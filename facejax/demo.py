@@ -1,7 +1,8 @@
 """``facejax demo``: the main job on the embedded default, at demo size.
 
 1. Builds a small SynthFaceDB (8 identities x 24 expressions + a few performances) and writes a shaded
-   contact sheet (8 identities x 6 expressions) and a performance strip.
+   contact sheet (8 identities x 6 expressions) and a performance strip, then renders a few subjects
+   with Mitsuba, complete and skin-only, through an expression sequence (``render_sheet.png``).
 2. Trains a tiny blendweights -> landmarks MLP on it with the generic loop, saves a checkpoint,
    reloads it and checks the reloaded model reproduces the trained one.
 """
@@ -22,9 +23,11 @@ from facejax.data.synthfaces import database as sfdb
 from facejax.nn import mlp
 from facejax.render import preview
 
-__all__ = ["run", "contact_sheet", "performance_strip", "SHEET_EXPRESSIONS"]
+__all__ = ["run", "contact_sheet", "performance_strip", "render_sheet", "SHEET_EXPRESSIONS", "RENDER_SEQUENCE"]
 
 SHEET_EXPRESSIONS = ("neutral", "smile", "jaw_open", "kiss", "brows_up", "eyes_closed_left")
+RENDER_SEQUENCE = ((("neutral", 1.0),), (("smile", 0.5),), (("smile", 1.0),), (("smile", 1.0), ("jaw_open", 0.6)),
+                   (("jaw_open", 1.0),), (("kiss", 1.0),))
 
 
 def _save_png(path: Path, image: np.ndarray) -> None:
@@ -54,6 +57,39 @@ def performance_strip(db: sfdb.Database, path: Path, *, sequence: int = 0, n_fra
     ims = [preview.render(meshes[t], db.faces, np.asarray(alb(ident, jnp.asarray(db.uv), jnp.asarray(seq["weights"][t]))),
                           size=size) for t in frames]
     _save_png(path, preview.grid_image(ims, 1, n_frames))
+    return path
+
+
+def render_sheet(db: sfdb.Database, path: Path, *, identities=range(3), sequence=RENDER_SEQUENCE, size: int = 160,
+                 spp: int = 16, extras_fn=None, progress: bool = True) -> Path:
+    """Mitsuba skin renders (:func:`facejax.render.skin.render`, studio lighting) of ``identities``
+    through an expression ``sequence`` (columns; each a tuple of (expression, weight)): per identity
+    one row skin-only and, with ``extras_fn(ident, b) -> extras`` (e.g. the full-head parts), one
+    row complete."""
+    from tqdm.auto import tqdm
+
+    from facejax.render import camera, lighting, skin
+
+    cam = camera.camera(size, size, eye=(0.0, 0.0, 700.0), target=(0.0, -20.0, 0.0))
+    env = lighting.envmap_emitter(lighting.studio())
+    uv = jnp.asarray(db.uv)
+    rows = []
+    for i in tqdm(list(identities), desc="render sheet", disable=not progress):
+        ident = jax.tree.map(lambda x: jnp.asarray(x[i]), db.identities)
+        for complete in ((False, True) if extras_fn else (False,)):
+            row = []
+            for frame in sequence:
+                b = sum(w * sf.one_hot(name) for name, w in frame)
+                verts = np.asarray(sf.face(ident, uv, b), np.float64)
+                r = skin.render(verts, db.faces, cam, albedo=np.asarray(sf.albedo(ident, uv, b), np.float64), uv=db.uv,
+                                envmap=env, spp=spp, irradiance_samples=64, seed=i,
+                                extras=extras_fn(ident, b) if complete else None)
+                row.append(r.srgb)
+            rows.append(np.concatenate(row, axis=1))
+    image = np.concatenate(rows, axis=0)
+    from PIL import Image
+
+    Image.fromarray(np.round(image * 255).astype(np.uint8)).save(path)
     return path
 
 

@@ -136,6 +136,17 @@ def _emitters(envmap, lights) -> dict:
     return out
 
 
+def _stratified(rng, n: int, k: int) -> np.ndarray:
+    """(2, n * k) points in [0, 1)^2: for each of n vertices, k jittered samples on a g x ceil(k / g)
+    grid (g = floor(sqrt(k))), shifted by a random toroidal offset per vertex (Cranley-Patterson), so
+    every vertex's samples cover the square evenly: far less noise than independent samples."""
+    g = max(int(np.sqrt(k)), 1)
+    rows = -(-k // g)
+    cell = np.arange(k)
+    base = np.stack([(cell % g + rng.random((n, k))) / g, (cell // g + rng.random((n, k))) / rows])  # (2, n, k)
+    return ((base + rng.random((2, n, 1))) % 1.0).reshape(2, n * k)
+
+
 def irradiance(verts: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"], *, envmap: dict | None = None,
                lights=(), samples: int = 64, seed: int = 0, specular=0.0, occluders: dict | None = None,
                normals=None) -> Float[np.ndarray, "V 3"]:
@@ -174,14 +185,14 @@ def irradiance(verts: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"], *
     si.sh_frame = mi.Frame3f(si.n)
     si.wi = mi.Vector3f(0.0, 0.0, 1.0)
     # (1) emitter sampling, with the shadow ray
-    ds, weight = scene.sample_emitter_direction(si, mi.Point2f(rng.random((2, len(p)))), True)
+    ds, weight = scene.sample_emitter_direction(si, mi.Point2f(_stratified(rng, len(v), half)), True)
     cos_e = dr.maximum(dr.dot(ds.d, si.n), 0.0)
     pdf_c = cos_e / dr.pi
     mis_e = dr.select(ds.delta, 1.0, ds.pdf / dr.maximum(ds.pdf + pdf_c, 1e-20))
     fres_e = 1.0 - mi.Float(rho_s) * mi.Float(fresnel_schlick(np.asarray(cos_e)))
     c_e = np.asarray(weight * (cos_e * mis_e * fres_e))
     # (2) cosine-weighted hemisphere: what the ray sees (emitters only; skin or occluders shadow it)
-    d = si.sh_frame.to_world(mi.warp.square_to_cosine_hemisphere(mi.Point2f(rng.random((2, len(p))))))
+    d = si.sh_frame.to_world(mi.warp.square_to_cosine_hemisphere(mi.Point2f(_stratified(rng, len(v), half))))
     ray = si.spawn_ray(d)
     hit = scene.ray_intersect(ray)
     le = hit.emitter(scene).eval(hit)
