@@ -1,0 +1,1 @@
+"""Facial performance retargeting (spec 05): patch blendshapes, anatomical local model, baselines."""
