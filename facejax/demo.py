@@ -61,35 +61,35 @@ def performance_strip(db: sfdb.Database, path: Path, *, sequence: int = 0, n_fra
 
 
 def render_sheet(db: sfdb.Database, path: Path, *, identities=range(3), sequence=RENDER_SEQUENCE, size: int = 160,
-                 spp: int = 16, extras_fn=None, progress: bool = True) -> Path:
-    """Mitsuba skin renders (:func:`facejax.render.skin.render`, studio lighting) of ``identities``
-    through an expression ``sequence`` (columns; each a tuple of (expression, weight)): per identity
-    one row skin-only and, with ``extras_fn(ident, b) -> extras`` (e.g. the full-head parts), one
-    row complete."""
+                 spp: int = 16, resolution: str = "5k", complete: bool = True, progress: bool = True) -> Path:
+    """Mitsuba renders (:func:`facejax.render.skin.render`, studio lighting) of the database's
+    ``identities`` through an expression ``sequence`` (columns; each a tuple of (expression, weight)):
+    per identity a skin-only row and, with ``complete``, a full-head row (:mod:`facejax.render.head`:
+    eyes, mouth, hair, shoulders, backdrop, with the skin cut open at the eyes and mouth)."""
+    from PIL import Image
     from tqdm.auto import tqdm
 
-    from facejax.render import camera, lighting, skin
+    from facejax.render import camera, head, lighting, skin
 
     cam = camera.camera(size, size, eye=(0.0, 0.0, 700.0), target=(0.0, -20.0, 0.0))
     env = lighting.envmap_emitter(lighting.studio())
-    uv = jnp.asarray(db.uv)
+    grid = sf.topology.grid_for(resolution)
+    tops = {False: grid, True: head.open_topology(grid)} if complete else {False: grid}
     rows = []
     for i in tqdm(list(identities), desc="render sheet", disable=not progress):
         ident = jax.tree.map(lambda x: jnp.asarray(x[i]), db.identities)
-        for complete in ((False, True) if extras_fn else (False,)):
+        for full, top in tops.items():
             row = []
             for frame in sequence:
                 b = sum(w * sf.one_hot(name) for name, w in frame)
-                verts = np.asarray(sf.face(ident, uv, b), np.float64)
-                r = skin.render(verts, db.faces, cam, albedo=np.asarray(sf.albedo(ident, uv, b), np.float64), uv=db.uv,
-                                envmap=env, spp=spp, irradiance_samples=64, seed=i,
-                                extras=extras_fn(ident, b) if complete else None)
+                extras = head.scene(ident, b) if full else None
+                r = skin.render(np.asarray(sf.face(ident, top.uv, b), np.float64), top.faces, cam,
+                                albedo=np.asarray(sf.albedo(ident, top.uv, b), np.float64), uv=top.uv, envmap=env,
+                                spp=spp, irradiance_samples=64, seed=i, extras=extras,
+                                extra_labels=head.extra_labels(extras) if full else None)
                 row.append(r.srgb)
             rows.append(np.concatenate(row, axis=1))
-    image = np.concatenate(rows, axis=0)
-    from PIL import Image
-
-    Image.fromarray(np.round(image * 255).astype(np.uint8)).save(path)
+    Image.fromarray(np.round(np.concatenate(rows, axis=0) * 255).astype(np.uint8)).save(path)
     return path
 
 
@@ -130,10 +130,12 @@ def run(out_dir: str | Path = "out/demo", *, n_identities: int = 8, steps: int =
     t_db = time.perf_counter() - t0
     sheet = contact_sheet(db, out / "contact_sheet.png", identities=range(min(8, n_identities)))
     strip = performance_strip(db, out / "performance_strip.png")
+    renders = render_sheet(db, out / "render_sheet.png", identities=range(min(3, n_identities)))
     fit = _train_landmark_mlp(db, out / "run", steps)
     summary = {"database": str(db.path), "database_seconds": round(t_db, 2),
                "n_meshes": int(np.prod(db.verts.shape[:2])), "n_vertices": int(db.verts.shape[2]),
-               "contact_sheet": str(sheet), "performance_strip": str(strip), "landmark_mlp": fit,
+               "contact_sheet": str(sheet), "performance_strip": str(strip), "render_sheet": str(renders),
+               "landmark_mlp": fit,
                "total_seconds": round(time.perf_counter() - t0, 2)}
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
