@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from pathlib import Path
 
@@ -131,6 +132,7 @@ def run(out_dir: str | Path = "out/demo", *, n_identities: int = 8, steps: int =
     sheet = contact_sheet(db, out / "contact_sheet.png", identities=range(min(8, n_identities)))
     strip = performance_strip(db, out / "performance_strip.png")
     renders = render_sheet(db, out / "render_sheet.png", identities=range(min(3, n_identities)))
+    shutil.rmtree(out / "run", ignore_errors=True)      # the demo's own scratch run: rerunning starts afresh
     fit = _train_landmark_mlp(db, out / "run", steps)
     summary = {"database": str(db.path), "database_seconds": round(t_db, 2),
                "n_meshes": int(np.prod(db.verts.shape[:2])), "n_vertices": int(db.verts.shape[2]),
