@@ -455,17 +455,20 @@ def _gradient(alm: ALM, Q, w, fw: _Forward, targets):
 _MU_MIN = 1e-6
 
 
-def _fit(alm: ALM, targets, max_iters: int, rtol: float):
+def _fit(alm: ALM, targets, max_iters: int, rtol: float, xtol_mm: float, refresh: int):
     p0 = init_alm(alm, targets)
     Q, tc, w = p0.Q, _centred_t(alm, p0), p0.w
     fw = _forward(alm, Q, tc, w, targets)
+    H0 = _blocks(alm, Q, w, fw)
 
     def cond(state):
-        return jnp.logical_and(state[5] < max_iters, jnp.logical_not(state[6]))
+        return jnp.logical_and(state[6] < max_iters, jnp.logical_not(state[7]))
 
     def body(state):
-        Q, tc, w, fw, mu, it, _ = state
-        H = _blocks(alm, Q, w, fw)
+        Q, tc, w, fw, H, mu, it, _, stale = state
+        # The blocks are the costly part of a step; they change slowly once w has settled, so they are
+        # rebuilt only every `refresh` steps or after a rejected step (the gradient is always exact).
+        H = jax.lax.cond(stale, lambda: _blocks(alm, Q, w, fw), lambda: H)
         g = _gradient(alm, Q, w, fw, targets)
         # Jacobi-scaled solve (rotations in rad, translations and weights in mm-like units differ by
         # orders of magnitude). mu is the damping in the scaled space; its floor of 1e-6 keeps float32
@@ -479,33 +482,44 @@ def _fit(alm: ALM, targets, max_iters: int, rtol: float):
         fn = _forward(alm, Qn, tn, wn, targets)
         ok = fn.energy < fw.energy
         pick = lambda new, old: jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)
-        small = jnp.logical_and(ok, fw.energy - fn.energy <= rtol * fw.energy)
+        moved = jnp.max(jnp.abs(fn.X - fw.X))
+        small = jnp.logical_and(ok, jnp.logical_or(fw.energy - fn.energy <= rtol * fw.energy, moved <= xtol_mm))
         mu = jnp.where(ok, jnp.maximum(mu * 0.1, _MU_MIN), mu * 10.0)
-        return (*pick((Qn, tn, wn, fn), (Q, tc, w, fw)), mu, it + 1, small)
+        stale = jnp.logical_or(jnp.logical_not(ok), (it + 1) % refresh == 0)
+        return (*pick((Qn, tn, wn, fn), (Q, tc, w, fw)), H, mu, it + 1, small, stale)
 
-    state = (Q, tc, w, fw, jnp.asarray(_MU_MIN, targets.dtype), jnp.asarray(0), jnp.asarray(False))
-    Q, tc, w, fwf, _, it, _ = jax.lax.while_loop(cond, body, state)
+    state = (Q, tc, w, fw, H0, jnp.asarray(_MU_MIN, targets.dtype), jnp.asarray(0), jnp.asarray(False),
+             jnp.asarray(False))
+    Q, tc, w, fwf, _, _, it, _, _ = jax.lax.while_loop(cond, body, state)
     params = ALMParams(Q, tc - jnp.einsum("pij,pj->pi", Q, alm.centre), w)
     return ALMFit(params, fwf.energy, fw.energy, it)
 
 
-_fit_one = jax.jit(_fit, static_argnames=("max_iters",))
-_fit_batch = jax.jit(jax.vmap(_fit, in_axes=(None, 0, None, None)), static_argnames=("max_iters",))
+_fit_one = jax.jit(_fit, static_argnames=("max_iters", "refresh"))
+_fit_batch = jax.jit(jax.vmap(_fit, in_axes=(None, 0, None, None, None, None)), static_argnames=("max_iters", "refresh"))
 
 
 def fit_alm(alm: ALM, patch_targets: Float[Array, "*B P Kp 3"], *, max_iters: int = 20,
-            rtol: float = 1e-6) -> ALMFit:
+            rtol: float = 1e-6, xtol_mm: float = 1e-3, refresh: int = 10) -> ALMFit:
     """Fit the ALM to patch targets ``(P, Kp, 3)`` or a batch ``(B, P, Kp, 3)`` mm (the evaluated target
     patch blendshapes of step 1). Levenberg-Marquardt (module docstring) for at most ``max_iters``
-    steps, stopping when an accepted step lowers E_ALM by at most ``rtol`` of it. Returns an
-    :class:`ALMFit` (leading batch axis for batched input); :func:`stitch` turns its params into one
-    mesh."""
+    steps (thesis 20), stopping when an accepted step lowers E_ALM by at most ``rtol`` of it (thesis
+    1e-6) or moves no patch vertex by more than ``xtol_mm`` (a parameter tolerance in the units that
+    matter: in float32 the energy's tail of 1e-4..1e-6 relative decreases comes from weights of
+    shapes that barely move a patch, so it changes the stitched mesh by far less than 1e-3 mm; pass
+    0 for the thesis rule alone). ``refresh``: rebuild the patch blocks every ``refresh`` steps (and
+    after a rejected step); the gradient is exact at every step. Returns an :class:`ALMFit`
+    (leading batch axis for batched input); :func:`stitch` turns its params into one mesh."""
     Y = jnp.asarray(patch_targets, jnp.float32)
     want = tuple(alm.rest.shape)
     if Y.shape[-3:] != want or Y.ndim not in (3, 4):
         raise ValueError(f"patch_targets must be (P, Kp, 3) = {want} or (B, P, Kp, 3), got {Y.shape}")
     if not isinstance(max_iters, numbers.Integral) or isinstance(max_iters, bool) or max_iters < 1:
         raise ValueError(f"max_iters must be an int >= 1, got {max_iters!r}")
+    if not isinstance(refresh, numbers.Integral) or isinstance(refresh, bool) or refresh < 1:
+        raise ValueError(f"refresh must be an int >= 1, got {refresh!r}")
+    if not isinstance(xtol_mm, numbers.Real) or not xtol_mm >= 0:
+        raise ValueError(f"xtol_mm must be a number >= 0, got {xtol_mm!r}")
     if not isinstance(rtol, numbers.Real) or not 0 <= rtol < 1:
         raise ValueError(f"rtol must be in [0, 1), got {rtol!r}")
     if not isinstance(Y, jax.core.Tracer):
@@ -514,7 +528,7 @@ def fit_alm(alm: ALM, patch_targets: Float[Array, "*B P Kp 3"], *, max_iters: in
             raise ValueError(f"patch_targets contain NaN/inf (first at {tuple(np.argwhere(bad)[0])})")
     Y = Y * alm.layout.mask[..., None]
     fn = _fit_batch if Y.ndim == 4 else _fit_one
-    return fn(alm, Y, int(max_iters), float(rtol))
+    return fn(alm, Y, int(max_iters), float(rtol), float(xtol_mm), int(refresh))
 
 
 @partial(jax.jit, static_argnames=("mode",))
