@@ -371,7 +371,11 @@ def init_alm(alm: ALM, targets: Float[Array, "P Kp 3"]) -> ALMParams:
     local = _rotate(jnp.swapaxes(Q, -1, -2), targets - tc[:, None]) - alm.rest
     rhs = _contract(alm.basis, local * m[..., None])
     K = alm.basis.shape[-1]
-    w = jnp.linalg.solve(alm.gram + (alm.lam[3] / alm.lam[0] + 1e-6) * jnp.eye(K), rhs[..., None])[..., 0]
+    # A patch's deformation columns are often nearly dependent (shapes that barely move it), so the
+    # plain least-squares weights blow up along them (hundreds, in float32); a ridge of 1e-4 of the
+    # mean eigenvalue keeps the start sensible, and LM then minimises the real energy from there.
+    ridge = jnp.maximum(alm.lam[3] / alm.lam[0], 1e-4 * jnp.trace(alm.gram, axis1=-2, axis2=-1) / K)
+    w = jnp.linalg.solve(alm.gram + ridge[:, None, None] * jnp.eye(K), rhs[..., None])[..., 0]
     return ALMParams(Q, tc - jnp.einsum("pij,pj->pi", Q, alm.centre), w)
 
 

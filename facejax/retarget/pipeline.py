@@ -74,7 +74,8 @@ def synthfaces_skull(ident: dict, topology) -> tuple[np.ndarray, np.ndarray]:
 
 
 def prepare(source_shapes: Float[Array, "N V 3"], target_shapes: Float[Array, "N V 3"], faces: Int[Array, "F 3"], *,
-            skull: tuple | None = None, layout: PatchLayout | None = None, n_patches: int = 400,
+            skull: tuple | None = None, layout: PatchLayout | None = None, uv: Float[Array, "V 2"] | None = None,
+            n_patches: int = 400,
             overlap_rings: int = 6, layout_seed: int = 0, gamma=None, lam_fit: float = 1.0, lam_reg: float = 35.0,
             lam_o: float = 100.0, alm_weights: dict | None = None) -> Retargeter:
     """Set up the retarget of a source character onto a target character with shared topology.
@@ -83,7 +84,9 @@ def prepare(source_shapes: Float[Array, "N V 3"], target_shapes: Float[Array, "N
     stabilised, canonical frame); ``faces (F, 3)``; ``skull``: the target's skull mesh ``(verts,
     faces)`` fixed in the canonical frame (None: no ALM, only the local retarget is available; for
     SynthFaceDB use :func:`synthfaces_skull`); ``layout``: a patch layout to reuse (default: built on
-    the target neutral with ``n_patches``, ``overlap_rings`` and ``layout_seed``); ``gamma``:
+    the target neutral with ``n_patches``, ``overlap_rings`` and ``layout_seed``, with seeds sampled
+    in UV space when the shared ``uv (V, 2)`` is given, as R-2 prefers; on a UV grid that also
+    balances the patches' vertex counts, which the padded per-patch arrays reward); ``gamma``:
     preference weights ((N-1,) or (P, N-1) in [0, 1]); ``lam_*``: Eq. 4.10 weights (thesis 1, 35,
     100); ``alm_weights``: keyword arguments for :func:`facejax.retarget.alm.build_alm` (``lam_d``,
     ``lam_a1``, ``lam_o``, ``lam_w``, ``max_thickness_mm``). Host work, seconds at 95k vertices."""
@@ -97,7 +100,8 @@ def prepare(source_shapes: Float[Array, "N V 3"], target_shapes: Float[Array, "N
         raise ValueError(f"source and target have {S.shape[1]} and {T.shape[1]} vertices; prepare needs shared "
                          "topology (build the models yourself with patches.transfer_patch_layout otherwise)")
     if layout is None:
-        layout = _patches.build_patch_layout(T[0], faces, n_patches, overlap_rings, seed=layout_seed)
+        layout = _patches.build_patch_layout(T[0], faces, n_patches, overlap_rings, seed=layout_seed,
+                                             method="sample" if uv is None else "uv", uv=uv)
     src = _pf.build_patch_blendshape_model(S, layout)
     tgt = _pf.build_patch_blendshape_model(T, layout)
     system = _pf.prepare_fit(src, gamma, lam_fit=lam_fit, lam_reg=lam_reg, lam_o=lam_o)
@@ -107,7 +111,7 @@ def prepare(source_shapes: Float[Array, "N V 3"], target_shapes: Float[Array, "N
 
 def retarget(rt: Retargeter, X_src: Float[Array, "V 3"] | Float[Array, "T V 3"], *, global_strength: float = 1.0,
              patch_strength: Float[Array, "P"] | None = None, kappa: Float[Array, "P"] | None = None,
-             use_alm: bool = True, max_iters: int = 20, rtol: float = 1e-6, stitch: str = "ring",
+             use_alm: bool = True, max_iters: int = 20, rtol: float = 1e-6, xtol_mm: float = 1e-3, stitch: str = "ring",
              batch_size: int = 16, progress: bool = False, **fit_kwargs) -> Float[Array, "*T V 3"]:
     """Retarget one source frame (V, 3) or a sequence (T, V, 3) mm; returns target frames of the same
     leading shape in the target's canonical frame (the source's head motion is not applied).
@@ -116,7 +120,7 @@ def retarget(rt: Retargeter, X_src: Float[Array, "V 3"] | Float[Array, "T V 3"],
     ``patch_strength`` s_p (P,) (e.g. :func:`facejax.retarget.controls.strength_from_texture`),
     ``kappa`` (P,) (:func:`facejax.retarget.controls.calibrate_strength_map`); gamma is fixed in
     :func:`prepare`. ``use_alm``: fit the ALM (needs a skull) or only blend the target patches;
-    ``max_iters`` / ``rtol``: ALM stopping rule; ``stitch``: ``"ring"`` or ``"uniform"``;
+    ``max_iters`` / ``rtol`` / ``xtol_mm``: ALM stopping rule (:func:`facejax.retarget.alm.fit_alm`); ``stitch``: ``"ring"`` or ``"uniform"``;
     ``batch_size``: frames per batched patch fit; ``fit_kwargs``: ``n_alt``, ``rigid_weights``,
     ``solver`` of the patch fit."""
     X = jnp.asarray(X_src, jnp.float32)
@@ -141,14 +145,18 @@ def retarget(rt: Retargeter, X_src: Float[Array, "V 3"] | Float[Array, "T V 3"],
     out = []
     starts = range(0, X.shape[0], batch_size)
     for s in tqdm(starts, desc="retarget", disable=not progress, unit="batch"):
-        fit = _pf.fit_patch_blendshapes(rt.source, X[s:s + batch_size], system=rt.system, **fit_kwargs)
-        alpha_t = _pf.transfer_coefficients(fit.alpha, **controls)
+        chunk = X[s:s + batch_size]
+        n = chunk.shape[0]
+        if X.shape[0] > batch_size and n < batch_size:   # pad the last batch: one compiled shape per sequence
+            chunk = jnp.concatenate([chunk, jnp.broadcast_to(chunk[-1:], (batch_size - n,) + chunk.shape[1:])])
+        fit = _pf.fit_patch_blendshapes(rt.source, chunk, system=rt.system, **fit_kwargs)
+        alpha_t = _pf.transfer_coefficients(fit.alpha, **controls)[:n]
         if not use_alm:
             out.append(_pf._blend_target(rt.target, alpha_t, stitch))
             continue
         for a in alpha_t:
             Y = _pf.evaluate_patches(rt.target, a)
-            res = _alm.fit_alm(rt.alm, Y, max_iters=max_iters, rtol=rtol)
+            res = _alm.fit_alm(rt.alm, Y, max_iters=max_iters, rtol=rtol, xtol_mm=xtol_mm)
             out.append(_alm.stitch(rt.alm, res.params, stitch)[None])
     result = jnp.concatenate(out)
     return result[0] if single else result
