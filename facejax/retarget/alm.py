@@ -23,13 +23,19 @@ Fit (Eq. 4.12 plus [Wu16]'s terms, squares restored, sums over (patch, vertex) p
 The overlap term is evaluated through the identity ``sum_{p<q} |a_p - a_q|^2 = n sum_p |a_p - a|^2``
 (``a`` the mean of the ``n`` values), so it costs one scatter-mean per evaluation.
 
-Solver (R-8). Levenberg-Marquardt with rotations updated on SO(3) (``Q <- exp([dw]x) Q``). The data,
-anatomy and ridge terms are block diagonal (one 6+K block per patch, assembled from per-vertex
-Jacobians); only the overlap term couples patches. Each damped step is solved by conjugate gradients
-preconditioned with the patch blocks (plus the overlap term's own diagonal blocks): with the thesis
-weights the coupling is weak (``lam_o (|P(v)| - 1)`` against ``lam_d + lam_a1``), so a few CG steps
-reach the step. Initialisation: Kabsch of ``U_p`` onto ``Y_p`` and the linear least-squares ``w_p``.
-Everything is pure JAX with fixed shapes, so :func:`fit_alm` is jitted and vmapped over frames.
+Solver (R-8). Levenberg-Marquardt with rotations updated on SO(3) (``Q <- exp([dw]x) Q``) and an
+exact gradient. The data, anatomy and ridge terms are block diagonal (one 6+K block per patch); only
+the overlap term couples patches, and weakly (``lam_o (|P(v)| - 1)`` against ``lam_d + lam_a1``), so
+each step solves the patch blocks alone with the overlap term's own diagonal blocks folded in (a
+block-Jacobi Gauss-Newton step). The data and overlap parts of the blocks come from per-patch moments
+precomputed with the model, so their cost does not grow with the patch size; the anatomy part is
+summed over the entries. Blocks are rebuilt only every few steps and after a rejected one (they
+change slowly; the gradient does not need them). Initialisation: Kabsch of ``U_p`` onto ``Y_p`` and
+ridge-stabilised least-squares ``w_p``. Stopping: at most ``max_iters`` steps (thesis 20), a relative
+energy decrease below ``rtol`` (thesis 1e-6) or a step that moves no patch vertex by more than
+``xtol_mm``. Everything is pure JAX with fixed shapes, so :func:`fit_alm` is jitted (and vmappable
+over frames, though at 95k vertices the fit is memory-bound and frame-by-frame is as fast).
+Measured on SynthFaceDB: 2-6 steps; the result is within 0.003 mm of 20-40 steps.
 
 Stitching (R-9): the ring fall-off average of :func:`facejax.retarget.patches.blend`.
 """

@@ -177,3 +177,21 @@ def test_bad_input(data):
         am.skull_rays(T[:2], top.faces, skull[0], skull[1] + len(skull[0]))
     with pytest.raises(ValueError, match="mode"):
         am.stitch(alm, am.init_alm(alm, jnp.asarray(Y)), "median")
+
+
+def test_stopping_rules_agree(data):
+    """The default rule (relative decrease or a 1e-3 mm step) stops earlier than the thesis rule alone
+    and lands within 0.01 mm of it."""
+    alm, lay, tgt = data["alm"], data["lay"], data["tgt"]
+    coeffs = np.zeros((lay.n_patches, N_RIG - 1), np.float32)
+    coeffs[:, [1, 4, 8]] = [0.7, 0.3, 0.5]
+    coeffs += np.random.default_rng(4).normal(0, 0.08, coeffs.shape).astype(np.float32)
+    Y = pf.evaluate_patches(tgt, coeffs)
+    quick = am.fit_alm(alm, Y)
+    thesis = am.fit_alm(alm, Y, xtol_mm=0.0)
+    assert int(quick.iterations) <= int(thesis.iterations)
+    assert np.abs(np.asarray(am.stitch(alm, quick.params)) - np.asarray(am.stitch(alm, thesis.params))).max() < 0.01
+    with pytest.raises(ValueError, match="xtol_mm"):
+        am.fit_alm(alm, Y, xtol_mm=-1.0)
+    with pytest.raises(ValueError, match="refresh"):
+        am.fit_alm(alm, Y, refresh=0)
