@@ -14,7 +14,9 @@ source frames to target frames:
 Without the ALM (``use_alm=False``) step 3 is the ring-weighted blend of the target patches
 ("local-only" retarget, the thesis's λ_O ablation).
 
-Example (5k vertices, 60 patches; a target shape comes back from the matching source shape)::
+Example (5k vertices, 60 patches; a source model shape maps close to the matching target shape,
+not exactly: the thesis weights lam_reg = 35, lam_o = 100 regularise the fit; lam_reg=0 makes it
+exact)::
 
     import jax, jax.numpy as jnp, numpy as np
     from facejax.data import synthfaces as sf
@@ -26,7 +28,8 @@ Example (5k vertices, 60 patches; a target shape comes back from the matching so
     skull = pipeline.synthfaces_skull(jax.tree.map(lambda a: a[1], ids), top)
     rt = pipeline.prepare(shapes[0], shapes[1], top.faces, skull=skull, n_patches=60, overlap_rings=3)
     out = pipeline.retarget(rt, shapes[0, 2])                               # smile -> (V, 3)
-    print(float(np.abs(np.asarray(out) - shapes[1, 2]).max()) < 0.1)        # True
+    err = np.linalg.norm(np.asarray(out) - shapes[1, 2], axis=1)
+    print(err.mean() < 0.1, err.max() < 1.5)                                # True True
 """
 
 from __future__ import annotations
