@@ -1,7 +1,7 @@
 """Figure of a retargeting patch layout (spec 05 §2.1): cores coloured so neighbours differ, and the
 overlap coverage |P(v)|, on a SynthFaceDB neutral.
 
-    python experiments/patch_layout.py --resolution 95k --patches 400 --rings 6 --out docs/images
+    python -m experiments.patch_layout --resolution 95k --patches 400 --rings 6 --out docs/images
 
 Writes ``patch_layout.png`` (front and three-quarter views of the cores, then of the coverage) and
 prints the layout's statistics (patches, core and patch sizes, coverage), which it also writes to
