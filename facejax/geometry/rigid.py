@@ -21,6 +21,7 @@ import optimistix as optx
 from jaxtyping import Array, Float
 
 __all__ = ["kabsch", "umeyama", "irls_weight", "apply", "compose", "invert", "rotation_angle", "rotvec_to_matrix",
+           "skew", "vee_cross",
            "robust_rigid", "check_correspondences", "check_rigid", "LOSSES"]
 
 LOSSES = ("huber", "geman_mcclure")
@@ -188,6 +189,19 @@ def rotation_angle(R: Float[Array, "... 3 3"]) -> Float[Array, "..."]:
     return jnp.arctan2(sin, cos)
 
 
+def skew(a: Float[Array, "... 3"]) -> Float[Array, "... 3 3"]:
+    """Cross-product matrices [a]x (..., 3, 3) of vectors (..., 3): ``skew(a) @ b == cross(a, b)``."""
+    z = jnp.zeros_like(a[..., 0])
+    return jnp.stack([jnp.stack([z, -a[..., 2], a[..., 1]], -1), jnp.stack([a[..., 2], z, -a[..., 0]], -1),
+                      jnp.stack([-a[..., 1], a[..., 0], z], -1)], -2)
+
+
+def vee_cross(W: Float[Array, "... 3 3"]) -> Float[Array, "... 3"]:
+    """``sum_k a_k x b_k`` from ``W = sum_k a_k b_k^T`` (..., 3, 3): the cross-product part of a sum of
+    outer products, so sums of cross products can be taken from accumulated moments."""
+    return jnp.stack([W[..., 1, 2] - W[..., 2, 1], W[..., 2, 0] - W[..., 0, 2], W[..., 0, 1] - W[..., 1, 0]], -1)
+
+
 def rotvec_to_matrix(rotvec: Float[Array, "... 3"]) -> Float[Array, "... 3 3"]:
     """Rodrigues' formula: axis-angle vectors (..., 3) (angle = norm, radians) to rotations (..., 3, 3).
     Smooth at zero (Taylor series there), so it can be differentiated at the identity."""
@@ -200,10 +214,7 @@ def rotvec_to_matrix(rotvec: Float[Array, "... 3"]) -> Float[Array, "... 3 3"]:
     th = jnp.sqrt(th2s)
     a = jnp.where(small, 1.0 - th2 / 6.0, jnp.sin(th) / th)
     b = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / th2s)
-    z = jnp.zeros_like(r[..., 0])
-    k = jnp.stack([jnp.stack([z, -r[..., 2], r[..., 1]], -1),
-                   jnp.stack([r[..., 2], z, -r[..., 0]], -1),
-                   jnp.stack([-r[..., 1], r[..., 0], z], -1)], -2)
+    k = skew(r)
     return jnp.eye(3, dtype=k.dtype) + a * k + b * (k @ k)
 
 

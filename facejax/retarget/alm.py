@@ -354,11 +354,7 @@ def evaluate_alm(alm: ALM, params: ALMParams) -> Float[Array, "P Kp 3"]:
 
 def _vertex_mean(alm: ALM, X):
     """Mean over P(v) of the patch values of every vertex, gathered back to (P, Kp, 3)."""
-    lay = alm.layout
-    V = lay.core.shape[0]
-    s = jnp.zeros((V, 3), X.dtype).at[lay.index.reshape(-1)].add((X * lay.mask[..., None]).reshape(-1, 3))
-    cnt = jnp.zeros((V,), X.dtype).at[lay.index.reshape(-1)].add(lay.mask.reshape(-1).astype(X.dtype))
-    return (s / jnp.maximum(cnt, 1.0)[:, None])[lay.index]
+    return _patches.blend(alm.layout, X, "uniform")[alm.layout.index]
 
 
 def alm_energy(alm: ALM, params: ALMParams, targets: Float[Array, "P Kp 3"]) -> Float[Array, ""]:
@@ -385,27 +381,6 @@ def init_alm(alm: ALM, targets: Float[Array, "P Kp 3"]) -> ALMParams:
     return ALMParams(Q, tc - jnp.einsum("pij,pj->pi", Q, alm.centre), w)
 
 
-def _skew(a):
-    """[a]x for a (..., 3): (..., 3, 3)."""
-    z = jnp.zeros_like(a[..., 0])
-    return jnp.stack([jnp.stack([z, -a[..., 2], a[..., 1]], -1), jnp.stack([a[..., 2], z, -a[..., 0]], -1),
-                      jnp.stack([-a[..., 1], a[..., 0], z], -1)], -2)
-
-
-def _vee(W):
-    """sum_k a_k x b_k from W = sum_k a_k b_k^T (..., 3, 3) -> (..., 3)."""
-    return jnp.stack([W[..., 1, 2] - W[..., 2, 1], W[..., 2, 0] - W[..., 0, 2], W[..., 0, 1] - W[..., 1, 0]], -1)
-
-
-def _so3_exp(v):
-    th2 = jnp.sum(v * v, -1)[..., None, None]
-    th = jnp.sqrt(th2 + 1e-30)
-    Kx = _skew(v)
-    a = jnp.where(th2 < 1e-12, 1.0 - th2 / 6.0, jnp.sin(th) / th)
-    b = jnp.where(th2 < 1e-12, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / (th2 + 1e-30))
-    return jnp.eye(3) + a * Kx + b * Kx @ Kx
-
-
 def _blocks(alm: ALM, Q, w, fw: _Forward):
     """The (6+K) x (6+K) Gauss-Newton block of every patch in the unknowns (dw, dt', dw_k) of
     ``X = exp([dw]x) Q (U - o + D w) + t' + dt'``. The data term and the overlap term's diagonal blocks
@@ -424,9 +399,9 @@ def _blocks(alm: ALM, Q, w, fw: _Forward):
           + jnp.einsum("pm,pn,pmnab->pab", w, w, mo.DD))                                # sum c y y^T
     YD = mo.UD + jnp.einsum("pm,pmnab->pnab", w, mo.DD)                                # sum c y D_l^T
     H_oo = Q @ (jnp.trace(Y2, axis1=-2, axis2=-1)[:, None, None] * eye - Y2) @ Qt
-    H_ot = _skew(jnp.einsum("pij,pj->pi", Q, sy))
+    H_ot = _rigid.skew(jnp.einsum("pij,pj->pi", Q, sy))
     H_tt = mo.s0[:, None, None] * eye
-    H_ow = jnp.einsum("pij,pmj->pim", Q, _vee(YD))
+    H_ow = jnp.einsum("pij,pmj->pim", Q, _rigid.vee_cross(YD))
     H_tw = jnp.einsum("pij,pmj->pim", Q, mo.sD)
     H_ww = jnp.trace(mo.DD, axis1=-2, axis2=-1) + alm.lam[3] * jnp.eye(K)
     # anatomy: residual X - A(w) with Jacobian [-[x]x, I, Q D - dA/dw], summed over V_A entries
@@ -435,7 +410,7 @@ def _blocks(alm: ALM, Q, w, fw: _Forward):
     _, nh, nlen, d = fw.anat
     G = _rotate_cols(Q, alm.basis) - _anatomy_jacobian(alm, nh, nlen, d)                     # (P, Kp, 3, K)
     P, Kp = a.shape
-    Jr = jnp.concatenate([-_skew(x), jnp.broadcast_to(eye, x.shape + (3,))], -1).reshape(P, Kp * 3, 6)
+    Jr = jnp.concatenate([-_rigid.skew(x), jnp.broadcast_to(eye, x.shape + (3,))], -1).reshape(P, Kp * 3, 6)
     aJr = jnp.swapaxes(Jr * jnp.repeat(a, 3, axis=1)[..., None], -1, -2)                # (P, 6, Kp 3)
     H_rr = jnp.matmul(aJr, Jr)
     H_rw = jnp.matmul(aJr, G.reshape(P, Kp * 3, K))
@@ -487,7 +462,7 @@ def _fit(alm: ALM, targets, max_iters: int, rtol: float, xtol_mm: float, refresh
         s = jax.lax.rsqrt(jnp.maximum(jnp.diagonal(H, axis1=-2, axis2=-1), 1e-20))
         Hs = H * s[:, :, None] * s[:, None, :] + mu * jnp.eye(H.shape[-1])
         delta = -s * jnp.linalg.solve(Hs, (s * g)[..., None])[..., 0]
-        Qn = jnp.einsum("pij,pjk->pik", _so3_exp(delta[:, :3]), Q)
+        Qn = jnp.einsum("pij,pjk->pik", _rigid.rotvec_to_matrix(delta[:, :3]), Q)
         tn, wn = tc + delta[:, 3:6], w + delta[:, 6:]
         fn = _forward(alm, Qn, tn, wn, targets)
         ok = fn.energy < fw.energy
@@ -510,7 +485,7 @@ _fit_batch = jax.jit(jax.vmap(_fit, in_axes=(None, 0, None, None, None, None)), 
 
 
 def fit_alm(alm: ALM, patch_targets: Float[Array, "*B P Kp 3"], *, max_iters: int = 20,
-            rtol: float = 1e-6, xtol_mm: float = 1e-3, refresh: int = 10) -> ALMFit:
+            rtol: float = 1e-6, xtol_mm: float = 1e-3, refresh: int = 10, check: bool = True) -> ALMFit:
     """Fit the ALM to patch targets ``(P, Kp, 3)`` or a batch ``(B, P, Kp, 3)`` mm (the evaluated target
     patch blendshapes of step 1). Levenberg-Marquardt (module docstring) for at most ``max_iters``
     steps (thesis 20), stopping when an accepted step lowers E_ALM by at most ``rtol`` of it (thesis
@@ -518,7 +493,9 @@ def fit_alm(alm: ALM, patch_targets: Float[Array, "*B P Kp 3"], *, max_iters: in
     matter: in float32 the energy's tail of 1e-4..1e-6 relative decreases comes from weights of
     shapes that barely move a patch, so it changes the stitched mesh by far less than 1e-3 mm; pass
     0 for the thesis rule alone). ``refresh``: rebuild the patch blocks every ``refresh`` steps (and
-    after a rejected step); the gradient is exact at every step. Returns an :class:`ALMFit`
+    after a rejected step); the gradient is exact at every step. ``check``: look for NaN/inf in the
+    targets on the host (a device-to-host copy; callers whose targets come from checked frames skip
+    it). Returns an :class:`ALMFit`
     (leading batch axis for batched input); :func:`stitch` turns its params into one mesh."""
     Y = jnp.asarray(patch_targets, jnp.float32)
     want = tuple(alm.rest.shape)
@@ -532,7 +509,7 @@ def fit_alm(alm: ALM, patch_targets: Float[Array, "*B P Kp 3"], *, max_iters: in
         raise ValueError(f"xtol_mm must be a number >= 0, got {xtol_mm!r}")
     if not isinstance(rtol, numbers.Real) or not 0 <= rtol < 1:
         raise ValueError(f"rtol must be in [0, 1), got {rtol!r}")
-    if not isinstance(Y, jax.core.Tracer):
+    if check and not isinstance(Y, jax.core.Tracer):
         bad = ~np.isfinite(np.asarray(Y)) & np.asarray(alm.layout.mask)[..., None]
         if bad.any():
             raise ValueError(f"patch_targets contain NaN/inf (first at {tuple(np.argwhere(bad)[0])})")

@@ -262,16 +262,6 @@ def prepare_fit(model: PatchModel, gamma=None, *, lam_fit: float = 1.0, lam_reg:
                           inv_dx=f32(sol[..., 4:].reshape(P, M, 3, 3)))
 
 
-def _skew(a):
-    z = jnp.zeros_like(a[0])
-    return jnp.array([[z, -a[2], a[1]], [a[2], z, -a[0]], [-a[1], a[0], z]])
-
-
-def _vee_cross(W):
-    """sum_k a_k x b_k from W = sum_k a_k b_k^T (3, 3), batched over leading axes."""
-    return jnp.stack([W[..., 1, 2] - W[..., 2, 1], W[..., 2, 0] - W[..., 0, 2], W[..., 0, 1] - W[..., 1, 0]], -1)
-
-
 def _rotation_from_cov(cov):
     """Proper rotation maximising tr(Q^T cov) (Kabsch on a cross-covariance sum x z^T)."""
     u, _, vt = jnp.linalg.svd(cov)
@@ -340,18 +330,18 @@ def _fit(model: PatchModel, system: PatchFitSystem, X, rigid_weights, n_alt: int
         # Q <- Q exp([w]x), t <- t + Q tau, dr = [Y]x w - tau - B Gamma d_alpha. Its normal equations
         # [[A, E], [E^T, F]] are solved through the Schur complement of the 6 rigid unknowns.
         s = Q.T @ tp
-        u = _vee_cross(jnp.einsum("pmab,ac->pmbc", C, Q)) - jnp.cross(d, s)    # sum_v delta x Y (P, M, 3)
+        u = _rigid.vee_cross(jnp.einsum("pmab,ac->pmbc", C, Q)) - jnp.cross(d, s)    # sum_v delta x Y (P, M, 3)
         E = jnp.concatenate([-lam_fit * gam[..., None] * u, lam_fit * gam[..., None] * d], -1)   # (P, M, 6)
-        AinvE = jnp.concatenate([-_vee_cross(jnp.einsum("pmab,ac->pmbc", Ch, Q)) + system.inv_dx @ s,
+        AinvE = jnp.concatenate([-_rigid.vee_cross(jnp.einsum("pmab,ac->pmbc", Ch, Q)) + system.inv_dx @ s,
                                  system.inv_d], -1)
         sY = Q.T @ (sx - n * tp)
         SYY = Q.T @ (Sxx - jnp.outer(sx, tp) - jnp.outer(tp, sx) + n * jnp.outer(tp, tp)) @ Q
-        H_wt = lam_fit * _skew(sY)
+        H_wt = lam_fit * _rigid.skew(sY)
         F = jnp.block([[lam_fit * (jnp.trace(SYY) * jnp.eye(3) - SYY), H_wt], [H_wt.T, lam_fit * n * jnp.eye(3)]])
         sz = sb + jnp.einsum("pm,pma->a", beta, d)
         SYZ = Q.T @ (Cxb + jnp.einsum("pm,pmab->ab", beta, C) - jnp.outer(tp, sz))
         # Rigid gradient: ~0 right after a Kabsch step, kept so this stays the full joint GN step.
-        g_rho = lam_fit * jnp.concatenate([_vee_cross(SYZ), sz - sY])
+        g_rho = lam_fit * jnp.concatenate([_rigid.vee_cross(SYZ), sz - sY])
         alpha_lin = alpha_step(Q, tp)             # A^-1 g_alpha = alpha - alpha_lin
         S = F - jnp.einsum("pmi,pmj->ij", E, AinvE)
         rho = jnp.linalg.solve(S, jnp.einsum("pmi,pm->i", E, alpha - alpha_lin) - g_rho)

@@ -159,7 +159,8 @@ def retarget(rt: Retargeter, X_src: Float[Array, "V 3"] | Float[Array, "T V 3"],
             continue
         for a in alpha_t:
             Y = _pf.evaluate_patches(rt.target, a)
-            res = _alm.fit_alm(rt.alm, Y, max_iters=max_iters, rtol=rtol, xtol_mm=xtol_mm)
+            # the frames were checked for NaN by the patch fit: no per-frame host copy of the targets
+            res = _alm.fit_alm(rt.alm, Y, max_iters=max_iters, rtol=rtol, xtol_mm=xtol_mm, check=False)
             out.append(_alm.stitch(rt.alm, res.params, stitch)[None])
     result = jnp.concatenate(out)
     return result[0] if single else result

@@ -120,7 +120,7 @@ def test_fit_reaches_a_stationary_point(data):
 
     def energy_at(params):
         def f(delta):
-            Q = jnp.einsum("pij,pjk->pik", jax.vmap(lambda v: jax.scipy.linalg.expm(am._skew(v)))(delta[:, :3]),
+            Q = jnp.einsum("pij,pjk->pik", jax.vmap(lambda v: jax.scipy.linalg.expm(rigid.skew(v)))(delta[:, :3]),
                            params.Q)
             return am.alm_energy(alm, am.ALMParams(Q, params.t + delta[:, 3:6], params.w + delta[:, 6:]), Y)
         return f
