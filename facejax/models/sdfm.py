@@ -42,7 +42,8 @@ __all__ = ["Config", "Output", "Normaliser", "Dataset", "init", "n_vertices", "e
            "encode_expression", "reparameterise", "decode", "apply", "kl_divergence", "loss", "make_loss_fn",
            "build_reference", "to_displacements", "from_displacements", "fit_blendweights", "build_dataset",
            "synthfaces_dataset", "batch", "make_sampler", "identity_code", "synthesize", "sample_identities",
-           "interpolate", "affine_blendweights", "expression_sweep", "retarget_blendweights", "retarget_frames"]
+           "interpolate", "affine_blendweights", "expression_sweep", "superimpose", "interpolate_expressions",
+           "edit_performance", "retarget_blendweights", "retarget_frames"]
 
 
 # ------------------------------------------------------------------------------------------------ config
@@ -568,6 +569,56 @@ def expression_sweep(params: dict, cfg: Config, norm: Normaliser, z_id: Float[Ar
     (W, V, 3) mm and albedo (W, V, 3) or None."""
     b = affine_blendweights(cfg, [expr_index], np.asarray(weights, np.float64)[:, None])
     return synthesize(params, cfg, norm, z_id, b)
+
+
+def superimpose(params: dict, cfg: Config, norm: Normaliser, z_id: Float[Array, "n_id"], expr_indices: Sequence[int],
+                weights: Sequence[float]):
+    """Several expressions at once on the neutral (Fig. 3.5b), ``b = (1 - sum w) e_0 + sum_k w_k e_{i_k}``:
+    vertices (V, 3) mm and albedo (V, 3) or None."""
+    b = affine_blendweights(cfg, expr_indices, np.asarray(weights, np.float64))
+    return synthesize(params, cfg, norm, z_id, b)
+
+
+def interpolate_expressions(params: dict, cfg: Config, norm: Normaliser, z_id: Float[Array, "n_id"],
+                            b_a: Float[Array, "nb"], b_b: Float[Array, "nb"], ts=np.linspace(0.0, 1.0, 11),
+                            track_vertex: int | None = None):
+    """Meshes along the straight blendweight path ``(1 - t) b_a + t b_b`` (Fig. 3.6): vertices (T, V, 3) mm,
+    albedo (T, V, 3) or None, and with ``track_vertex`` the trajectory (T, 3) mm of that vertex (the
+    decoder bends it even though the weights move on a line)."""
+    b_a, b_b = _check_last(b_a, cfg.n_blend, "b_a"), _check_last(b_b, cfg.n_blend, "b_b")
+    ts = jnp.asarray(ts, jnp.float32).reshape(-1)
+    verts, alb = synthesize(params, cfg, norm, z_id, (1.0 - ts)[:, None] * b_a + ts[:, None] * b_b)
+    if track_vertex is None:
+        return verts, alb, None
+    if not 0 <= int(track_vertex) < verts.shape[-2]:
+        raise ValueError(f"track_vertex must be in [0, {verts.shape[-2]}), got {track_vertex}")
+    return verts, alb, verts[:, int(track_vertex)]
+
+
+def edit_performance(b_sequence: Float[Array, "T nb"], keyframes: Sequence[int], expr_index: int, delta: float,
+                     falloff: int = 15) -> np.ndarray:
+    """Performance editing (thesis video: add a smile or a frown at key-frames): add ``delta`` to
+    expression ``expr_index``'s weight at each key-frame, fading to 0 over ``falloff`` frames on either
+    side with a raised cosine; the neutral weight absorbs the change so every frame stays affine
+    (sum b = 1). Overlapping edits take the strongest fade, not the sum, so nearby key-frames do not
+    stack. b_sequence (T, nb) -> (T, nb) float64."""
+    b = np.array(b_sequence, np.float64)
+    if b.ndim != 2 or not np.all(np.isfinite(b)):
+        raise ValueError(f"b_sequence must be a finite (T, nb) array, got shape {b.shape}")
+    T, nb = b.shape
+    if not 0 < int(expr_index) < nb:
+        raise ValueError(f"expr_index must be in [1, {nb}) (0 is the neutral), got {expr_index}")
+    keys = np.asarray(keyframes, int).reshape(-1)
+    if keys.size == 0 or np.any(keys < 0) or np.any(keys >= T):
+        raise ValueError(f"keyframes must be frame indices in [0, {T}), got {keys.tolist()}")
+    if falloff < 0:
+        raise ValueError(f"falloff must be >= 0 frames, got {falloff}")
+    dist = np.abs(np.arange(T)[:, None] - keys[None]).min(1).astype(np.float64)
+    fade = (dist == 0).astype(np.float64) if falloff == 0 else \
+        np.where(dist < falloff, 0.5 + 0.5 * np.cos(np.pi * dist / falloff), 0.0)
+    b[:, int(expr_index)] += delta * fade
+    b[:, 0] -= delta * fade
+    return b
 
 
 def retarget_blendweights(params: dict, cfg: Config, norm: Normaliser, target_neutral: Float[Array, "V 3"],

@@ -251,3 +251,35 @@ def test_bad_inputs_raise(params):
         sdfm.Config(n_id=0)
     with pytest.raises(ValueError, match="indices must be in"):
         sdfm.affine_blendweights(TINY, [24], [1.0])
+
+
+def test_superposition_interpolation_and_editing(params, data):
+    norm = data.normaliser
+    verts, alb = sdfm.from_displacements(norm, jnp.asarray(data.identity_inputs))
+    z = sdfm.identity_code(params, TINY, norm, verts[0], alb[0])
+    # superimpose == synthesize at the hand-built affine vector
+    b = np.eye(24)[0] * (1 - 0.7 - 0.4)
+    b[5] += 0.7
+    b[3] += 0.4
+    np.testing.assert_allclose(sdfm.superimpose(params, TINY, norm, z, [5, 3], [0.7, 0.4])[0],
+                               sdfm.synthesize(params, TINY, norm, z, b)[0], atol=1e-4)
+    # interpolation: end points are the two expressions, the tracked vertex is that vertex's path
+    ba, bb = np.eye(24)[2], np.eye(24)[9]
+    v, a, traj = sdfm.interpolate_expressions(params, TINY, norm, z, ba, bb, ts=np.linspace(0, 1, 5), track_vertex=17)
+    np.testing.assert_allclose(v[0], sdfm.synthesize(params, TINY, norm, z, ba)[0], atol=1e-4)
+    np.testing.assert_allclose(v[-1], sdfm.synthesize(params, TINY, norm, z, bb)[0], atol=1e-4)
+    np.testing.assert_array_equal(traj, v[:, 17])
+    with pytest.raises(ValueError, match="track_vertex"):
+        sdfm.interpolate_expressions(params, TINY, norm, z, ba, bb, track_vertex=V)
+    # editing: raised-cosine fade around the key-frames, sum b stays 1, nothing outside the fall-off moves
+    seq = np.tile(np.eye(24)[0], (40, 1))
+    out = sdfm.edit_performance(seq, [10, 30], 2, 0.5, falloff=4)
+    np.testing.assert_allclose(out.sum(1), 1.0)
+    np.testing.assert_allclose(out[[10, 30], 2], 0.5)
+    np.testing.assert_allclose(out[12, 2], 0.5 * (0.5 + 0.5 * np.cos(np.pi * 2 / 4)))
+    assert np.all(out[:7, 2] == 0) and np.all(out[14:27, 2] == 0)
+    np.testing.assert_array_equal(np.delete(out, [0, 2], axis=1), np.delete(seq, [0, 2], axis=1))
+    with pytest.raises(ValueError, match="expr_index"):
+        sdfm.edit_performance(seq, [3], 0, 0.5)
+    with pytest.raises(ValueError, match="keyframes"):
+        sdfm.edit_performance(seq, [40], 2, 0.5)
