@@ -81,6 +81,7 @@ class Config:
     code_steps: int = 300
     retarget_targets: int = 6
     landmark_steps: int = 2000
+    landmark_samples: int = 200
     sr_identities: int = 6
     sr_res: int = 256
     sr_factor: int = 4
@@ -93,7 +94,7 @@ PRESETS = {
     "quick": dict(database=sdb.DatabaseConfig(n_identities=36, n_validation=6, n_performance_subjects=4,
                                               n_sequences=8, frames=(60, 90)),
                   steps=300, dims=(8, 16), frame_stride=6, eval_frames=10, code_steps=50, retarget_targets=2,
-                  landmark_steps=200, sr_identities=3, sr_res=64, sr_steps=20),
+                  landmark_steps=200, landmark_samples=40, sr_identities=3, sr_res=64, sr_steps=20),
     "default": dict(),
 }
 
@@ -515,7 +516,51 @@ def run(cfg: Config, out: Path, *, progress: bool = True, reuse: bool = False) -
 
 def extra_sections(params, mcfg, data, cfg, frames, out, progress) -> dict:
     """(e) landmarks and (f) albedo super-resolution."""
-    return {}
+    return {"landmarks": section_landmarks(params, mcfg, data, cfg, frames, progress)}
+
+
+def _frontal_landmarks(db, subject: int, weights: np.ndarray, image_size: int = 512) -> np.ndarray:
+    """Exact iBUG-68 landmarks of ``subject`` at blendweights (T, 24) seen by the landmark network's
+    frontal camera (700 mm, no head motion, no detector noise): (T, 68, 2) pixels."""
+    from facejax.render import camera as cam_mod
+    ident = _ident(db, subject)
+    lm3 = jax.vmap(lambda b: sf.landmarks(ident, b, "ibug68"))(jnp.asarray(weights, jnp.float32))
+    cam = cam_mod.camera(image_size, image_size, eye=(0.0, 0.0, 700.0))
+    return np.asarray(jax.vmap(cam_mod.project, in_axes=(0, None))(lm3, cam)[0])
+
+
+def section_landmarks(params, mcfg, data: Data, cfg: Config, frames, progress: bool) -> dict:
+    """(e): a pooled landmark -> expression-code network over the training performance subjects (random
+    expression mixes and a dialogue performance each, with head-pose jitter), then the held-out
+    performances tracked from frontal landmarks, against the truth; beside it the SDFM driven by the
+    blendweights fitted to the true 3-D frame (an upper bound the landmarks have to approach) and the
+    subject's neutral (doing nothing)."""
+    from facejax.models import landmark_net as ln
+    db, norm = data.db, data.dataset.normaliser
+    subjects = sorted({s for _, s in data.heldout})
+    idents = jax.tree.map(lambda a: np.asarray(a)[np.asarray(subjects)], db.identities)
+    t0 = time.perf_counter()
+    ldata = ln.synthfaces_landmark_data(jax.random.PRNGKey(cfg.seed + 5), idents, jnp.asarray(db.uv), norm, mcfg,
+                                        cfg.landmark_samples, n_perf_frames=cfg.landmark_samples // 2)
+    lcfg = ln.Config()
+    params_l, res = ln.train_landmark_net(jax.random.PRNGKey(cfg.seed + 6), params, mcfg, ldata, lcfg,
+                                          steps=cfg.landmark_steps, progress=progress)
+    seconds = time.perf_counter() - t0
+    rows = {"landmark_tracking": [], "sdfm_fitted_weights": [], "neutral": []}
+    for s, _, w, X in frames:
+        shapes = np.asarray(db.verts[s], np.float64)
+        alb = np.asarray(db.albedo[s, 0], np.float32)
+        Y = np.asarray(ln.track_video(params, mcfg, norm, params_l, lcfg, shapes[0], _frontal_landmarks(db, s, w),
+                                      neutral_albedo=alb))
+        z = sdfm.identity_code(params, mcfg, norm, shapes[0], alb)
+        fitted = np.asarray(sdfm.synthesize(params, mcfg, norm, z,
+                                            np.stack([sdfm.fit_blendweights(shapes, x) for x in X]))[0])
+        for k, y in (("landmark_tracking", Y), ("sdfm_fitted_weights", fitted), ("neutral", shapes[0])):
+            rows[k].append(_err(np.broadcast_to(y, X.shape), X, data.face))
+    out = {k + "_face_mm": float(np.mean(v)) for k, v in rows.items()}
+    out.update(training_samples=int(ldata.b.shape[0]), steps=cfg.landmark_steps, seconds=seconds,
+               final_loss=res.history[-1]["loss"], subjects=len(subjects))
+    return out
 
 
 def main(argv=None) -> dict:

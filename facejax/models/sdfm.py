@@ -132,7 +132,8 @@ def n_vertices(params: dict, cfg: Config) -> int:
 # ------------------------------------------------------------------------------------------- validation
 
 def _check_finite(name: str, x) -> None:
-    if not isinstance(x, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(x))):
+    # numpy, not jnp: inside a jit trace a concrete (closed-over) array would give a traced jnp.all.
+    if not isinstance(x, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(x))):
         raise ValueError(f"{name} contains NaN or inf")
 
 
