@@ -1,6 +1,6 @@
 """SDFM training time on the embedded default database (issue 7): the validation curve against wall clock.
 
-    python -m benchmarks sdfm_training                 # 18,000 steps, ~25 min on 2 cores
+    python -m benchmarks sdfm_training                 # 30,000 steps, ~30 min on 2 cores
     python -m benchmarks sdfm_training --quick         # a small database, a few hundred steps
 
 The model is the thesis's (n_id 32, n_exp 256, XYZRGB, Adam 5e-4 at a constant rate, batch 32) on the
@@ -48,8 +48,8 @@ def main(argv=None) -> Path:
     args = ap.parse_args(argv)
     preset = ex.PRESETS["quick"] if args.quick else ex.PRESETS["default"]
     cfg = replace(ex.Config(**preset), schedule="constant", figures=False)
-    steps = args.steps or (200 if args.quick else 18000)
-    every = args.eval_every or (50 if args.quick else 500)
+    steps = args.steps or (200 if args.quick else 30000)
+    every = args.eval_every or (50 if args.quick else 1000)
     cfg = replace(cfg, steps=steps)
     data = ex.load_data(cfg, progress=False)
     mcfg = sdfm.Config()

@@ -54,6 +54,7 @@ from experiments.synthfaces_figures import face_region
 from facejax import train as _train
 from facejax.data import synthfaces as sf
 from facejax.data.synthfaces import database as sdb
+from facejax.data.synthfaces import layout as L
 from facejax.data.synthfaces.landmarks import landmark_uv
 from facejax.models import facewarehouse as _fw
 from facejax.models import pca as _pca
@@ -67,6 +68,8 @@ class Config:
     """One run. ``database``: a :class:`~facejax.data.synthfaces.database.DatabaseConfig` (None = the
     embedded default); ``steps`` / ``batch``: SDFM training (Adam ``lr``; ``schedule`` "cosine" decays to
     ``final_lr_frac`` [R: our choice for short CPU budgets], "constant" is the thesis's); ``dims``: latent sizes for (a); ``frame_stride``: training-frame subsampling;
+    ``mix``: the fraction of each batch made of synthetic identities (convex mixes of two training subjects, :func:`sdfm.make_sampler`);
+    ``pca_geometry_only``: (a)'s models are geometry-only like the PCA they are compared with;
     ``eval_frames``: held-out frames per subject in (b) / (c); ``code_steps``: Adam steps of the
     expression-code optimisation; ``landmark_*`` / ``sr_*``: sections (e) and (f)."""
     database: sdb.DatabaseConfig | None = None
@@ -77,15 +80,18 @@ class Config:
     final_lr_frac: float = 0.05
     dims: tuple = (4, 8, 16, 32, 64, 128)
     frame_stride: int = 10
+    mix: float = 0.5
+    pca_geometry_only: bool = True
     eval_frames: int = 10
     code_steps: int = 300
     retarget_targets: int = 6
     landmark_steps: int = 2000
     landmark_samples: int = 200
-    sr_identities: int = 6
-    sr_res: int = 256
+    sr_identities: int = 12
+    sr_res: int = 1024
     sr_factor: int = 4
-    sr_steps: int = 300
+    sr_steps: int = 500
+    sr_mesh: str | int = "50k"
     seed: int = 0
     figures: bool = True
 
@@ -94,7 +100,7 @@ PRESETS = {
     "quick": dict(database=sdb.DatabaseConfig(n_identities=36, n_validation=6, n_performance_subjects=4,
                                               n_sequences=8, frames=(60, 90)),
                   steps=300, dims=(8, 16), frame_stride=6, eval_frames=10, code_steps=50, retarget_targets=2,
-                  landmark_steps=200, landmark_samples=40, sr_identities=3, sr_res=64, sr_steps=20),
+                  landmark_steps=200, landmark_samples=40, sr_identities=3, sr_res=128, sr_steps=10, sr_mesh="5k"),
     "default": dict(),
 }
 
@@ -152,6 +158,14 @@ def load_data(cfg: Config, progress: bool = True) -> Data:
     return Data(db, train, val, ds, heldout, face_region(db.uv))
 
 
+def geometry_only(data: Data) -> Data:
+    """The same samples without albedo (for geometry-only models)."""
+    ds = data.dataset
+    geo = ds._replace(identity_inputs=ds.identity_inputs[..., :3], target=ds.target[..., :3],
+                      normaliser=ds.normaliser._replace(mean_albedo=None))
+    return replace(data, dataset=geo)
+
+
 def _err(a, b, mask=None) -> float:
     e = np.linalg.norm(np.asarray(a, np.float64) - np.asarray(b, np.float64), axis=-1)
     return float(e.mean() if mask is None else e[..., mask].mean())
@@ -177,7 +191,7 @@ def train_model(data: Data, mcfg: sdfm.Config, cfg: Config, *, progress: bool = 
         spent[0] += time.perf_counter() - t
         return {"val_mm": val, "train_seconds": time.perf_counter() - t0 - spent[0]}
     t0 = time.perf_counter()
-    res = _train.train(sdfm.make_loss_fn(mcfg), params, sdfm.make_sampler(ds, cfg.batch), tcfg,
+    res = _train.train(sdfm.make_loss_fn(mcfg), params, sdfm.make_sampler(ds, cfg.batch, cfg.mix), tcfg,
                        eval_fn=eval_fn if eval_every else None, progress=progress)
     return res.state.params, res.history, res.evals, time.perf_counter() - t0
 
@@ -339,10 +353,12 @@ def _panels(meshes, faces, albedos=None, size: int = 200) -> list:
 
 
 def figure_identities(params, mcfg, data: Data, out: Path, n: int = 6) -> None:
-    """Row 1: identities sampled from the prior N(0, I), neutral; row 2: the same identities smiling."""
+    """Row 1: identities sampled from a Gaussian fitted to the training identity codes, neutral; row 2:
+    the same identities smiling."""
     from facejax.render import preview
     norm = data.dataset.normaliser
-    z = sdfm.sample_identities(jax.random.PRNGKey(7), mcfg, n)
+    codes = sdfm.encode_identity(params, mcfg, jnp.asarray(data.dataset.identity_inputs))[0]
+    z = sdfm.sample_identities(jax.random.PRNGKey(7), mcfg, n, codes=codes)
     imgs = []
     for b in (np.eye(24)[0], np.eye(24)[sf.INDEX["smile"]]):
         v, a = sdfm.synthesize(params, mcfg, norm, z, jnp.broadcast_to(b, (n, 24)))
@@ -418,10 +434,12 @@ def report(res: dict) -> str:
     a = res["pca"]
     L = [f"# SDFM on SynthFaceDB ({res['vertices']} vertices, {a['training_identities']} training identities, "
          f"{res['training_samples']} training samples)", "",
-         f"Training: {res['config']['steps']} Adam steps per model, batch {res['config']['batch']}; main model "
-         f"n_id = 32, n_exp = 256 trained in {res['train_seconds']['32']:.0f} s (2 CPU cores).", "",
+         f"Training: {res['config']['steps']} Adam steps per model, batch {res['config']['batch']}, "
+         f"{100 * res['config']['mix']:.0f}% synthetic identities per batch; main model (XYZRGB, n_id = 32, "
+         f"n_exp = 256) trained in {res['train_seconds']['main']:.0f} s (2 CPU cores); its validation error over all "
+         f"24 expressions: {res['validation_all_expressions_mm']:.3f} mm.", "",
          f"## (a) held-out identities ({a['validation_identities']} neutrals; mean neutral alone: "
-         f"{a['mean_neutral_mm']:.3f} mm)", "",
+         f"{a['mean_neutral_mm']:.3f} mm; SDFMs {'geometry-only' if a['geometry_only'] else 'XYZRGB'})", "",
          "| latent size | PCA (mm) | SDFM (mm) | gain 1 - SDFM/PCA |", "|---|---|---|---|"]
     for r in a["table"]:
         nl = "-" if r.get("nonlinear_mm") is None else f"{r['nonlinear_mm']:.3f}"
@@ -452,10 +470,23 @@ def report(res: dict) -> str:
         L.append(f"| {e} linear | " + " | ".join(f"{x:.2f}" for x in s["linear"]) + " |")
     L += ["", "| pair at (1, 1) | SDFM (mm) | linear (mm) |", "|---|---|---|"]
     L += [f"| {k} | {v['sdfm_face_mm']:.3f} | {v['linear_face_mm']:.3f} |" for k, v in d["superposition"].items()]
-    for key, title in (("landmarks", "(e) landmark-driven capture"), ("albedo_sr", "(f) albedo super-resolution"),
-                       ("facewarehouse", "(g) FaceWarehouse protocol")):
-        if key in res:
-            L += ["", f"## {title}", "", "```", json.dumps(res[key], indent=1), "```"]
+    if "landmarks" in res:
+        e = res["landmarks"]
+        L += ["", f"## (e) landmark-driven capture (pooled network over {e['subjects']} subjects, "
+              f"{e['training_samples']} samples, {e['steps']} steps, {e['seconds']:.0f} s; the held-out frames of (b))",
+              "", "| method | face error (mm) |", "|---|---|",
+              f"| tracked from frontal 2-D landmarks | {e['landmark_tracking_face_mm']:.3f} |",
+              f"| SDFM with blendweights fitted to the true 3-D frame | {e['sdfm_fitted_weights_face_mm']:.3f} |",
+              f"| the subject's neutral (doing nothing) | {e['neutral_face_mm']:.3f} |"]
+    if "albedo_sr" in res:
+        f = res["albedo_sr"]
+        L += ["", f"## (f) albedo super-resolution ({f['low_res']} -> {f['high_res']}, {f['mesh_vertices']}-vertex "
+              f"mesh, {f['train_identities']} train / {f['test_identities']} held-out identities, {f['steps']} steps)",
+              "", "| method | texture PSNR (dB) | texture SSIM | face box PSNR (dB) | face box SSIM |",
+              "|---|---|---|---|---|"]
+        for k, v in f["scores"].items():
+            L.append(f"| {k.replace('_', ' ')} | {v['texture']['psnr_db']:.2f} | {v['texture']['ssim']:.4f} | "
+                     f"{v['face_box']['psnr_db']:.2f} | {v['face_box']['ssim']:.4f} |")
     return "\n".join(L) + "\n"
 
 
@@ -474,29 +505,34 @@ def _json(x):
 # ------------------------------------------------------------------------------------------------- main
 
 def run(cfg: Config, out: Path, *, progress: bool = True, reuse: bool = False) -> dict:
-    """Every SynthFaceDB section; trained parameters are kept in ``out/params_n_id<k>.pkl`` and, with
+    """Every SynthFaceDB section; trained parameters are kept in ``out/params_<model>.pkl`` and, with
     ``reuse``, loaded from there instead of retraining (same config assumed)."""
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     data = load_data(cfg, progress)
     res = {"config": _json(asdict(cfg)), "vertices": int(data.db.uv.shape[0]),
            "training_samples": int(data.dataset.b.shape[0]), "heldout": data.heldout, "train_seconds": {}}
-    models = {}
-    dims = sorted(set(cfg.dims) | {32})
-    for k in tqdm(dims, desc="training SDFMs", disable=not progress):
-        mcfg = sdfm.Config(n_id=k)
-        cache = out / f"params_n_id{k}.pkl"
+
+    def trained(name, mcfg, d):
+        cache = out / f"params_{name}.pkl"
         if reuse and cache.exists():
             params, hist, sec = pickle.loads(cache.read_bytes())
         else:
-            params, hist, _, sec = train_model(data, mcfg, cfg, progress=progress)
+            params, hist, _, sec = train_model(d, mcfg, cfg, progress=progress)
             cache.write_bytes(pickle.dumps((jax.device_get(params), hist, sec)))
-        models[k] = (params, mcfg)
-        res["train_seconds"][k] = sec
-        res.setdefault("final_loss", {})[k] = hist[-1]["loss"]
-    params, mcfg = models[32]
+        res["train_seconds"][name] = sec
+        res.setdefault("final_loss", {})[name] = hist[-1]["loss"]
+        return params, mcfg
+
+    # (a) compares identity models with PCA of the geometry, so its SDFMs are geometry-only by default.
+    pca_data = geometry_only(data) if cfg.pca_geometry_only else data
+    models = {k: trained(f"{'geo' if cfg.pca_geometry_only else 'xyzrgb'}_n_id{k}",
+                         sdfm.Config(n_id=k, albedo=not cfg.pca_geometry_only), pca_data)
+              for k in tqdm(cfg.dims, desc="training (a)'s SDFMs", disable=not progress)}
+    params, mcfg = trained("main", sdfm.Config(), data)
     res["validation_all_expressions_mm"] = validation_error(params, mcfg, data)
-    res["pca"] = section_pca({k: models[k] for k in cfg.dims}, data)
+    res["pca"] = section_pca(models, pca_data)
+    res["pca"]["geometry_only"] = cfg.pca_geometry_only
     frames = _heldout_frames(data, cfg)
     res["dynamic"] = section_dynamic(params, mcfg, data, cfg, frames)
     res["retarget"], strip = section_retarget(params, mcfg, data, cfg, frames)
@@ -516,7 +552,76 @@ def run(cfg: Config, out: Path, *, progress: bool = True, reuse: bool = False) -
 
 def extra_sections(params, mcfg, data, cfg, frames, out, progress) -> dict:
     """(e) landmarks and (f) albedo super-resolution."""
-    return {"landmarks": section_landmarks(params, mcfg, data, cfg, frames, progress)}
+    return {"landmarks": section_landmarks(params, mcfg, data, cfg, frames, progress),
+            "albedo_sr": section_albedo_sr(cfg, out, progress)}
+
+
+def _texel_box(res: int, fx=(-70.0, 70.0), fy=(-47.0, 61.0)) -> tuple[slice, slice]:
+    """Rows / columns of a res x res UV texture (row 0 = top) covering the face box ``fx`` x ``fy`` mm:
+    eyes, brows, lips and every freckle; the rest of the square is flat skin."""
+    (u0, v0), (u1, v1) = L.face_to_uv(fx[0], fy[0]), L.face_to_uv(fx[1], fy[1])
+    return slice(int((1 - v1) * res), int(np.ceil((1 - v0) * res))), slice(int(u0 * res), int(np.ceil(u1 * res)))
+
+
+def section_albedo_sr(cfg: Config, out: Path, progress: bool) -> dict:
+    """(f): albedo super-resolution on held-out SynthFaceDB identities. Inputs follow spec 3.2 [R]: the
+    per-vertex albedo of a ``sr_mesh`` grid mesh rasterised at sr_res / sr_factor and bilinearly upscaled
+    (A_up); targets: the generator's albedo at every texel of an sr_res texture. A narrow residual
+    generator (base 16, 2 downsamplings, 3 residual blocks, He init, zero last layer so it starts at
+    A_up) is trained on random 64-texel crops of the face box for ``sr_steps`` steps, once with L1 +
+    perceptual (random-weight VGG stand-in) and once with the WGAN-GP term added (2 critic scales, one
+    critic step per generator step, Adam betas (0.5, 0.999): spec 3.2's Pix2PixHD option). PSNR / SSIM
+    are over the chart mask, on the whole texture and on the face box."""
+    from facejax.models import albedo_sr as sr
+    from facejax.models import uv_texture as ut
+    top = sf.topology.grid_for(cfg.sr_mesh)
+    res, fac = cfg.sr_res, cfg.sr_factor
+    if cfg.sr_identities < 2:
+        raise ValueError(f"sr_identities must be >= 2 (training and held-out), got {cfg.sr_identities}")
+    n_tr = cfg.sr_identities - max(cfg.sr_identities // 3, 1)
+    t0 = time.perf_counter()
+    tr_up, tr_gt, mask = sr.synthfaces_sr_data(jax.random.PRNGKey(cfg.seed + 100), n_tr, res, fac, top.uv, top.faces)
+    te_up, te_gt, _ = sr.synthfaces_sr_data(jax.random.PRNGKey(cfg.seed + 200), cfg.sr_identities - n_tr, res, fac,
+                                            top.uv, top.faces)
+    scfg = sr.Config.tiny(base=16, n_down=2, n_res=3, n_scales=2, disc_base=16, betas=(0.5, 0.999), n_critic=1,
+                          weight_init="he", zero_output=True)
+    g0 = sr.generator_init(jax.random.PRNGKey(cfg.seed), scfg)
+    box = _texel_box(res)
+    crop = min(64, box[0].stop - box[0].start, box[1].stop - box[1].start) // 4 * 4   # a multiple of 2**n_down
+
+    def scores(pred):
+        return {name: {"psnr_db": float(np.mean([ut.psnr(p[sl], t[sl], mask[sl]) for p, t in zip(pred, te_gt)])),
+                       "ssim": float(np.mean([ut.ssim(p[sl], t[sl], mask[sl]) for p, t in zip(pred, te_gt)]))}
+                for name, sl in (("texture", (slice(None), slice(None))), ("face_box", box))}
+
+    preds, table = {"bilinear": te_up}, {"bilinear": scores(te_up)}
+    run_sr = jax.jit(sr.super_resolve, static_argnums=1)
+    for adv in (False, True):
+        g, _, _ = sr.train_sr(jax.random.PRNGKey(cfg.seed + 1), scfg, tr_up[:, box[0], box[1]],
+                              tr_gt[:, box[0], box[1]], mask[box], cfg.sr_steps, adversarial=adv, gen_params=g0,
+                              crop=crop, batch_size=2, progress=progress)
+        pred = np.concatenate([np.asarray(run_sr(g, scfg, jnp.asarray(te_up[i:i + 1]))) for i in range(len(te_up))])
+        name = "sr_l1_perceptual_adversarial" if adv else "sr_l1_perceptual"
+        preds[name], table[name] = pred, scores(pred)
+    if cfg.figures:
+        figure_albedo_sr(preds, te_gt, res, out)
+    return {"mesh_vertices": int(len(top.uv)), "low_res": res // fac, "high_res": res, "train_identities": n_tr,
+            "test_identities": int(len(te_up)), "steps": cfg.sr_steps, "seconds": time.perf_counter() - t0,
+            "scores": table}
+
+
+def figure_albedo_sr(preds: dict, truth: np.ndarray, res: int, out: Path, n: int = 2) -> None:
+    """Crops of the subject's left cheek (fx 22..52, fy -6..24 mm): bilinear | SR | SR + adversarial |
+    ground truth, for the first ``n`` held-out identities (sRGB)."""
+    from facejax.render import preview
+    rows, cols = _texel_box(res, (22.0, 52.0), (-6.0, 24.0))
+    tiles = []
+    for i in range(min(n, len(truth))):
+        for img in list(preds.values()) + [truth]:
+            tiles.append(np.kron(np.clip(img[i][rows, cols], 0, 1), np.ones((max(1, 256 // (rows.stop - rows.start)),) * 2 + (1,))))
+    h = min(t.shape[0] for t in tiles)
+    w = min(t.shape[1] for t in tiles)
+    _save(preview.grid_image([t[:h, :w] for t in tiles], min(n, len(truth)), len(preds) + 1), out / "albedo_sr.png")
 
 
 def _frontal_landmarks(db, subject: int, weights: np.ndarray, image_size: int = 512) -> np.ndarray:

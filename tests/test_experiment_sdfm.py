@@ -21,7 +21,8 @@ from models.test_facewarehouse import TESTERS, fake_identities  # noqa: E402
 
 TINY = ex.Config(database=sdb.DatabaseConfig(n_identities=10, n_validation=3, resolution=600,
                                              n_performance_subjects=3, n_sequences=6, frames=(20, 30)),
-                 steps=40, dims=(4,), frame_stride=5, eval_frames=3, code_steps=10, retarget_targets=1)
+                 steps=40, dims=(4,), frame_stride=5, eval_frames=3, code_steps=10, retarget_targets=1,
+                 landmark_steps=20, landmark_samples=8, sr_identities=2, sr_res=64, sr_steps=3, sr_mesh=600)
 
 
 @pytest.fixture(scope="module")
@@ -39,9 +40,14 @@ def test_outputs_written(run):
     res, out, _ = run
     assert json.loads((out / "results.json").read_text())["vertices"] == res["vertices"]
     md = (out / "results.md").read_text()
-    for head in ("(a) held-out identities", "(b) held-out performance frames", "(c) retargeting", "(d) extrapolation"):
+    for head in ("(a) held-out identities", "(b) held-out performance frames", "(c) retargeting", "(d) extrapolation",
+                 "(e) landmark-driven capture", "(f) albedo super-resolution"):
         assert head in md
-    for png in ("identities.png", "expression_strip.png", "retarget_strip.png", "pca.png", "extrapolation.png"):
+    sr = res["albedo_sr"]["scores"]
+    assert set(sr) == {"bilinear", "sr_l1_perceptual", "sr_l1_perceptual_adversarial"}
+    assert all(0 < v["face_box"]["ssim"] <= 1 and v["face_box"]["psnr_db"] > 10 for v in sr.values())
+    for png in ("identities.png", "expression_strip.png", "retarget_strip.png", "pca.png", "extrapolation.png",
+                "albedo_sr.png"):
         assert (out / png).stat().st_size > 1000
 
 

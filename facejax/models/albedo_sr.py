@@ -13,7 +13,7 @@ Params are nested dicts::
 
 Every function taking ``cfg`` is jittable with ``cfg`` static. Training (spec 3.2 [R]): Adam (lr 1e-4,
 betas (0, 0.9), see :func:`optimizers`), ``cfg.n_critic`` steps of :func:`critic_loss` per step of
-:func:`generator_loss`.
+:func:`generator_loss`; :func:`train_sr` runs that loop, on pairs from :func:`synthfaces_sr_data`.
 """
 
 from __future__ import annotations
@@ -24,8 +24,10 @@ from typing import Callable, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from jaxtyping import Array, Float
+from tqdm.auto import tqdm
 
 from facejax.nn import activations, conv, pool
 from facejax.nn import upsample as _upsample
@@ -33,7 +35,8 @@ from facejax.nn import upsample as _upsample
 __all__ = ["Config", "DiscOutput", "reflect_pad", "upsample", "generator_init", "generator_apply",
            "super_resolve", "discriminator_init", "discriminator_apply", "gradient_penalty", "critic_loss",
            "generator_loss", "l1_loss", "perceptual_loss", "vgg19_init", "vgg19_features", "make_features_fn",
-           "default_features_fn", "optimizers", "VGG_LAYERS"]
+           "default_features_fn", "optimizers", "VGG_LAYERS", "reconstruction_loss", "train_sr",
+           "synthfaces_sr_data"]
 
 
 # ------------------------------------------------------------------------------------------------ config
@@ -49,7 +52,11 @@ class Config:
     lambda_gp = 10, perceptual layer weights ``vgg_weights`` (1/32 ... 1). ``vgg_widths``: channels of
     the five VGG-19 stages (64, 128, 256, 512, 512 for real VGG-19 weights; smaller only for the random
     stand-in). Optimiser: Adam lr 1e-4, betas (0, 0.9), n_critic = 5. :meth:`tiny` is a cheap variant
-    for tests.
+    for tests. Generator init: ``weight_init`` "normal002" (Pix2PixHD's N(0, 0.02)) or "he" (He-normal,
+    std sqrt(2 / fan_in)) [R]: Pix2PixHD's init assumes the norm layers the thesis removes; without them
+    N(0, 0.02) shrinks the signal several-fold per conv (a base-16 generator's residual starts at ~6e-5)
+    and Adam barely moves it in a few hundred steps. ``zero_output``: zero the last conv, so training
+    starts from A' = A_up exactly.
     """
     base: int = 64
     n_down: int = 4
@@ -66,6 +73,8 @@ class Config:
     lr: float = 1e-4
     betas: tuple[float, float] = (0.0, 0.9)
     n_critic: int = 5
+    weight_init: str = "normal002"
+    zero_output: bool = False
 
     def __post_init__(self):
         for name in ("base", "n_down", "n_scales", "disc_base", "n_critic"):
@@ -81,6 +90,8 @@ class Config:
                              f"{self.vgg_widths} and {self.vgg_weights}")
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
+        if self.weight_init not in ("normal002", "he"):
+            raise ValueError(f"weight_init must be 'normal002' or 'he', got {self.weight_init!r}")
 
     @classmethod
     def tiny(cls, **overrides) -> "Config":
@@ -100,8 +111,12 @@ def _normal002(key, shape, fan_in, fan_out, dtype=jnp.float32):
     return 0.02 * jax.random.normal(key, shape, dtype)
 
 
-def _conv_init(key, cin: int, cout: int, k: int) -> dict:
-    return conv.init(key, cin, cout, k, w_init=_normal002)
+def _he(key, shape, fan_in, fan_out, dtype=jnp.float32):
+    return jnp.sqrt(2.0 / fan_in) * jax.random.normal(key, shape, dtype)
+
+
+def _conv_init(key, cin: int, cout: int, k: int, w_init=_normal002) -> dict:
+    return conv.init(key, cin, cout, k, w_init=w_init)
 
 
 # ----------------------------------------------------------------------------------------------- helpers
@@ -134,23 +149,26 @@ def _check_image(x, name: str, channels: int = 3) -> None:
 # --------------------------------------------------------------------------------------------- generator
 
 def generator_init(key, cfg: Config) -> dict:
-    """N(0, 0.02) conv weights and zero biases for ``G_Res`` (spec 2.7 item 3).
+    """Conv weights by ``cfg.weight_init`` (default N(0, 0.02)) and zero biases for ``G_Res`` (spec 2.7 item 3).
 
     inp: 7x7 3->base; down/k: 3x3 base 2^k -> base 2^(k+1); res/k/conv{1,2}: 3x3 at ``cfg.bottleneck``;
     up/k: transposed 3x3 halving channels (kernel (3, 3, in, out)); out: 7x7 base -> 3.
     """
+    w = _normal002 if cfg.weight_init == "normal002" else _he
     keys = iter(jax.random.split(key, 2 + 2 * cfg.n_down + 2 * cfg.n_res))
     c = cfg.base
-    params = {"inp": _conv_init(next(keys), 3, c, 7), "down": [], "res": [], "up": []}
+    params = {"inp": _conv_init(next(keys), 3, c, 7, w), "down": [], "res": [], "up": []}
     for _ in range(cfg.n_down):
-        params["down"].append(_conv_init(next(keys), c, 2 * c, 3))
+        params["down"].append(_conv_init(next(keys), c, 2 * c, 3, w))
         c *= 2
     for _ in range(cfg.n_res):
-        params["res"].append({"conv1": _conv_init(next(keys), c, c, 3), "conv2": _conv_init(next(keys), c, c, 3)})
+        params["res"].append({"conv1": _conv_init(next(keys), c, c, 3, w), "conv2": _conv_init(next(keys), c, c, 3, w)})
     for _ in range(cfg.n_down):
-        params["up"].append(conv.transpose_init(next(keys), c, c // 2, 3, w_init=_normal002))
+        params["up"].append(conv.transpose_init(next(keys), c, c // 2, 3, w_init=w))
         c //= 2
-    params["out"] = _conv_init(next(keys), c, 3, 7)
+    params["out"] = _conv_init(next(keys), c, 3, 7, w)
+    if cfg.zero_output:
+        params["out"] = jax.tree.map(jnp.zeros_like, params["out"])
     return params
 
 
@@ -418,3 +436,186 @@ def optimizers(cfg: Config) -> tuple[optax.GradientTransformation, optax.Gradien
     """(generator, critic) Adam optimisers, lr ``cfg.lr`` and betas ``cfg.betas`` (spec 3.2)."""
     b1, b2 = cfg.betas
     return optax.adam(cfg.lr, b1=b1, b2=b2), optax.adam(cfg.lr, b1=b1, b2=b2)
+
+
+# -------------------------------------------------------------------------------------------- training
+
+def reconstruction_loss(gen_params: dict, cfg: Config, a_up: Float[Array, "b h w 3"], real: Float[Array, "b h w 3"],
+                        features_fn: Callable[[Array], Sequence[Array]] | None = None,
+                        mask: Float[Array, "b h w 1"] | None = None) -> tuple[Array, dict]:
+    """:func:`generator_loss` without its adversarial term: ``lambda_1 L1 + lambda_perc perceptual``, with
+    the same masking, and no critic evaluated at all. Returns (loss, {"l1", "perceptual", "adv": 0})."""
+    _check_image(real, "real")
+    _check_mask(mask, real)
+    if features_fn is None:
+        features_fn = default_features_fn(cfg)
+    fake = super_resolve(gen_params, cfg, a_up)
+    l1 = l1_loss(fake, real, mask)
+    perc = (perceptual_loss(features_fn, _masked(fake, mask), _masked(real, mask), cfg.vgg_weights)
+            if cfg.lambda_perc else jnp.zeros(()))
+    return cfg.lambda_l1 * l1 + cfg.lambda_perc * perc, {"l1": l1, "perceptual": perc, "adv": jnp.zeros(())}
+
+
+@functools.lru_cache(maxsize=16)
+def _sr_steps(cfg: Config, features_fn: Callable, adversarial: bool):
+    """Jitted (generator step, critic step) for one setting; cached so repeated runs reuse compilations."""
+    opt_g, opt_d = optimizers(cfg)
+
+    def g_loss(g, d, a_up, real, mask):
+        if adversarial:
+            return generator_loss(g, cfg, d, a_up, real, features_fn, mask)
+        return reconstruction_loss(g, cfg, a_up, real, features_fn, mask)
+
+    @jax.jit
+    def gen_step(g, g_state, d, a_up, real, mask):
+        (loss, aux), grads = jax.value_and_grad(g_loss, has_aux=True)(g, d, a_up, real, mask)
+        updates, g_state = opt_g.update(grads, g_state, g)
+        return optax.apply_updates(g, updates), g_state, dict(aux, loss_g=loss)
+
+    @jax.jit
+    def critic_step(d, d_state, g, a_up, real, mask, key):
+        fake = super_resolve(g, cfg, a_up)
+        (loss, aux), grads = jax.value_and_grad(critic_loss, has_aux=True)(d, cfg, a_up, fake, real, key, mask)
+        updates, d_state = opt_d.update(grads, d_state, d)
+        return optax.apply_updates(d, updates), d_state, dict(aux, loss_d=loss)
+
+    return opt_g, opt_d, gen_step, critic_step
+
+
+def _batch_mask(mask, shape) -> np.ndarray | None:
+    # Accept one (H, W) / (H, W, 1) chart mask for all pairs, or per pair (N, H, W) / (N, H, W, 1).
+    if mask is None:
+        return None
+    m = np.asarray(mask, np.float32)
+    n, h, w = shape[:3]
+    if m.shape == (h, w, 1):
+        m = m[..., 0]
+    if m.shape == (h, w):
+        m = np.broadcast_to(m, (n, h, w))
+    if m.shape == (n, h, w):
+        m = m[..., None]
+    if m.shape != (n, h, w, 1):
+        raise ValueError(f"mask must be (H, W), (H, W, 1), (N, H, W) or (N, H, W, 1) for images {shape}, "
+                         f"got {np.shape(mask)}")
+    return m
+
+
+def train_sr(key, cfg: Config, a_up: Float[np.ndarray, "n h w 3"], target: Float[np.ndarray, "n h w 3"],
+             mask=None, steps: int = 1000, *, adversarial: bool = True, n_critic: int | None = None,
+             features_fn: Callable[[Array], Sequence[Array]] | None = None, batch_size: int = 2,
+             crop: int | None = None, gen_params: dict | None = None, disc_params: dict | None = None,
+             progress: bool = True) -> tuple[dict, dict | None, dict]:
+    """Train ``G_Res`` (and the critics) on pairs ``a_up`` -> ``target`` (N, H, W, 3) (spec 03 3.2).
+
+    Each of ``steps`` generator updates (Adam, :func:`optimizers`) minimises :func:`generator_loss` on a
+    random batch of ``batch_size`` pairs; with ``adversarial`` it is preceded by ``n_critic`` (default
+    ``cfg.n_critic``) WGAN-GP updates of the critics (:func:`critic_loss`), each on a fresh batch
+    (Gulrajani et al. 2017, Alg. 1). ``adversarial=False`` trains L1 + perceptual only
+    (:func:`reconstruction_loss`): no critic is created or evaluated and ``disc_params`` comes back None.
+    ``mask``: chart mask (H, W), (H, W, 1), (N, H, W) or (N, H, W, 1), 1 inside the charts (losses are
+    restricted to it).
+    ``crop``: train on random ``crop x crop`` windows (a multiple of 2**n_down; the generator is fully
+    convolutional), much cheaper than whole textures. ``gen_params`` / ``disc_params``: start from these
+    instead of fresh initialisations. ``features_fn``: the perceptual network (default
+    :func:`default_features_fn`, random weights).
+
+    Returns ``(gen_params, disc_params, history)``; history holds one entry per generator step of
+    "l1", "perceptual", "adv", "loss_g" and, when adversarial, the last critic step's "loss_d",
+    "wasserstein", "gp". Deterministic for a key. Raises FloatingPointError on a non-finite loss.
+    """
+    a_up, target = np.asarray(a_up, np.float32), np.asarray(target, np.float32)
+    if a_up.ndim != 4 or a_up.shape[-1] != 3 or target.shape != a_up.shape:
+        raise ValueError(f"a_up and target must both be (N, H, W, 3), got {a_up.shape} and {target.shape}")
+    if not (np.isfinite(a_up).all() and np.isfinite(target).all()):
+        raise ValueError("a_up and target must be finite (found NaN or inf)")
+    m = _batch_mask(mask, a_up.shape)
+    n, h, w = a_up.shape[:3]
+    n_critic = cfg.n_critic if n_critic is None else n_critic
+    if steps < 0 or batch_size < 1 or (adversarial and n_critic < 1):
+        raise ValueError(f"need steps >= 0, batch_size >= 1, n_critic >= 1; got {steps}, {batch_size}, {n_critic}")
+    size = 2 ** cfg.n_down
+    c = crop
+    if c is not None and (c < size or c % size or c > min(h, w)):
+        raise ValueError(f"crop must be a multiple of 2**n_down = {size} and <= {min(h, w)}, got {crop}")
+    if c is None and (h % size or w % size):
+        raise ValueError(f"image height and width must be multiples of 2**n_down = {size}, got {(h, w)}")
+    if features_fn is None:
+        features_fn = default_features_fn(cfg)
+    opt_g, opt_d, gen_step, critic_step = _sr_steps(cfg, features_fn, bool(adversarial))
+
+    k_gen, k_disc, k_loop = jax.random.split(key, 3)
+    g = generator_init(k_gen, cfg) if gen_params is None else gen_params
+    d = None
+    if adversarial:
+        d = discriminator_init(k_disc, cfg) if disc_params is None else disc_params
+    g_state = opt_g.init(g)
+    d_state = opt_d.init(d) if adversarial else None
+    # Host-side batch / crop draws (numpy indexing of host arrays), seeded from the key.
+    rng = np.random.default_rng(int(jax.random.randint(k_loop, (), 0, np.iinfo(np.int32).max)))
+
+    def sample():
+        idx = rng.integers(0, n, batch_size)
+        if c is None:
+            sl = [(i, slice(None), slice(None)) for i in idx]
+        else:
+            ys, xs = rng.integers(0, h - c + 1, batch_size), rng.integers(0, w - c + 1, batch_size)
+            sl = [(i, slice(y, y + c), slice(x, x + c)) for i, y, x in zip(idx, ys, xs)]
+        pick = lambda arr: None if arr is None else jnp.asarray(np.stack([arr[s] for s in sl]))   # noqa: E731
+        return pick(a_up), pick(target), pick(m)
+
+    history: dict[str, list[float]] = {}
+    bar = tqdm(range(steps), disable=not progress, desc="albedo SR" + (" (adv)" if adversarial else ""))
+    for step in bar:
+        aux = {}
+        if adversarial:
+            for j in range(n_critic):
+                k_gp = jax.random.fold_in(k_loop, step * n_critic + j)
+                d, d_state, aux_d = critic_step(d, d_state, g, *sample(), k_gp)
+            aux.update(aux_d)
+        g, g_state, aux_g = gen_step(g, g_state, d, *sample())
+        aux.update(aux_g)
+        for name, value in aux.items():
+            history.setdefault(name, []).append(float(value))
+        if not all(np.isfinite(history[k][-1]) for k in aux):
+            raise FloatingPointError(f"non-finite SR loss at generator step {step}: "
+                                     f"{ {k: history[k][-1] for k in aux} }")
+        if progress:
+            bar.set_postfix(l1=f"{history['l1'][-1]:.4f}")
+    return g, d, history
+
+
+def synthfaces_sr_data(key, n_identities: int, res_high: int, factor: int, uv: Float[np.ndarray, "V 2"],
+                       faces: np.ndarray, b: Float[Array, "24"] | None = None
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """SR training pairs from SynthFaceDB (spec 03 3.2 [R]: inputs built from the ground truth).
+
+    For each of ``n_identities`` identities drawn with ``key``: the per-vertex albedo at the mesh's
+    vertex ``uv`` (V, 2) (point samples of the continuous ground truth), rasterised over ``faces``
+    (F, 3) at ``res_high // factor`` and bilinearly upscaled by ``factor``
+    (:func:`facejax.models.uv_texture.low_res_input`) is ``A_up``; the albedo evaluated at the texels of
+    a ``res_high`` texture (:func:`facejax.data.synthfaces.albedo.albedo_texture`) is ``A_GT``.
+    ``b`` (24,): blendweights for every identity (neutral when None).
+
+    Returns ``(a_up, a_gt, mask)``: (N, res_high, res_high, 3) float32 each, and the chart mask
+    (res_high, res_high) float32 (1 where the UV triangles cover a high-resolution texel centre).
+    """
+    # Lazy imports: data is not a dependency of the model code proper, and uv_texture imports this module.
+    from facejax.data import synthfaces as sf
+    from facejax.data.synthfaces.albedo import albedo_texture
+    from facejax.models import uv_texture
+
+    if not isinstance(factor, int) or factor < 1 or not isinstance(res_high, int) or res_high % factor:
+        raise ValueError(f"res_high must be an int multiple of the int factor, got {res_high!r} and {factor!r}")
+    if n_identities < 1:
+        raise ValueError(f"n_identities must be >= 1, got {n_identities}")
+    uv = np.asarray(uv, np.float32)
+    idents = sf.sample_identities(key, n_identities)
+    per_vertex = jax.jit(sf.albedo)
+    a_up, a_gt = [], []
+    for i in range(n_identities):
+        ident = jax.tree.map(lambda a: a[i], idents)
+        a_up.append(uv_texture.low_res_input(np.asarray(per_vertex(ident, jnp.asarray(uv), b)), uv, faces,
+                                             res_high // factor, factor)[0])
+        a_gt.append(albedo_texture(ident, res_high, b))
+    _, mask = uv_texture.rasterise_uv(np.zeros((len(uv), 1), np.float32), uv, faces, res_high)
+    return np.stack(a_up), np.stack(a_gt), mask.astype(np.float32)

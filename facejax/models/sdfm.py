@@ -522,15 +522,39 @@ def batch(ds: Dataset, idx) -> dict:
             "albedo_mask": ds.albedo_mask[idx]}
 
 
-def make_sampler(ds: Dataset, batch_size: int):
+def make_sampler(ds: Dataset, batch_size: int, mix: float = 0.0):
     """``data(step, key) -> batch`` for :func:`facejax.train.train`: ``batch_size`` samples drawn
-    uniformly (with replacement) over all static and dynamic samples (spec 3.1 [R])."""
+    uniformly (with replacement) over all static and dynamic samples (spec 3.1 [R]).
+
+    ``mix`` in [0, 1): the fraction of each batch replaced by *synthetic identities* (Jiang et al.'s
+    augmentation, spec 4.1 [R]): two subjects a != b and alpha ~ U(0, 1), the neutral ``alpha x_a + (1 -
+    alpha) x_b`` and, for one static expression j, the target ``alpha T_a,j + (1 - alpha) T_b,j`` with
+    b = e_j. Normalisation is affine, so mixing normalised displacements is mixing the meshes. It
+    gives the identity encoder more than the S neutrals it would otherwise memorise."""
     n = ds.b.shape[0]
     if batch_size <= 0 or n == 0:
         raise ValueError(f"need batch_size > 0 and a non-empty dataset, got {batch_size} and {n} samples")
+    if not 0.0 <= mix < 1.0:
+        raise ValueError(f"mix must be in [0, 1), got {mix}")
+    S, nb = ds.identity_inputs.shape[0], ds.b.shape[1]
+    n_mix = int(round(mix * batch_size))
+    if n_mix and S < 2:
+        raise ValueError("identity mixing needs at least 2 subjects")
 
     def data(step, key):
-        return batch(ds, np.asarray(jax.random.randint(key, (batch_size,), 0, n)))
+        k_real, k_a, k_b, k_al, k_j = jax.random.split(key, 5)
+        out = batch(ds, np.asarray(jax.random.randint(k_real, (batch_size - n_mix,), 0, n)))
+        if not n_mix:
+            return out
+        a = np.asarray(jax.random.randint(k_a, (n_mix,), 0, S))
+        b = (a + np.asarray(jax.random.randint(k_b, (n_mix,), 1, S))) % S          # b != a
+        al = np.asarray(jax.random.uniform(k_al, (n_mix,)), np.float32)[:, None, None]
+        j = np.asarray(jax.random.randint(k_j, (n_mix,), 0, nb))
+        syn = {"x_id": al * ds.identity_inputs[a] + (1 - al) * ds.identity_inputs[b],
+               "b": np.eye(nb, dtype=np.float32)[j],
+               "target": al * ds.target[a * nb + j] + (1 - al) * ds.target[b * nb + j],
+               "albedo_mask": np.ones(n_mix, np.float32)}       # statics (rows s * nb + j) carry albedo
+        return {k: np.concatenate([out[k], syn[k]]) for k in out}
     return data
 
 
@@ -551,9 +575,22 @@ def synthesize(params: dict, cfg: Config, norm: Normaliser, z_id: Float[Array, "
     return from_displacements(norm, decode(params, cfg, z_id, encode_expression(params, cfg, b)[0]))
 
 
-def sample_identities(key, cfg: Config, n: int) -> Float[Array, "n n_id"]:
-    """n identity codes from the prior N(0, I)."""
-    return jax.random.normal(key, (n, cfg.n_id))
+def sample_identities(key, cfg: Config, n: int, codes: Float[Array, "S n_id"] | None = None
+                      ) -> Float[Array, "n n_id"]:
+    """n identity codes from the prior N(0, I), or with ``codes`` (the mu_id of the training neutrals,
+    (S, n_id)) from a Gaussian fitted to them. The second matters when the KL weight is small: the
+    codes then spread far wider than N(0, I), and prior samples all decode to near-average faces."""
+    if codes is None:
+        return jax.random.normal(key, (n, cfg.n_id))
+    codes = np.asarray(codes, np.float64)
+    if codes.ndim != 2 or codes.shape[1] != cfg.n_id or codes.shape[0] < 2:
+        raise ValueError(f"codes must be (S >= 2, {cfg.n_id}), got shape {codes.shape}")
+    # z = mean + A^T w, A = centred codes / sqrt(S - 1), w ~ N(0, I_S): exactly the sample covariance,
+    # with no factorisation (it is singular whenever S <= n_id).
+    mean = codes.mean(0)
+    A = (codes - mean) / np.sqrt(codes.shape[0] - 1)
+    w = jax.random.normal(key, (n, codes.shape[0]))
+    return jnp.asarray(mean, jnp.float32) + w @ jnp.asarray(A, jnp.float32)
 
 
 def interpolate(z_a: Float[Array, "n"], z_b: Float[Array, "n"], ts: Float[Array, "T"]) -> Float[Array, "T n"]:

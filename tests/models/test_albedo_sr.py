@@ -249,3 +249,94 @@ def test_up_block_matches_pytorch_convtranspose_reference(gen):
     ref = ref[:, 1:9, 1:11] + np.asarray(p["b"])
     got = conv.transpose_apply(p, jnp.asarray(x), stride=2, padding=1, output_padding=1)
     np.testing.assert_allclose(np.asarray(got), ref, rtol=1e-4, atol=1e-6)
+
+
+# ---------------------------------------------------------------------------------------- train_sr & data
+# One critic scale and a one-level generator keep the compilation (WGAN-GP's double backprop above all)
+# to a few seconds.
+TRAIN_CFG = sr.Config.tiny(n_scales=1, n_down=1, n_res=1, lr=1e-3)
+
+
+def _pairs():
+    rng = np.random.default_rng(7)
+    coarse = rng.uniform(0.2, 0.8, (3, 8, 8, 3)).astype(np.float32)
+    a_up = np.asarray(sr.upsample(jnp.asarray(coarse), 4))               # (3, 32, 32, 3)
+    return a_up, a_up + 0.05                                             # learnable: a brightness offset
+
+
+def _l1(g, cfg, a_up, target):
+    return float(np.mean(np.abs(np.asarray(sr.super_resolve(g, cfg, jnp.asarray(a_up))) - target)))
+
+
+def test_train_sr_adversarial_lowers_l1_and_moves_the_critics():
+    a_up, target = _pairs()
+    g0 = sr.generator_init(jax.random.PRNGKey(0), TRAIN_CFG)
+    g, d, hist = sr.train_sr(jax.random.PRNGKey(1), TRAIN_CFG, a_up, target, np.ones((32, 32)), 12, n_critic=1,
+                             gen_params=g0, progress=False)
+    before, after = _l1(g0, TRAIN_CFG, a_up, target), _l1(g, TRAIN_CFG, a_up, target)
+    assert after < 0.5 * before, (before, after)
+    assert len(hist["l1"]) == 12 and np.isfinite(hist["loss_g"]).all()
+    assert set(hist) >= {"loss_d", "wasserstein", "gp", "adv"} and np.all(np.asarray(hist["gp"]) > 0)
+    # The critics were updated: Adam moved them away from their initialisation (train_sr's key split).
+    d0 = sr.discriminator_init(jax.random.split(jax.random.PRNGKey(1), 3)[1], TRAIN_CFG)
+    assert float(jnp.abs(d["scales"][0]["convs"][0]["w"] - d0["scales"][0]["convs"][0]["w"]).max()) > 1e-4
+
+
+def test_train_sr_without_adversary_lowers_l1_on_crops_and_never_touches_a_critic(monkeypatch):
+    a_up, target = _pairs()
+    sr._sr_steps.cache_clear()           # the jitted steps are traced afresh, under the patch below
+
+    def boom(*args, **kwargs):
+        raise AssertionError("critic used")
+
+    for name in ("discriminator_apply", "discriminator_init", "critic_loss"):
+        monkeypatch.setattr(sr, name, boom)
+    g0 = sr.generator_init(jax.random.PRNGKey(0), TRAIN_CFG)
+    # 16 x 16 random crops of the 32 x 32 pairs; the trained generator then runs on whole images.
+    g, d, hist = sr.train_sr(jax.random.PRNGKey(2), TRAIN_CFG, a_up, target, None, 12, adversarial=False,
+                             crop=16, gen_params=g0, progress=False)
+    before, after = _l1(g0, TRAIN_CFG, a_up, target), _l1(g, TRAIN_CFG, a_up, target)
+    assert after < 0.5 * before, (before, after)
+    assert d is None and len(hist["l1"]) == 12 and "loss_d" not in hist and not np.any(hist["adv"])
+    with pytest.raises(AssertionError, match="critic used"):    # the patch does bite when a critic is needed
+        sr.train_sr(jax.random.PRNGKey(2), TRAIN_CFG, a_up, target, None, 1, adversarial=True, progress=False)
+    sr._sr_steps.cache_clear()           # drop the steps traced with the patched functions
+
+
+def test_reconstruction_loss_is_generator_loss_without_adversary(gen, disc, images):
+    a_up, real = images
+    m = (jax.random.uniform(jax.random.PRNGKey(3), a_up.shape[:3] + (1,)) > 0.3).astype(jnp.float32)
+    loss, aux = sr.reconstruction_loss(gen, CFG, a_up, real, mask=m)
+    ref, ref_aux = sr.generator_loss(gen, sr.Config.tiny(lambda_adv=0.0), disc, a_up, real, mask=m)
+    np.testing.assert_allclose(float(loss), float(ref), rtol=1e-5)
+    # By hand: 10 * masked L1 (numpy) + 10 * perceptual.
+    fake = np.asarray(sr.super_resolve(gen, CFG, a_up))
+    mm = np.broadcast_to(np.asarray(m), fake.shape)
+    l1 = np.abs(fake - np.asarray(real))[mm > 0].mean()
+    np.testing.assert_allclose(float(aux["l1"]), l1, rtol=1e-5)
+    np.testing.assert_allclose(float(loss), 10 * l1 + 10 * float(ref_aux["perceptual"]), rtol=1e-5)
+
+
+def test_train_sr_validation():
+    a_up, target = _pairs()
+    with pytest.raises(ValueError, match="crop"):
+        sr.train_sr(jax.random.PRNGKey(4), TRAIN_CFG, a_up, target, None, 1, crop=17, progress=False)
+    with pytest.raises(ValueError, match="mask"):
+        sr.train_sr(jax.random.PRNGKey(4), TRAIN_CFG, a_up, target, np.ones((32, 31)), 1, progress=False)
+    with pytest.raises(ValueError, match="a_up and target"):
+        sr.train_sr(jax.random.PRNGKey(4), TRAIN_CFG, a_up, target[:, :16], None, 1, progress=False)
+    with pytest.raises(ValueError, match="finite"):
+        sr.train_sr(jax.random.PRNGKey(4), TRAIN_CFG, a_up * np.nan, target, None, 1, progress=False)
+
+
+def test_he_init_and_zero_output():
+    """He init: conv weights with std sqrt(2 / fan_in); zero_output: the generator returns A_up exactly."""
+    cfg = sr.Config.tiny(base=16, weight_init="he", zero_output=True)
+    g = sr.generator_init(jax.random.PRNGKey(0), cfg)
+    w = np.asarray(g["res"][0]["conv1"]["w"])
+    fan_in = w.shape[0] * w.shape[1] * w.shape[2]
+    assert np.std(w) == pytest.approx(np.sqrt(2.0 / fan_in), rel=0.05)
+    a_up = jax.random.uniform(jax.random.PRNGKey(1), (1, 16, 16, 3))
+    np.testing.assert_array_equal(np.asarray(sr.super_resolve(g, cfg, a_up)), np.asarray(a_up))
+    with pytest.raises(ValueError, match="weight_init"):
+        sr.Config(weight_init="xavier")

@@ -283,3 +283,44 @@ def test_superposition_interpolation_and_editing(params, data):
         sdfm.edit_performance(seq, [3], 0, 0.5)
     with pytest.raises(ValueError, match="keyframes"):
         sdfm.edit_performance(seq, [40], 2, 0.5)
+
+
+def test_sample_identities_from_fitted_codes():
+    rng = np.random.default_rng(0)
+    codes = rng.normal(size=(4000, 4)) * np.array([5.0, 1.0, 0.2, 2.0]) + np.array([3.0, 0.0, -1.0, 0.5])
+    z = np.asarray(sdfm.sample_identities(jax.random.PRNGKey(0), TINY, 4000, codes=codes))
+    np.testing.assert_allclose(z.mean(0), codes.mean(0), atol=0.3)
+    np.testing.assert_allclose(z.std(0), codes.std(0), rtol=0.1)
+    assert np.asarray(sdfm.sample_identities(jax.random.PRNGKey(0), TINY, 3)).shape == (3, 4)
+    with pytest.raises(ValueError, match="codes"):
+        sdfm.sample_identities(jax.random.PRNGKey(0), TINY, 3, codes=np.zeros((5, 3)))
+
+
+def test_sampler_identity_mixing(data):
+    """Synthetic rows: the neutral and the target are the same convex combination of two subjects'
+    neutral and static expression j, with b = e_j (recovered by least squares from the neutral alone)."""
+    sample = sdfm.make_sampler(data, 16, mix=0.5)
+    bt = sample(0, jax.random.PRNGKey(3))
+    assert all(v.shape[0] == 16 for v in bt.values())
+    S, nb = data.identity_inputs.shape[0], 24
+    X = data.identity_inputs.reshape(S, -1)
+    for r in range(8, 16):
+        j = int(np.argmax(bt["b"][r]))
+        np.testing.assert_array_equal(bt["b"][r], np.eye(nb)[j])
+        best = None
+        for a in range(S):
+            for c in range(S):
+                if a == c:
+                    continue
+                d = X[a] - X[c]
+                al = float(d @ (bt["x_id"][r].ravel() - X[c]) / (d @ d))
+                res = np.abs(al * X[a] + (1 - al) * X[c] - bt["x_id"][r].ravel()).max()
+                if best is None or res < best[0]:
+                    best = (res, a, c, al)
+        res, a, c, al = best
+        assert res < 1e-4 and 0 <= al <= 1
+        want = al * data.target[a * nb + j] + (1 - al) * data.target[c * nb + j]
+        np.testing.assert_allclose(bt["target"][r], want, atol=1e-4)
+    assert bt["albedo_mask"][8:].min() == 1.0
+    with pytest.raises(ValueError, match="mix"):
+        sdfm.make_sampler(data, 16, mix=1.0)

@@ -21,13 +21,13 @@ from jaxtyping import Array, Float
 
 from facejax.data.synthfaces import albedo as _albedo_mod
 from facejax.data.synthfaces import expressions, identity, landmarks as _lm, layout, surface, topology
-from facejax.data.synthfaces.albedo import albedo
+from facejax.data.synthfaces.albedo import albedo, albedo_texture
 from facejax.data.synthfaces.expressions import EXPRESSIONS, INDEX, N_EXPRESSIONS, one_hot, rig
 from facejax.data.synthfaces.identity import mean_identity, sample_identities, sample_identity
 from facejax.data.synthfaces.surface import skin_thickness, skull as _skull
 
 __all__ = ["EXPRESSIONS", "N_EXPRESSIONS", "INDEX", "one_hot", "sample_identity", "sample_identities",
-           "mean_identity", "face", "faces_for", "landmarks", "albedo", "skull", "skin_thickness", "rig",
+           "mean_identity", "face", "faces_for", "landmarks", "albedo", "albedo_texture", "skull", "skin_thickness", "rig",
            "topology", "layout", "expressions", "surface", "identity", "GENERATOR_VERSION"]
 
 GENERATOR_VERSION = "1.0"

@@ -3,15 +3,17 @@ plus expression-dependent redness (blood flow when cheeks lift, lips press or th
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from facejax.data.synthfaces import layout as L
 from facejax.data.synthfaces import surface
 from facejax.data.synthfaces._fields import gauss2, smoothstep
-from facejax.data.synthfaces.expressions import INDEX, soft_clip
+from facejax.data.synthfaces.expressions import INDEX, N_EXPRESSIONS, soft_clip
 
-__all__ = ["albedo"]
+__all__ = ["albedo", "albedo_texture"]
 
 _LIGHT, _DARK = jnp.array([0.62, 0.42, 0.33]), jnp.array([0.16, 0.085, 0.055])
 _RED = jnp.array([0.09, -0.025, -0.02])
@@ -54,3 +56,37 @@ def albedo(ident: dict, uv: Float[Array, "V 2"], b: Float[Array, "24"] | None = 
     moles = jnp.clip(_marks(ident["mole_xy"], ident["mole_r"], fx, fy), 0.0, 1.0)
     col = col * (1.0 - 0.35 * freckles[..., None]) * (1.0 - 0.75 * moles[..., None])
     return jnp.clip(col, 0.0, 1.0)
+
+
+_albedo_jit = jax.jit(albedo)
+_TEXTURE_CHUNK = 1 << 18     # UV points per albedo call: bounds the (points x 96 freckles) temporaries
+
+
+def albedo_texture(ident: dict, res: int, b: Float[Array, "24"] | None = None) -> np.ndarray:
+    """The continuous :func:`albedo` evaluated at the texel centres of a ``res x res`` UV texture:
+    (res, res, 3) float32 numpy, linear RGB in [0, 1] (the ground-truth high-resolution albedo A_GT).
+
+    Convention (the OBJ / OpenGL one of :func:`facejax.render.skin.sample_texture`): texel ``[i, j]``
+    (row i, column j) has its centre at ``u = (j + 0.5) / res``, ``v = 1 - (i + 0.5) / res``, so row 0 is
+    the top of the UV square (v near 1, the forehead) and the last row the neck. The UV square spans
+    ``layout.DOMAIN_MM`` = 280 x 245 mm, so a texel is 280 / res mm wide and 245 / res mm tall
+    (0.273 x 0.239 mm at 1024^2, 1.09 x 0.96 mm at 256^2): texels are not square in millimetres.
+    Point sampling (no box filter): features narrower than a texel alias rather than blur.
+    """
+    if isinstance(res, bool) or not isinstance(res, (int, np.integer)) or res < 1:
+        raise ValueError(f"res must be a positive int, got {res!r}")
+    if b is not None:
+        b = jnp.asarray(b, jnp.float32)
+        if b.shape != (N_EXPRESSIONS,) or not bool(jnp.all(jnp.isfinite(b))):
+            raise ValueError(f"b must be finite ({N_EXPRESSIONS},) blendweights, got shape {b.shape}")
+    res = int(res)
+    c = (np.arange(res) + 0.5) / res
+    u, v = np.meshgrid(c, 1.0 - c)                       # row i -> v = 1 - (i + 0.5) / res
+    uv = np.stack([u.ravel(), v.ravel()], -1).astype(np.float32)
+    n = len(uv)
+    chunk = min(n, _TEXTURE_CHUNK)
+    pad = (-n) % chunk                                   # one chunk shape -> one compilation
+    uv = np.concatenate([uv, np.full((pad, 2), 0.5, np.float32)])
+    out = np.concatenate([np.asarray(_albedo_jit(ident, jnp.asarray(uv[s:s + chunk]), b))
+                          for s in range(0, len(uv), chunk)])
+    return out[:n].reshape(res, res, 3)

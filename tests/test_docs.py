@@ -1,12 +1,15 @@
-"""Every ```python block of docs/synthfaces.md runs, in order, each with fresh globals."""
+"""Every ```python block of docs/synthfaces.md and docs/sdfm.md runs, in order, each with fresh globals."""
 
 import os
 import re
+
+import pytest
 import subprocess
 import sys
 from pathlib import Path
 
-DOC = Path(__file__).resolve().parents[1] / "docs" / "synthfaces.md"
+DOCS = Path(__file__).resolve().parents[1] / "docs"
+BLOCKS = {"synthfaces.md": 6, "sdfm.md": 3}
 
 # Runs the blocks in a child process: it gets its own XLA flags (below) and none of the examples'
 # state (compiled functions, scan's topology cache) leaks into the rest of the test session.
@@ -26,16 +29,18 @@ print(f"ran {len(blocks)} blocks")
 """
 
 
-def test_docs_synthfaces_examples_run(tmp_path):
-    blocks = re.findall(r"```python\n(.*?)```", DOC.read_text(), re.S)
+@pytest.mark.parametrize("name", sorted(BLOCKS))
+def test_docs_examples_run(tmp_path, name):
+    doc = DOCS / name
+    blocks = re.findall(r"```python\n(.*?)```", doc.read_text(), re.S)
     # Guards against a renamed fence silently dropping examples.
-    assert len(blocks) == 6
+    assert len(blocks) == BLOCKS[name]
     env = dict(os.environ)
     # The examples are dominated by XLA compiling the generator (the database build alone compiles
     # for ~20 s); a lower backend optimisation level roughly halves that and does not change what
     # the examples check.
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
-    res = subprocess.run([sys.executable, "-c", _RUNNER, str(DOC)], cwd=tmp_path, env=env,
+    res = subprocess.run([sys.executable, "-c", _RUNNER, str(doc)], cwd=tmp_path, env=env,
                          capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stdout + res.stderr
     assert f"ran {len(blocks)} blocks" in res.stdout
