@@ -679,10 +679,16 @@ def main(argv=None) -> dict:
     ap.add_argument("--scale", type=float, default=1.0, help="FaceWarehouse: multiply coordinates to get mm")
     ap.add_argument("--no-figures", action="store_true")
     ap.add_argument("--reuse", action="store_true", help="load trained models from --out instead of training")
+    ap.add_argument("--mix", type=float, help="fraction of synthetic identities per batch (default 0.5)")
+    ap.add_argument("--pca-xyzrgb", action="store_true", help="(a) with XYZRGB models instead of geometry-only")
     args = ap.parse_args(argv)
     cfg = replace(Config(**PRESETS[args.preset]), figures=not args.no_figures)
     if args.steps:
         cfg = replace(cfg, steps=args.steps)
+    if args.mix is not None:
+        cfg = replace(cfg, mix=args.mix)
+    if args.pca_xyzrgb:
+        cfg = replace(cfg, pca_geometry_only=False)
     out = Path(args.out)
     if args.dataset == "facewarehouse":
         if not args.path:
