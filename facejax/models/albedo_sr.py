@@ -357,17 +357,24 @@ def generator_loss(gen_params: dict, cfg: Config, disc_params: dict, a_up: Float
     terms see masked textures. Gradients flow into ``gen_params`` only if the caller differentiates them;
     ``disc_params`` should be held fixed by the caller. Returns (loss, {"l1", "perceptual", "adv"}).
     """
+    fake_m, l1, perc = _reconstruction_terms(gen_params, cfg, a_up, real, features_fn, mask)
+    adv = jnp.sum(jnp.mean(discriminator_apply(disc_params, cfg, a_up, fake_m).values, axis=1))
+    total = cfg.lambda_l1 * l1 + cfg.lambda_perc * perc - cfg.lambda_adv * adv
+    return total, {"l1": l1, "perceptual": perc, "adv": adv}
+
+
+def _reconstruction_terms(gen_params, cfg, a_up, real, features_fn, mask):
+    """(masked fake, L1, perceptual) shared by the generator's adversarial and plain losses."""
     _check_image(real, "real")
     _check_mask(mask, real)
     if features_fn is None:
         features_fn = default_features_fn(cfg)
     fake = super_resolve(gen_params, cfg, a_up)
     l1 = l1_loss(fake, real, mask)
-    fake_m, real_m = _masked(fake, mask), _masked(real, mask)
-    perc = perceptual_loss(features_fn, fake_m, real_m, cfg.vgg_weights) if cfg.lambda_perc else jnp.zeros(())
-    adv = jnp.sum(jnp.mean(discriminator_apply(disc_params, cfg, a_up, fake_m).values, axis=1))
-    total = cfg.lambda_l1 * l1 + cfg.lambda_perc * perc - cfg.lambda_adv * adv
-    return total, {"l1": l1, "perceptual": perc, "adv": adv}
+    fake_m = _masked(fake, mask)
+    perc = (perceptual_loss(features_fn, fake_m, _masked(real, mask), cfg.vgg_weights)
+            if cfg.lambda_perc else jnp.zeros(()))
+    return fake_m, l1, perc
 
 
 # ----------------------------------------------------------------------------- perceptual feature network
@@ -445,14 +452,7 @@ def reconstruction_loss(gen_params: dict, cfg: Config, a_up: Float[Array, "b h w
                         mask: Float[Array, "b h w 1"] | None = None) -> tuple[Array, dict]:
     """:func:`generator_loss` without its adversarial term: ``lambda_1 L1 + lambda_perc perceptual``, with
     the same masking, and no critic evaluated at all. Returns (loss, {"l1", "perceptual", "adv": 0})."""
-    _check_image(real, "real")
-    _check_mask(mask, real)
-    if features_fn is None:
-        features_fn = default_features_fn(cfg)
-    fake = super_resolve(gen_params, cfg, a_up)
-    l1 = l1_loss(fake, real, mask)
-    perc = (perceptual_loss(features_fn, _masked(fake, mask), _masked(real, mask), cfg.vgg_weights)
-            if cfg.lambda_perc else jnp.zeros(()))
+    _, l1, perc = _reconstruction_terms(gen_params, cfg, a_up, real, features_fn, mask)
     return cfg.lambda_l1 * l1 + cfg.lambda_perc * perc, {"l1": l1, "perceptual": perc, "adv": jnp.zeros(())}
 
 
