@@ -112,8 +112,8 @@ def make_augmented_sampler(ds: sdfm.Dataset, train_verts: Float[Array, "I 47 V 3
     ``b`` (B, 47), ``target`` (B, V, 3), normalised with ``ds.normaliser``. The first ``B - B // 2`` rows are
     real samples drawn uniformly with replacement from ``ds``; the last ``B // 2`` are synthetic: identities
     a != b drawn uniformly, alpha ~ U(0, 1), expression j uniform over the 47, and neutral / target the
-    meshes ``alpha X_a + (1 - alpha) X_b`` in mm (the same alpha for both), then normalised with
-    ``sdfm.to_displacements``. ``train_verts`` (I, 47, V, 3) must be the meshes ``ds`` was built from.
+    meshes ``alpha X_a + (1 - alpha) X_b`` (the same alpha for both), normalised (drawn by
+    :func:`sdfm.make_sampler` with ``mix``, which mixes the normalised meshes: the same thing). ``train_verts`` (I, 47, V, 3) must be the meshes ``ds`` was built from.
     The batch depends only on ``key``.
     """
     verts = _check_verts(train_verts, "train_verts").astype(np.float64)
@@ -131,24 +131,13 @@ def make_augmented_sampler(ds: sdfm.Dataset, train_verts: Float[Array, "I 47 V 3
     if I < 2:
         raise ValueError(f"synthetic identities need at least 2 training identities, got {I}")
     batch_size = _check_int(batch_size, "batch_size", 2)
-    n_syn = batch_size // 2
-    n_real = batch_size - n_syn
-    n = ds.b.shape[0]
-    eye = np.eye(N_EXPRESSIONS, dtype=np.float32)
+    # sdfm's sampler mixes normalised displacements, which equals normalising the mixed meshes (the
+    # normalisation is affine); only the keys a geometry-only loss reads are kept.
+    sample = sdfm.make_sampler(ds, batch_size, mix=(batch_size // 2) / batch_size)
 
     def data(step, key):
-        k_real, k_a, k_b, k_alpha, k_j = jax.random.split(key, 5)
-        real = sdfm.batch(ds, np.asarray(jax.random.randint(k_real, (n_real,), 0, n)))
-        a = np.asarray(jax.random.randint(k_a, (n_syn,), 0, I))
-        b = (a + np.asarray(jax.random.randint(k_b, (n_syn,), 1, I))) % I       # b != a
-        alpha = np.asarray(jax.random.uniform(k_alpha, (n_syn,)), np.float64)[:, None, None]
-        j = np.asarray(jax.random.randint(k_j, (n_syn,), 0, N_EXPRESSIONS))
-        neutral = alpha * verts[a, 0] + (1.0 - alpha) * verts[b, 0]
-        target = alpha * verts[a, j] + (1.0 - alpha) * verts[b, j]
-        norm = ds.normaliser
-        return {"x_id": np.concatenate([real["x_id"], np.asarray(sdfm.to_displacements(norm, neutral))]),
-                "b": np.concatenate([real["b"], eye[j]]),
-                "target": np.concatenate([real["target"], np.asarray(sdfm.to_displacements(norm, target))])}
+        out = sample(step, key)
+        return {k: out[k] for k in ("x_id", "b", "target")}
     return data
 
 

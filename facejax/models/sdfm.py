@@ -537,7 +537,7 @@ def make_sampler(ds: Dataset, batch_size: int, mix: float = 0.0):
     if not 0.0 <= mix < 1.0:
         raise ValueError(f"mix must be in [0, 1), got {mix}")
     S, nb = ds.identity_inputs.shape[0], ds.b.shape[1]
-    n_mix = int(round(mix * batch_size))
+    n_mix = int(mix * batch_size + 1e-9)          # floor: mix = k / B gives exactly k synthetic rows
     if n_mix and S < 2:
         raise ValueError("identity mixing needs at least 2 subjects")
 
