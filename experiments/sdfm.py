@@ -127,12 +127,7 @@ def _frames(db, subject: int, weights: np.ndarray) -> np.ndarray:
     """Stabilised meshes (T, V, 3) of ``subject`` at blendweights (T, 24), exactly as the generator makes
     them (no head motion: the SDFM works on stabilised shapes)."""
     one = jax.tree.map(lambda a: a[None], _ident(db, subject))
-    w = np.asarray(weights, np.float32).reshape(-1, sf.N_EXPRESSIONS)
-    n, chunk = len(w), 32          # fixed-size chunks: one compilation for every sequence length
-    w = np.concatenate([w, np.zeros((-n % chunk, w.shape[1]), np.float32)])
-    uv = jnp.asarray(db.uv)
-    return np.concatenate([np.asarray(sf.faces_for(one, uv, jnp.asarray(c)))[0]
-                           for c in np.split(w, len(w) // chunk)])[:n]
+    return sf.faces_in_chunks(one, jnp.asarray(db.uv), weights)[0]
 
 
 def load_data(cfg: Config, progress: bool = True) -> Data:
@@ -235,12 +230,15 @@ def section_pca(models: dict, data: Data) -> dict:
 
 
 def _heldout_frames(data: Data, cfg: Config):
-    """Per held-out sequence: (subject, frame indices, true weights, meshes)."""
+    """Per held-out sequence: (subject, frame indices, true weights, meshes, blendweights fitted to the
+    meshes with the subject's 24 shapes), shared by sections (b), (c) and (e)."""
     out = []
     for k, s in data.heldout:
         w = data.db.sequence(k)["weights"]
         idx = np.linspace(0, len(w) - 1, min(cfg.eval_frames, len(w))).round().astype(int)
-        out.append((s, idx, w[idx], _frames(data.db, s, w[idx])))
+        X = _frames(data.db, s, w[idx])
+        shapes = np.asarray(data.db.verts[s], np.float64)
+        out.append((s, idx, w[idx], X, np.stack([sdfm.fit_blendweights(shapes, x) for x in X])))
     return out
 
 
@@ -249,13 +247,12 @@ def section_dynamic(params, mcfg, data: Data, cfg: Config, frames) -> dict:
     db, norm = data.db, data.dataset.normaliser
     rows = {"linear": [], "sdfm_same_weights": [], "sdfm_optimised_code": []}
     face = {k: [] for k in rows}
-    for s, _, _, X in tqdm(frames, desc="(b) dynamic frames", leave=False):
+    for s, _, _, X, B in tqdm(frames, desc="(b) dynamic frames", leave=False):
         shapes = np.asarray(db.verts[s], np.float64)
         z = sdfm.identity_code(params, mcfg, norm, shapes[0], np.asarray(db.albedo[s, 0], np.float32))
-        for x in X:
-            b = sdfm.fit_blendweights(shapes, x)
+        models = np.asarray(sdfm.synthesize(params, mcfg, norm, z, B)[0])           # every frame at once
+        for x, b, model in zip(X, B, models):
             lin = np.tensordot(b, shapes, 1)
-            model = np.asarray(sdfm.synthesize(params, mcfg, norm, z, b)[0])
             opt = sdfm_fit.optimize_expression_code(params, mcfg, norm, x, z, b, steps=cfg.code_steps, lr=1e-2)
             for k, y in (("linear", lin), ("sdfm_same_weights", model), ("sdfm_optimised_code", opt.vertices)):
                 rows[k].append(_err(y, x))
@@ -273,9 +270,8 @@ def section_retarget(params, mcfg, data: Data, cfg: Config, frames) -> dict:
     rows = {"sdfm_code_swap": [], "sdfm_true_weights": [], "delta_transfer": [], "target_neutral": []}
     face = {k: [] for k in rows}
     strip = None
-    for s, idx, w, X in tqdm(frames, desc="(c) retargeting", leave=False):
+    for s, idx, w, X, b_fit in tqdm(frames, desc="(c) retargeting", leave=False):
         shapes = np.asarray(db.verts[s], np.float64)
-        b_fit = np.stack([sdfm.fit_blendweights(shapes, x) for x in X])
         for t in targets:
             T0 = np.asarray(db.verts[t, 0], np.float64)
             z_t = sdfm.identity_code(params, mcfg, norm, T0, np.asarray(db.albedo[t, 0], np.float32))
@@ -624,16 +620,6 @@ def figure_albedo_sr(preds: dict, truth: np.ndarray, res: int, out: Path, n: int
     _save(preview.grid_image([t[:h, :w] for t in tiles], min(n, len(truth)), len(preds) + 1), out / "albedo_sr.png")
 
 
-def _frontal_landmarks(db, subject: int, weights: np.ndarray, image_size: int = 512) -> np.ndarray:
-    """Exact iBUG-68 landmarks of ``subject`` at blendweights (T, 24) seen by the landmark network's
-    frontal camera (700 mm, no head motion, no detector noise): (T, 68, 2) pixels."""
-    from facejax.render import camera as cam_mod
-    ident = _ident(db, subject)
-    lm3 = jax.vmap(lambda b: sf.landmarks(ident, b, "ibug68"))(jnp.asarray(weights, jnp.float32))
-    cam = cam_mod.camera(image_size, image_size, eye=(0.0, 0.0, 700.0))
-    return np.asarray(jax.vmap(cam_mod.project, in_axes=(0, None))(lm3, cam)[0])
-
-
 def section_landmarks(params, mcfg, data: Data, cfg: Config, frames, progress: bool) -> dict:
     """(e): a pooled landmark -> expression-code network over the training performance subjects (random
     expression mixes and a dialogue performance each, with head-pose jitter), then the held-out
@@ -652,14 +638,13 @@ def section_landmarks(params, mcfg, data: Data, cfg: Config, frames, progress: b
                                           steps=cfg.landmark_steps, progress=progress)
     seconds = time.perf_counter() - t0
     rows = {"landmark_tracking": [], "sdfm_fitted_weights": [], "neutral": []}
-    for s, _, w, X in frames:
+    for s, _, w, X, B in frames:
         shapes = np.asarray(db.verts[s], np.float64)
         alb = np.asarray(db.albedo[s, 0], np.float32)
-        Y = np.asarray(ln.track_video(params, mcfg, norm, params_l, lcfg, shapes[0], _frontal_landmarks(db, s, w),
-                                      neutral_albedo=alb))
+        lm = ln.frontal_landmarks(_ident(db, s), w)
+        Y = np.asarray(ln.track_video(params, mcfg, norm, params_l, lcfg, shapes[0], lm, neutral_albedo=alb))
         z = sdfm.identity_code(params, mcfg, norm, shapes[0], alb)
-        fitted = np.asarray(sdfm.synthesize(params, mcfg, norm, z,
-                                            np.stack([sdfm.fit_blendweights(shapes, x) for x in X]))[0])
+        fitted = np.asarray(sdfm.synthesize(params, mcfg, norm, z, B)[0])
         for k, y in (("landmark_tracking", Y), ("sdfm_fitted_weights", fitted), ("neutral", shapes[0])):
             rows[k].append(_err(np.broadcast_to(y, X.shape), X, data.face))
     out = {k + "_face_mm": float(np.mean(v)) for k, v in rows.items()}

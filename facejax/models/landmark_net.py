@@ -36,7 +36,8 @@ from jaxtyping import Array, Float
 from facejax.models import sdfm
 from facejax.nn import activations, dense, resmlp
 
-__all__ = ["Config", "LandmarkData", "N_LANDMARKS", "EYE_CORNERS", "normalize_landmarks", "init", "n_codes",
+__all__ = ["frontal_landmarks",
+           "Config", "LandmarkData", "N_LANDMARKS", "EYE_CORNERS", "normalize_landmarks", "init", "n_codes",
            "apply", "loss", "make_loss_fn", "synthfaces_landmark_data", "batch", "make_sampler", "train_landmark_net",
            "landmarks_to_expression", "track_video"]
 
@@ -285,6 +286,16 @@ def _project_fn():
     return jax.jit(jax.vmap(cam_mod.project, in_axes=(0, None)))
 
 
+def frontal_landmarks(ident: dict, bs: Float[Array, "T 24"], image_size: int = 512) -> np.ndarray:
+    """Exact iBUG-68 landmarks of one identity at blendweights (T, 24) seen by the training sets' frontal
+    camera (700 mm, no head motion, no detector noise): (T, 68, 2) pixels (a noise-free "video")."""
+    from facejax.render import camera as cam_mod
+    ident = jax.tree.map(np.asarray, ident)
+    lm3 = _chunked(lambda c: _landmarks_fn()(ident, c), np.asarray(bs, np.float32).reshape(-1, 24))
+    cam = cam_mod.camera(image_size, image_size, eye=(0.0, 0.0, _DISTANCE_MM))
+    return np.asarray(_project_fn()(jnp.asarray(lm3, jnp.float32), cam)[0])
+
+
 def synthfaces_landmark_data(key, idents: dict, uv: Float[Array, "V 2"], norm: sdfm.Normaliser,
                              sdfm_cfg: sdfm.Config, n_samples: int, *, static_fraction: float = 0.25,
                              max_active: int = 4, n_perf_frames: int = 0, perf_kind: str = "dialogue",
@@ -350,12 +361,11 @@ def synthfaces_landmark_data(key, idents: dict, uv: Float[Array, "V 2"], norm: s
             b = np.concatenate([b, p])
         ident = jax.tree.map(lambda a: a[s], idents)
         ident1 = jax.tree.map(lambda a: a[s:s + 1], idents)
-        faces = lambda c: np.asarray(sf.faces_for(ident1, uv, c))[0]     # noqa: E731
         bs.append(b)
         subject.append(np.full(len(b), s))
         lm3.append(_chunked(lambda c: lm_fn(ident, c), b))
-        geo.append(_chunked(faces, b))
-        neutral = _chunked(faces, e0)[0]
+        geo.append(sf.faces_in_chunks(ident1, uv, b)[0])
+        neutral = sf.faces_in_chunks(ident1, uv, e0)[0, 0]
         albedo = np.asarray(sf.albedo(ident, uv, e0[0])) if sdfm_cfg.albedo else None
         x_id.append(np.asarray(sdfm.to_displacements(norm, neutral, albedo)))
     b, subject, lm3 = np.concatenate(bs), np.concatenate(subject), np.concatenate(lm3)

@@ -495,11 +495,7 @@ def synthfaces_dataset(key, uv: Float[Array, "V 2"], n_identities: int, *, n_fra
     one = lambda s: jax.tree.map(lambda a: a[s:s + 1], idents)      # noqa: E731
 
     def meshes(s, bs):
-        # One identity, blendweights in zero-padded chunks of 24 rows, so that statics and every
-        # performance reuse a single compilation of faces_for.
-        n = bs.shape[0]
-        padded = jnp.concatenate([bs, jnp.zeros((-n % 24, bs.shape[1]))])
-        return np.concatenate([np.asarray(sf.faces_for(one(s), uv, c))[0] for c in jnp.split(padded, len(padded) // 24)])[:n]
+        return sf.faces_in_chunks(one(s), uv, bs)[0]       # one compilation for statics and performances
 
     static = np.stack([meshes(s, eye) for s in range(n_identities)])
     static_albedo = None

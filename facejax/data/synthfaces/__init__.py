@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from facejax.data.synthfaces import albedo as _albedo_mod
@@ -27,7 +28,8 @@ from facejax.data.synthfaces.identity import mean_identity, sample_identities, s
 from facejax.data.synthfaces.surface import skin_thickness, skull as _skull
 
 __all__ = ["EXPRESSIONS", "N_EXPRESSIONS", "INDEX", "one_hot", "sample_identity", "sample_identities",
-           "mean_identity", "face", "faces_for", "landmarks", "albedo", "albedo_texture", "skull", "skin_thickness", "rig",
+           "mean_identity", "face", "faces_for", "faces_in_chunks",
+           "landmarks", "albedo", "albedo_texture", "skull", "skin_thickness", "rig",
            "topology", "layout", "expressions", "surface", "identity", "GENERATOR_VERSION"]
 
 GENERATOR_VERSION = "1.0"
@@ -70,6 +72,17 @@ def faces_for(idents: dict, uv: Float[Array, "V 2"], bs: Float[Array, "E 24"]) -
     """Every identity of a batch (leading axis I) under every blendweight vector of ``bs`` (E, 24):
     (I, E, V, 3) mm. Jitted; identities run sequentially (``lax.map``) to bound memory."""
     return _faces_for(idents, _check_uv(uv), _check_b(bs).reshape(-1, N_EXPRESSIONS))
+
+
+def faces_in_chunks(idents: dict, uv: Float[Array, "V 2"], bs: Float[Array, "T 24"], chunk: int = 24
+                    ) -> np.ndarray:
+    """:func:`faces_for` over many blendweight rows (T, 24) in zero-padded chunks of ``chunk`` rows, so
+    sequences of every length reuse one compilation: (I, T, V, 3) mm numpy."""
+    bs = np.asarray(bs, np.float32).reshape(-1, N_EXPRESSIONS)
+    n = len(bs)
+    padded = np.concatenate([bs, np.zeros((-n % chunk, N_EXPRESSIONS), np.float32)])
+    return np.concatenate([np.asarray(faces_for(idents, uv, jnp.asarray(c)))
+                           for c in np.split(padded, len(padded) // chunk)], axis=1)[:, :n]
 
 
 def landmarks(ident: dict, b: Float[Array, "24"] | None = None, layout: str = "ibug68") -> Float[Array, "N 3"]:
