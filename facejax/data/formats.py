@@ -1,9 +1,12 @@
 """Host-side (numpy) loaders for real face datasets; the layouts are drawn in docs/formats.md.
 
-Meshes: ``read_mesh``/``write_mesh`` (OBJ, PLY) and the COMA and FaceWarehouse folder layouts.
+Meshes: ``read_mesh``/``write_mesh`` (OBJ, PLY), the COMA and FaceWarehouse folder layouts, and
+the DFAUST (HDF5) and MANO (PLY folder) layouts of the Shape Transformer protocols.
 Landmarks: iBUG ``.pts`` files and the 300-W and 300-VW layouts. Images and video frames come back
 as float32 RGB in [0, 1]. Coordinates are returned as stored: no unit conversion (COMA is in
-metres, the library's geometry is in millimetres) and no change of the 1-based ``.pts`` convention.
+metres, the library's geometry is in millimetres) and no change of the 1-based ``.pts`` convention;
+the exceptions are ``load_dfaust`` and ``load_mano``, which return millimetres (their layouts are
+always in metres).
 Every malformed input raises ``ValueError`` whose message names the offending path.
 """
 
@@ -20,7 +23,8 @@ import trimesh
 from jaxtyping import Float, Int
 
 __all__ = [
-    "Mesh", "read_mesh", "write_mesh", "load_coma", "load_facewarehouse",
+    "Mesh", "read_mesh", "write_mesh", "load_coma", "load_facewarehouse", "load_dfaust",
+    "load_mano",
     "read_pts", "write_pts", "read_image", "read_video", "Sample300W", "load_300w",
     "Video300VW", "load_300vw",
 ]
@@ -354,6 +358,166 @@ def load_facewarehouse(root, testers=None, *, triangulate: bool = False) -> dict
             _same_topology(ref_path, ref, path, mesh)
             verts[i, j] = mesh.verts
     return {"verts": verts, "faces": ref.faces, "tester": np.array(testers, np.int32)}
+
+
+DFAUST_FILES = ("registrations_m.hdf5", "registrations_f.hdf5")
+DFAUST_VERTICES = 6890  # the SMPL topology of the DFAUST registrations
+_DFAUST_KEY = re.compile(r"^(?P<subject>\d+)_(?P<sequence>.+)$")
+
+
+def load_dfaust(root, subjects=None, sequences=None, *,
+                n_vertices: Optional[int] = DFAUST_VERTICES) -> dict:
+    """Load the DFAUST registrations (Bogo et al. 2017): ``root/registrations_{m,f}.hdf5``.
+
+    Layout: each HDF5 file (males ``_m``, females ``_f``) holds one dataset per sequence, named
+    ``<subject id>_<sequence>`` (``50002_chicken_wings``; the sequence name may contain ``_``),
+    of shape (V, 3, T) float in metres (V = 6890), and a ``faces`` dataset (F, 3) (F = 13776).
+    ``subjects``: ids to keep (str or int, e.g. ``50002``); ``sequences``: sequence names to
+    keep (``"chicken_wings"``); default all. Both files must exist unless ``subjects`` is given,
+    in which case the present ones are searched. ``n_vertices``: the V every sequence must have
+    (None: any V, the same for all).
+    Returns ``{"verts": list of S arrays (T_s, V, 3) float32 in millimetres (converted from the
+    stored metres), "faces": (F, 3) int32, "subject": (S,) str, "sequence": (S,) str,
+    "name": (S,) str (the dataset names), "paths": list of S files}``, sorted by name. Raises
+    ValueError naming the file (and dataset) on a missing file, subject or sequence, a bad
+    shape or vertex count, NaN/inf, or faces that differ between the files.
+    """
+    import h5py  # optional at import time: only DFAUST needs it
+
+    root = _root(root)
+    files = [root / name for name in DFAUST_FILES]
+    missing = [f for f in files if not f.is_file()]
+    if len(missing) == len(files) or (subjects is None and missing):
+        raise ValueError(f"{missing[0]}: expected the DFAUST registrations file, found nothing "
+                         "there")
+    files = [f for f in files if f not in missing]
+    wanted_subjects = None if subjects is None else set(_names(subjects))
+    wanted_sequences = None if sequences is None else set(_names(sequences))
+    items, faces, faces_path = {}, None, None
+    for path in files:
+        with h5py.File(path, "r") as h5:
+            if "faces" not in h5:
+                raise ValueError(f"{path}: expected a 'faces' dataset, found only "
+                                 f"{sorted(h5.keys())[:5]}")
+            f = _dfaust_faces(path, h5["faces"][()])
+            if faces is None:
+                faces, faces_path = f, path
+            elif not np.array_equal(f, faces):
+                raise ValueError(f"{path}: expected the same faces as {faces_path}, found "
+                                 f"different ones ({len(f)} vs {len(faces)} faces)")
+            for key in h5.keys():
+                if key == "faces":
+                    continue
+                match = _DFAUST_KEY.match(key)
+                if match is None:
+                    raise ValueError(f"{path}: expected datasets named <subject id>_<sequence>, "
+                                     f"found {key!r}")
+                if wanted_subjects is not None and match["subject"] not in wanted_subjects:
+                    continue
+                if wanted_sequences is not None and match["sequence"] not in wanted_sequences:
+                    continue
+                if key in items:
+                    raise ValueError(f"{path}: expected each sequence once, found {key!r} also "
+                                     f"in {items[key][2]}")
+                items[key] = (match["subject"], match["sequence"], path,
+                              _dfaust_sequence(path, key, h5[key][()], n_vertices))
+    for what, wanted, index in (("subject", wanted_subjects, 0), ("sequence", wanted_sequences, 1)):
+        absent = sorted((wanted or set()) - {item[index] for item in items.values()})
+        if absent:
+            raise ValueError(f"{root}: expected {what}s {absent} in {[f.name for f in files]}, "
+                             "found none of their sequences")
+    if not items:
+        raise ValueError(f"{root}: expected DFAUST sequences in {[f.name for f in files]}, "
+                         "found none")
+    names = sorted(items)
+    n_v = items[names[0]][3].shape[1]
+    for key in names:
+        if items[key][3].shape[1] != n_v:
+            raise ValueError(f"{items[key][2]}: {key}: expected {n_v} vertices like {names[0]}, "
+                             f"found {items[key][3].shape[1]}")
+    if faces.max() >= n_v:
+        raise ValueError(f"{faces_path}: expected face indices in [0, {n_v}), found "
+                         f"{int(faces.max())}")
+    return {"verts": [items[k][3] for k in names], "faces": faces,
+            "subject": np.array([items[k][0] for k in names]),
+            "sequence": np.array([items[k][1] for k in names]),
+            "name": np.array(names), "paths": [items[k][2] for k in names]}
+
+
+def _dfaust_faces(path, faces) -> np.ndarray:
+    faces = np.asarray(faces)
+    if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
+        raise ValueError(f"{path}: expected faces of shape (F, 3), found {faces.shape}")
+    if not np.issubdtype(faces.dtype, np.integer):
+        if not (np.isfinite(faces).all() and np.array_equal(faces, np.round(faces))):
+            raise ValueError(f"{path}: expected integer face indices, found {faces.dtype} "
+                             "values that are not whole numbers")
+    if faces.min() < 0:
+        raise ValueError(f"{path}: expected face indices >= 0, found {faces.min()}")
+    return faces.astype(np.int32)
+
+
+def _dfaust_sequence(path, key, data, n_vertices) -> np.ndarray:
+    data = np.asarray(data)
+    if data.ndim != 3 or data.shape[1] != 3 or data.shape[2] == 0:
+        raise ValueError(f"{path}: {key}: expected a (V, 3, T) array with T >= 1, found "
+                         f"{data.shape}")
+    if n_vertices is not None and data.shape[0] != n_vertices:
+        raise ValueError(f"{path}: {key}: expected {n_vertices} vertices, found {data.shape[0]}")
+    if not np.isfinite(data).all():
+        raise ValueError(f"{path}: {key}: expected finite coordinates, found NaN/inf")
+    # (V, 3, T) metres -> (T, V, 3) millimetres
+    return np.ascontiguousarray(np.moveaxis(data, 2, 0) * 1000.0, dtype=np.float32)
+
+
+MANO_FOLDER = "handsOnly_REGISTRATIONS_r_lm___POSES"
+MANO_VERTICES = 778
+_MANO_NAME = re.compile(r"^(?P<subject>[^_]+)_(?P<pose>.+?)(?P<hand>[lr])\.ply$", re.IGNORECASE)
+_MANO_HANDS = {"right": ("r",), "left": ("l",), "both": ("l", "r")}
+
+
+def load_mano(root, hands: str = "right", *, n_vertices: Optional[int] = MANO_VERTICES) -> dict:
+    """Load the MANO registered hands (Romero et al. 2017) from the MANO website's
+    ``handsOnly_REGISTRATIONS_r_lm___POSES/`` folder (``root`` is that folder or holds it).
+
+    Layout: one PLY mesh per registration, named ``<subject>_<pose><hand>.ply`` with hand ``r``
+    or ``l`` (``01_01r.ply``), V = 778 vertices in metres. ``hands``: ``"right"`` (default;
+    the thesis trains on the 777 right hands), ``"left"`` or ``"both"`` (needs identical faces
+    on both sides). ``n_vertices``: the V every mesh must have (None: any V, the same for all).
+    Returns ``{"verts": (N, V, 3) float32 in millimetres (converted from metres), "faces":
+    (F, 3) int32, "name": (N,) str (file stems), "subject": (N,) str, "hand": (N,) str "r"/"l",
+    "paths": list of N}``, sorted by name. Raises ValueError naming the file on a name outside
+    the pattern, a wrong vertex count, different faces, or a folder with no chosen hand.
+    """
+    root = _root(root)
+    folder = root / MANO_FOLDER if (root / MANO_FOLDER).is_dir() else root
+    if hands not in _MANO_HANDS:
+        raise ValueError(f"hands: expected one of {sorted(_MANO_HANDS)}, found {hands!r}")
+    items = []
+    for path in folder.iterdir():
+        if path.suffix.lower() != ".ply":
+            continue
+        match = _MANO_NAME.match(path.name)
+        if match is None:
+            raise ValueError(f"{path}: expected a name <subject>_<pose><r|l>.ply, found "
+                             f"{path.name}")
+        if match["hand"].lower() in _MANO_HANDS[hands]:
+            items.append((path.stem, match["subject"], match["hand"].lower(), path))
+    if not items:
+        raise ValueError(f"{folder}: expected <subject>_<pose><r|l>.ply files of {hands} hands, "
+                         "found none")
+    items.sort()
+    ref_path, ref = items[0][3], read_mesh(items[0][3])
+    if n_vertices is not None and len(ref.verts) != n_vertices:
+        raise ValueError(f"{ref_path}: expected {n_vertices} vertices, found {len(ref.verts)}")
+    verts = np.empty((len(items),) + ref.verts.shape, np.float32)
+    for n, (_, _, _, path) in enumerate(items):
+        mesh = ref if n == 0 else read_mesh(path)
+        _same_topology(ref_path, ref, path, mesh)
+        verts[n] = mesh.verts.astype(np.float64) * 1000.0  # metres -> millimetres
+    return {"verts": verts, "faces": ref.faces,
+            "name": np.array([i[0] for i in items]), "subject": np.array([i[1] for i in items]),
+            "hand": np.array([i[2] for i in items]), "paths": [i[3] for i in items]}
 
 
 # ------------------------------------------------------------------------------ landmarks

@@ -20,7 +20,7 @@ from jaxtyping import Array, Bool, Float
 
 from facejax.nn import dense
 
-__all__ = ["init", "apply"]
+__all__ = ["init", "apply", "statistics", "attention_from_statistics", "apply_attention"]
 
 _EPS = 1e-12  # norm floor of F.normalize, as in the official XCiT code
 
@@ -58,23 +58,53 @@ def apply(params: dict, x: Float[Array, "*b n d"], *, heads: int,
     if unbatched:
         x = x[None]
         mask = None if mask is None else mask[None]
-    b, n, _ = x.shape
-    dh = d // heads
-
-    qkv = dense.apply(params["qkv"], x).reshape(b, n, 3, heads, dh)
-    if mask is not None:
-        qkv = qkv * mask[:, :, None, None, None].astype(qkv.dtype)
-    q, k, v = (qkv[:, :, i].transpose(0, 2, 1, 3) for i in range(3))  # (B, h, N, d_h)
-    q, k = _normalise_tokens(q), _normalise_tokens(k)
-    logits = jnp.einsum("bhna,bhnc->bhac", q, k) * params["temperature"][None, :, None, None]
-    attn = jax.nn.softmax(logits, axis=-1)  # (B, h, d_h, d_h)
-    y = jnp.einsum("bhac,bhnc->bnha", attn, v).reshape(b, n, d)
-    y = dense.apply(params["out"], y)
+    q, k, v = _qkv(params, x, heads, mask)
+    y = _mix(params, attention_from_statistics(params, _statistics(q, k)), v)
     return y[0] if unbatched else y
 
 
-def _normalise_tokens(t):
-    # rsqrt(max(|t|^2, eps^2)) rather than t / max(|t|, eps): same values, but the gradient stays
-    # finite for an all-zero channel (e.g. every token masked), where d|t| is 0/0.
-    sq = jnp.sum(t * t, axis=-2, keepdims=True)
-    return t * jax.lax.rsqrt(jnp.maximum(sq, _EPS * _EPS))
+# --- the same computation in pieces, for accumulating over chunks of tokens (spec 04 §2.7) -------------
+# XCA's only reductions over tokens are sum_n q_a k_b, sum_n q_a^2 and sum_n k_b^2, so a long token set can
+# be processed chunk by chunk: accumulate ``statistics`` over chunks, form the attention once, then
+# ``apply_attention`` chunk by chunk. The result equals ``apply`` on all tokens at once.
+
+def statistics(params: dict, x: Float[Array, "b n d"], *, heads: int,
+               mask: Bool[Array, "b n"] | None = None) -> dict:
+    """Sums over the tokens of ``x`` (B, N, D) that XCA needs: ``{"qk": (B, h, d_h, d_h), "qq": (B, h, d_h),
+    "kk": (B, h, d_h)}``. Statistics of disjoint token sets add."""
+    q, k, _ = _qkv(params, x, heads, mask)
+    return _statistics(q, k)
+
+
+def attention_from_statistics(params: dict, stats: dict) -> Float[Array, "b h dh dh"]:
+    """The (B, h, d_h, d_h) channel attention from accumulated :func:`statistics`."""
+    rq = jax.lax.rsqrt(jnp.maximum(stats["qq"], _EPS * _EPS))
+    rk = jax.lax.rsqrt(jnp.maximum(stats["kk"], _EPS * _EPS))
+    logits = stats["qk"] * rq[..., :, None] * rk[..., None, :] * params["temperature"][None, :, None, None]
+    return jax.nn.softmax(logits, axis=-1)
+
+
+def apply_attention(params: dict, x: Float[Array, "b n d"], attn: Float[Array, "b h dh dh"], *,
+                    heads: int, mask: Bool[Array, "b n"] | None = None) -> Float[Array, "b n d"]:
+    """XCA output for tokens ``x`` (B, N, D) given the attention of the whole token set."""
+    _, _, v = _qkv(params, x, heads, mask)
+    return _mix(params, attn, v)
+
+
+def _qkv(params, x, heads, mask):
+    b, n, d = x.shape
+    qkv = dense.apply(params["qkv"], x).reshape(b, n, 3, heads, d // heads)
+    if mask is not None:
+        qkv = qkv * mask[:, :, None, None, None].astype(qkv.dtype)
+    return tuple(qkv[:, :, i].transpose(0, 2, 1, 3) for i in range(3))  # (B, h, N, d_h) each
+
+
+def _statistics(q, k):
+    return {"qk": jnp.einsum("bhna,bhnc->bhac", q, k), "qq": jnp.sum(q * q, axis=-2),
+            "kk": jnp.sum(k * k, axis=-2)}
+
+
+def _mix(params, attn, v):
+    b, h, n, dh = v.shape
+    y = jnp.einsum("bhac,bhnc->bnha", attn, v).reshape(b, n, h * dh)
+    return dense.apply(params["out"], y)
