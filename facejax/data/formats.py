@@ -394,6 +394,7 @@ def load_dfaust(root, subjects=None, sequences=None, *,
     wanted_subjects = None if subjects is None else set(_names(subjects))
     wanted_sequences = None if sequences is None else set(_names(sequences))
     items, faces, faces_path = {}, None, None
+    seen_subjects, seen_sequences = set(), set()   # before the sequence filter / of kept subjects
     for path in files:
         with h5py.File(path, "r") as h5:
             if "faces" not in h5:
@@ -414,6 +415,8 @@ def load_dfaust(root, subjects=None, sequences=None, *,
                                      f"found {key!r}")
                 if wanted_subjects is not None and match["subject"] not in wanted_subjects:
                     continue
+                seen_subjects.add(match["subject"])
+                seen_sequences.add(match["sequence"])
                 if wanted_sequences is not None and match["sequence"] not in wanted_sequences:
                     continue
                 if key in items:
@@ -421,11 +424,13 @@ def load_dfaust(root, subjects=None, sequences=None, *,
                                      f"in {items[key][2]}")
                 items[key] = (match["subject"], match["sequence"], path,
                               _dfaust_sequence(path, key, h5[key][()], n_vertices))
-    for what, wanted, index in (("subject", wanted_subjects, 0), ("sequence", wanted_sequences, 1)):
-        absent = sorted((wanted or set()) - {item[index] for item in items.values()})
+    for what, wanted, seen in (("subjects", wanted_subjects, seen_subjects),
+                               ("sequences", wanted_sequences, seen_sequences)):
+        absent = sorted((wanted or set()) - seen)
         if absent:
-            raise ValueError(f"{root}: expected {what}s {absent} in {[f.name for f in files]}, "
-                             "found none of their sequences")
+            among = "" if what == "subjects" or subjects is None else " of the chosen subjects"
+            raise ValueError(f"{root}: expected {what} {absent}{among} in "
+                             f"{[f.name for f in files]}, found none")
     if not items:
         raise ValueError(f"{root}: expected DFAUST sequences in {[f.name for f in files]}, "
                          "found none")

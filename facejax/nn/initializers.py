@@ -8,7 +8,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["glorot_uniform", "glorot_normal", "he_normal", "he_uniform", "siren_uniform", "zeros", "get"]
+__all__ = ["glorot_uniform", "glorot_normal", "he_normal", "he_uniform", "trunc_normal", "siren_uniform", "zeros",
+           "get"]
 
 
 def glorot_uniform(key, shape, fan_in, fan_out, dtype=jnp.float32):
@@ -33,6 +34,12 @@ def he_uniform(key, shape, fan_in, fan_out, dtype=jnp.float32):
     return jax.random.uniform(key, shape, dtype, -a, a)
 
 
+def trunc_normal(key, shape, fan_in, fan_out, dtype=jnp.float32, *, std=0.02):
+    """N(0, std^2) truncated to [-2 std, 2 std]; std 0.02 is the ViT/XCiT init of linear layers (timm truncates at
+    +-2 absolute, which at this std is no truncation; +-2 std only trims outliers)."""
+    return std * jax.random.truncated_normal(key, -2.0, 2.0, shape, dtype)
+
+
 def siren_uniform(key, shape, fan_in, fan_out, dtype=jnp.float32, *, omega0=30.0, first=False):
     """SIREN initialisation: U(-1/fan_in, 1/fan_in) for the first layer,
     U(-sqrt(6/fan_in)/omega0, +sqrt(6/fan_in)/omega0) for the others (Sitzmann et al. 2020, Sec. 3.2)."""
@@ -51,6 +58,7 @@ _BY_NAME = {
     "he_normal": he_normal,
     "he": he_normal,
     "he_uniform": he_uniform,
+    "trunc_normal": trunc_normal,
     "zeros": zeros,
 }
 

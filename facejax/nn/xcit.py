@@ -137,9 +137,10 @@ def apply(params: dict, x: Float[Array, "*b n d"], *, heads: int, mask: Bool[Arr
         attn = None if attn is None else attn[None]
     h = norm.layer_apply(params["norm_attn"], x, eps)
     if attn is None:
-        attn = xca.attention_from_statistics(params["attn"], xca.statistics(params["attn"], h, heads=heads,
-                                                                            mask=mask))
-    x = x + params["gamma_attn"] * xca.apply_attention(params["attn"], h, attn, heads=heads, mask=mask)
+        y = xca.apply(params["attn"], h, heads=heads, mask=mask)
+    else:
+        y = xca.apply_attention(params["attn"], h, attn, heads=heads, mask=mask)
+    x = x + params["gamma_attn"] * y
     h = norm.layer_apply(params["norm_lpi"], x, eps)
     y, stats = _lpi(params["lpi"], h, mask, bn)
     x = x + params["gamma_lpi"] * y

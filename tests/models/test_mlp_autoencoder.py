@@ -1,12 +1,11 @@
 """Tests of the fixed-topology MLP autoencoder baseline (facejax.models.mlp_autoencoder, spec 04 4.4 item 2)."""
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.special
+from jax.flatten_util import ravel_pytree
 
 from facejax import train
 from facejax.models import mlp_autoencoder as ae
@@ -102,8 +101,8 @@ def test_gradient_matches_finite_differences():
         x = jax.random.normal(jax.random.PRNGKey(4), (4, 5, 3), jnp.float64)
         f = lambda q: ae.loss(q, TINY, {"offsets": x})[0]
         g = jax.grad(f)(p)
-        flat, unravel = jax.flatten_util.ravel_pytree(p)
-        gflat = jax.flatten_util.ravel_pytree(g)[0]
+        flat, unravel = ravel_pytree(p)
+        gflat = ravel_pytree(g)[0]
         rng = np.random.default_rng(0)
         for _ in range(3):
             d = rng.normal(size=flat.shape)

@@ -1,5 +1,7 @@
 """Initialisers: variance and bounds on a big sample, within a statistical tolerance."""
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -49,3 +51,11 @@ def test_dtype_zeros_and_lookup():
     assert ini.get(ini.he_uniform) is ini.he_uniform
     with pytest.raises(ValueError, match="unknown initialiser"):
         ini.get("orthogonal-ish")
+
+
+def test_trunc_normal_bounds_and_variance():
+    w = np.asarray(ini.get("trunc_normal")(jax.random.PRNGKey(0), (200_000,), 3, 3))
+    assert np.abs(w).max() <= 0.04 + 1e-7
+    # variance of a standard normal truncated to [-2, 2]: 1 - 2*2*phi(2)/(2*Phi(2) - 1)
+    phi, Phi = np.exp(-2.0) / np.sqrt(2 * np.pi), 0.5 * (1 + math.erf(2 / np.sqrt(2)))
+    np.testing.assert_allclose(w.var(), 0.02 ** 2 * (1 - 4 * phi / (2 * Phi - 1)), rtol=0.02)
