@@ -47,6 +47,11 @@ class Config:
     eval_shapes: int | None = 96        # validation shapes evaluated (None: all 576)
     baseline_steps: int = 3000
     implicit_width: int = 256           # DeepSDF's 512 costs 4x per point on 2 cores
+    section_shapes: int = 8             # validation shapes in the context / completion / sparse sections
+    topology_shapes: int = 4
+    radius_vertices: int = 100
+    projection_shapes: int = 2
+    projection_steps: tuple = (500, 500, 1000)   # global, per-region, per-vertex (spec §4.4 item 9)
     seed: int = 0
     figures: bool = True
 
@@ -55,7 +60,8 @@ PRESETS = {
     "tiny": dict(database=sdb.DatabaseConfig(n_identities=12, n_validation=2, n_performance_subjects=1,
                                              n_sequences=1, frames=(10, 12)),
                  width=16, steps=30, batch=2, warmup=5, encoder_points=256, decoder_points=256, eval_shapes=4,
-                 baseline_steps=20, implicit_width=32),
+                 baseline_steps=20, implicit_width=32, section_shapes=2, topology_shapes=1, radius_vertices=4,
+                 projection_shapes=1, projection_steps=(5, 5, 5)),
     "default": dict(),
 }
 
@@ -329,9 +335,9 @@ def section_completion(params, mcfg, data: Data, cfg: Config, n_shapes: int = 8)
 
 def section_sparse(params, mcfg, data: Data, cfg: Config, counts=(4000, 2000, 1000, 500, 250, 100),
                    n_shapes: int = 8) -> dict:
-    """Sparse encoding (spec §4.4 items 7-8): random encoder subsets of decreasing size, 64 landmark
-    vertices (closest vertices to the generator's iBUG-68 landmarks of the canonical identity, first
-    64) and 160 farthest-point 'markers'; full decoding."""
+    """Sparse encoding (spec §4.4 items 7-8): random encoder subsets of decreasing size, the 68 landmark
+    vertices and 160 farthest-point 'markers'; full decoding. The thesis used an actor-specific model for
+    landmarks and markers; this is the general model."""
     idx = _eval_idx(data, cfg)[:n_shapes]
     gt = data.val_shapes[idx]
     canon = data.canonical
@@ -342,11 +348,11 @@ def section_sparse(params, mcfg, data: Data, cfg: Config, counts=(4000, 2000, 10
         if n < v:
             res[f"random_{n}"] = float(_errors(st_reconstruct(params, mcfg, data, gt, np.sort(rng.choice(v, n, replace=False))),
                                                gt).mean())
-    lm = np.asarray(data.db.landmarks["ibug68"])[data.db.train].reshape(-1, 68, 3).mean(0)[:64] \
-        if "ibug68" in data.db.landmarks else None
-    if lm is not None and lm.shape == (64, 3):
-        lm_idx = np.unique(np.argmin(np.linalg.norm(canon[None] - lm[:, None], axis=-1), axis=1))
-        res["landmarks_64"] = float(_errors(st_reconstruct(params, mcfg, data, gt, lm_idx), gt).mean())
+    # landmark vertices: closest canonical vertices to the mean training iBUG-68 landmarks (the thesis used
+    # its detector's 64-point layout; ours has 68)
+    lm = np.asarray(data.db.landmarks["ibug68"])[data.db.train].reshape(-1, 68, 3).mean(0)
+    lm_idx = np.unique(np.argmin(np.linalg.norm(canon[None] - lm[:, None], axis=-1), axis=1))
+    res["landmarks_ibug68"] = float(_errors(st_reconstruct(params, mcfg, data, gt, lm_idx), gt).mean())
     markers = np.sort(resample.farthest_point_sample(canon, 160, seed=cfg.seed))
     res["markers_160"] = float(_errors(st_reconstruct(params, mcfg, data, gt, markers), gt).mean())
     return res
@@ -355,7 +361,7 @@ def section_sparse(params, mcfg, data: Data, cfg: Config, counts=(4000, 2000, 10
 def section_projection(params, mcfg, data: Data, cfg: Config, n_shapes: int = 2) -> dict:
     """Code optimisation (spec §4.4 item 9): Adam on the decoded-offset L2, network frozen, initialised with
     the encoder's code; global (500 steps), per-region (4 regions + rest, 500 steps), per-vertex (1000
-    steps). Seconds per shape and mean error."""
+    steps; ``cfg.projection_steps``). Seconds per shape and mean error."""
     from facejax.models import shape_transformer_apps as apps
     idx = _eval_idx(data, cfg)[:n_shapes]
     canon = data.canonical
@@ -364,7 +370,7 @@ def section_projection(params, mcfg, data: Data, cfg: Config, n_shapes: int = 2)
     for r, m in enumerate(regions.values(), 1):
         labels[m & (labels == 0)] = r
     res = {}
-    for mode, steps in (("global", 500), ("per_region", 500), ("per_vertex", 1000)):
+    for mode, steps in zip(("global", "per_region", "per_vertex"), cfg.projection_steps):
         errs, secs = [], []
         for k in idx:
             gt = data.val_shapes[k]
@@ -638,14 +644,22 @@ def run(cfg: Config, out: Path, *, progress: bool = True, reuse: bool = False, s
                      "final_loss": rec["history"][-1]["loss"], "n_params": st.n_params(params)}}
     want = (lambda name: sections is None or name in sections)
     if want("reconstruction"):
-        preds, secs = baseline_reconstructions(data, cfg, progress=progress)
+        cache = out / "baselines.pkl"
+        if reuse and cache.exists():
+            preds, secs = pickle.loads(cache.read_bytes())
+        else:
+            preds, secs = baseline_reconstructions(data, cfg, progress=progress)
+            cache.write_bytes(pickle.dumps((preds, secs)))
         res["reconstruction"] = section_reconstruction(params, mcfg, data, cfg, preds)
         res["baseline_train_seconds"] = secs
+    kw = {"topology": dict(n_shapes=cfg.topology_shapes), "context": dict(n_shapes=cfg.section_shapes),
+          "radius": dict(n_vertices=cfg.radius_vertices), "completion": dict(n_shapes=cfg.section_shapes),
+          "sparse": dict(n_shapes=cfg.section_shapes), "projection": dict(n_shapes=cfg.projection_shapes)}
     for name, fn in (("topology", section_topology), ("context", section_context), ("radius", section_radius),
                      ("completion", section_completion), ("sparse", section_sparse),
                      ("projection", section_projection)):
         if want(name):
-            res[name] = fn(params, mcfg, data, cfg)
+            res[name] = fn(params, mcfg, data, cfg, **kw[name])
     res["seconds"] = time.perf_counter() - t0
     res = _json(res)
     if cfg.figures:

@@ -95,3 +95,32 @@ def test_xca_vs_attention_cli_tiny(tmp_path):
     # XCA needs no (heads, N, N) matrix: less memory than attention even at 64 tokens
     assert small["memory"]["total_bytes"] < small["peer_memory"]["total_bytes"]
     assert "exceeds" in big["peer"]["skipped"] and big["median_s"] > 0
+
+
+def test_shape_transformer_cli_quick(tmp_path):
+    # --quick: a 1-block, 16-wide model, M = 1000 and 4000 decoder points (chunks of 500), one small
+    # training step; every decode runs in its own subprocess, so this takes a while on 2 loaded cores.
+    cmd = [sys.executable, "-m", "benchmarks", "shape_transformer", "--quick", "--out", str(tmp_path)]
+    subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True, timeout=300)
+    rec = json.loads((tmp_path / "shape_transformer.json").read_text())
+    dec = {(r["sizes"]["points"], r["sizes"]["mode"], r["sizes"]["chunk"]): r
+           for r in rec["rows"] if r["name"] == "decode"}
+    assert set(dec) == {(m, mode, c) for m in (1000, 4000)
+                        for mode, c in (("exact", 500), ("exact", None), ("independent", 500))}
+    for r in dec.values():
+        assert r["finite"] and r["compile_s"] > 0 and r["runs"] == 2
+        assert r["spread"]["min_s"] <= r["median_s"] <= r["spread"]["max_s"]
+        # compiling and decoding allocate beyond the set-up: the fresh process peaks above the baseline
+        assert r["rss"]["peak_bytes"] > r["rss"]["baseline_bytes"] > 0
+        assert r["rss"]["decode_bytes"] == r["rss"]["peak_bytes"] - r["rss"]["baseline_bytes"]
+    temp = {k: r["memory"]["temp_bytes"] for k, r in dec.items()}
+    # XCA has no (M, M) matrix: unchunked scratch is linear in M (4x the points, 4x the bytes, within 10%) ...
+    assert temp[4000, "exact", None] == pytest.approx(4 * temp[1000, "exact", None], rel=0.1)
+    # ... and chunks of 500 bound it below the unchunked scratch at 4000 points
+    assert temp[4000, "exact", 500] < temp[4000, "exact", None]
+    (step,) = [r for r in rec["rows"] if r["name"] == "train_step"]
+    assert step["sizes"]["batch"] == 2 and step["sizes"]["decoder_points"] == 256
+    assert abs(step["sizes"]["encoder_points"] - 256) <= 3      # dart throwing: within 1% of the request
+    assert step["finite"] and step["loss"] > 0 and step["median_s"] > 0 and step["compile_s"] > 0
+    assert step["holds"] is None                                # the 1 s target is for C = 64 only
+    assert len(rec["settings"]["loadavg_start"]) == 3

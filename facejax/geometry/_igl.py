@@ -14,7 +14,8 @@ import numpy as np
 import scipy.sparse as sp
 from jaxtyping import Float, Int
 
-__all__ = ["cotmatrix", "massmatrix", "boundary_loops", "SurfaceIndex", "closest_points"]
+__all__ = ["cotmatrix", "massmatrix", "boundary_loops", "SurfaceIndex", "closest_points", "subdivide",
+           "decimate", "qslim"]
 
 _MASS_TYPES = {
     "voronoi": igl.MASSMATRIX_TYPE_VORONOI,
@@ -81,3 +82,27 @@ def closest_points(index: SurfaceIndex, points: Float[np.ndarray, "K 3"]
     bary = np.clip(bary, 0.0, None)
     bary = bary / bary.sum(axis=1, keepdims=True)
     return sqd, fid.astype(np.int32), closest, bary
+
+
+def subdivide(verts: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"], scheme: str
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """One step of libigl's ``upsample`` (``scheme="midpoint"``) or ``loop`` subdivision."""
+    fn = {"midpoint": igl.upsample, "loop": igl.loop}[scheme]
+    v, f = fn(_v64(verts), np.ascontiguousarray(np.asarray(faces, np.int64)), 1)
+    return np.asarray(v, np.float64), np.asarray(f, np.int32)
+
+
+def decimate(verts: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"], target_faces: int
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """libigl ``decimate`` (shortest edge first, collapsed to its midpoint) to ``target_faces``."""
+    out = igl.decimate(np.asfortranarray(_v64(verts)), np.asfortranarray(np.asarray(faces, np.int32)),
+                       int(target_faces))
+    return np.asarray(out[0], np.float64), np.asarray(out[1], np.int64)
+
+
+def qslim(verts: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"], target_faces: int
+          ) -> tuple[np.ndarray, np.ndarray]:
+    """libigl ``qslim`` (quadric error edge collapse) to ``target_faces``: (coarse faces, birth vertex
+    index of each coarse vertex)."""
+    _, g, _, birth = igl.qslim(_v64(verts), np.ascontiguousarray(np.asarray(faces, np.int32)), int(target_faces))
+    return np.asarray(g, np.int32), np.asarray(birth, np.int32)

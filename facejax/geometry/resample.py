@@ -20,6 +20,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 from scipy.spatial import cKDTree
 
+from facejax.geometry import _igl
 from facejax.geometry import mesh as _mesh
 
 __all__ = ["poisson_disk", "dart_throw", "farthest_point_sample", "Embedding", "embed_points",
@@ -50,12 +51,6 @@ def _count(n, name: str) -> int:
     if n < 1:
         raise ValueError(f"{name} must be >= 1, got {n}")
     return int(n)
-
-
-def _igl():
-    # Deferred: only subdivide/decimate need libigl beyond what facejax.geometry._igl wraps.
-    import igl
-    return igl
 
 
 # ----------------------------------------------------------------------------------------------
@@ -373,9 +368,7 @@ def subdivide(verts: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"], sc
     if scheme == "catmull_clark":
         nv, nf = _catmull_clark(v, f)
     elif scheme in ("midpoint", "loop"):
-        igl = _igl()
-        fn = igl.upsample if scheme == "midpoint" else igl.loop
-        nv, nf = fn(np.ascontiguousarray(v), np.ascontiguousarray(f), 1)
+        nv, nf = _igl.subdivide(v, f, scheme)
     else:
         raise ValueError(f"scheme must be 'midpoint', 'loop' or 'catmull_clark', got {scheme!r}")
     return np.asarray(nv, np.float64), np.asarray(nf, np.int32)
@@ -395,8 +388,7 @@ def decimate(verts: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"], tar
     key = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
     if np.unique(key, axis=0, return_counts=True)[1].max() > 2:
         raise ValueError("decimate needs an edge-manifold mesh (an edge is shared by > 2 faces)")
-    out = _igl().decimate(np.asfortranarray(v), np.asfortranarray(f.astype(np.int32)), target)
-    u, g = np.asarray(out[0], np.float64), np.asarray(out[1], np.int64)
+    u, g = _igl.decimate(v, f, target)
     if len(g) > 1.05 * target + 2:
         raise ValueError(f"libigl decimation stopped at {len(g)} faces, short of the target "
                          f"{target}; the mesh may be too small or not manifold enough to collapse")

@@ -163,11 +163,12 @@ def project(params: dict, cfg: st.Config, queries: Float[Array, "M 3"], target_o
             init=None, mode: str = "global", region_labels: Int[Array, "M"] | None = None,
             steps: int = 500, lr: float = 1e-2) -> Float[Array, "..."]:
     """Fit codes so the decoded offsets at ``queries`` (M, 3) match ``target_offsets`` (M, 3) mm (known
-    correspondence), the network frozen; Adam inside one jitted ``lax.scan`` (spec §4.4 item 9).
+    correspondence), the network frozen; Adam (cosine-decayed from ``lr``) inside one jitted ``lax.scan``
+    (spec §4.4 item 9).
 
     mode: "global" -> (D,); "per_region" -> (R, D), one code per label of ``region_labels`` (M,) (labels
     0..R-1); "per_vertex" -> (M, D). ``init`` (D,) (e.g. the encoder's code) starts every code; default
-    zeros. Returns the fitted codes (per_region and per_vertex decode with
+    a fixed small random code. Returns the fitted codes (per_region and per_vertex decode with
     :func:`codes_per_point`-style per-point codes).
     """
     queries, target = _pts(queries, "queries"), _pts(target_offsets, "target_offsets")
@@ -177,7 +178,9 @@ def project(params: dict, cfg: st.Config, queries: Float[Array, "M 3"], target_o
         raise ValueError(f"mode must be one of {PROJECT_MODES}, got {mode!r}")
     if steps < 1:
         raise ValueError(f"steps must be positive, got {steps}")
-    z0 = jnp.zeros((cfg.code,)) if init is None else _code(params, cfg, init, "init")
+    # Not zeros by default: the style MLP's ReLUs (zero biases at init) give a zero code zero gradient.
+    z0 = 0.1 * jax.random.normal(jax.random.PRNGKey(0), (cfg.code,)) if init is None else \
+        _code(params, cfg, init, "init")
     m = queries.shape[0]
     if mode == "global":
         codes, expand = z0, lambda c: c
@@ -196,7 +199,8 @@ def project(params: dict, cfg: st.Config, queries: Float[Array, "M 3"], target_o
         pred = st.decode(params, cfg, expand(c)[None], queries[None], code_axes="tokens")[0]
         return jnp.mean(jnp.square((pred - target) / scale))
 
-    opt = optax.adam(lr)
+    # cosine decay to 1% of lr: a constant Adam step leaves the codes jittering at about lr
+    opt = optax.adam(optax.cosine_decay_schedule(lr, steps, alpha=0.01))
 
     @jax.jit
     def run(c):

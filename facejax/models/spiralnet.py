@@ -40,13 +40,13 @@ import functools
 import math
 from dataclasses import dataclass
 
-import igl
 import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
 from jaxtyping import Array, Float, Int
 
+from facejax.geometry import _igl
 from facejax.geometry import mesh as mesh_lib
 from facejax.nn import dense
 
@@ -184,8 +184,7 @@ def _decimate(verts: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.nda
     vertex ratio until the count is within 1 % (one correction suffices in practice)."""
     budget = max(1, round(len(faces) * target / len(verts)))
     for _ in range(8):
-        _, g, _, birth = igl.qslim(np.ascontiguousarray(verts, np.float64),
-                                   np.ascontiguousarray(faces, np.int32), budget)
+        g, birth = _igl.qslim(verts, faces, budget)
         n = len(birth)
         if abs(n - target) <= max(1, 0.01 * target):
             break
