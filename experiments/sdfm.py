@@ -51,6 +51,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from experiments.synthfaces_figures import face_region
+from facejax import io
 from facejax import train as _train
 from facejax.data import synthfaces as sf
 from facejax.data.synthfaces import database as sdb
@@ -486,16 +487,8 @@ def report(res: dict) -> str:
     return "\n".join(L) + "\n"
 
 
-def _json(x):
-    if isinstance(x, dict):
-        return {str(k): _json(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json(v) for v in x]
-    if isinstance(x, (np.floating, np.integer)):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    return x
+_json = io.jsonable
+
 
 
 # ------------------------------------------------------------------------------------------------- main

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
+from facejax import io
 from facejax import train as _train
 from facejax.data import synthfaces as sf
 from facejax.data.synthfaces import database as sdb
@@ -52,6 +53,7 @@ class Config:
     radius_vertices: int = 100
     projection_shapes: int = 2
     projection_steps: tuple = (500, 500, 1000)   # global, per-region, per-vertex (spec §4.4 item 9)
+    disentangled_steps: int = 1500
     seed: int = 0
     figures: bool = True
 
@@ -61,7 +63,7 @@ PRESETS = {
                                              n_sequences=1, frames=(10, 12)),
                  width=16, steps=30, batch=2, warmup=5, encoder_points=256, decoder_points=256, eval_shapes=4,
                  baseline_steps=20, implicit_width=32, section_shapes=2, topology_shapes=1, radius_vertices=4,
-                 projection_shapes=1, projection_steps=(5, 5, 5)),
+                 projection_shapes=1, projection_steps=(5, 5, 5), disentangled_steps=10),
     "default": dict(),
 }
 
@@ -389,6 +391,47 @@ def section_projection(params, mcfg, data: Data, cfg: Config, n_shapes: int = 2)
     return res
 
 
+def section_disentangled(params, mcfg, data: Data, cfg: Config, n_ids: int = 4, n_combos: int = 8) -> dict:
+    """Disentangled retargeting (spec §4.4 item 12): held-out identities' codes from their neutral, driven
+    by blendweights (the 24 static expressions and random mixes of 2-3 expressions at weights 0.3-1),
+    against the generator's exact surfaces. Beside it: delta transfer of the mean training identity's
+    blendshapes (neutral + sum_k b_k (mean expression k - mean neutral))."""
+    n_expr = data.db.verts.shape[1]
+    canon = data.canonical
+    train = (canon + data.train_offsets).reshape(-1, n_expr, *canon.shape)
+    deltas = train.mean(0) - train.mean(0)[:1]                         # (24, V, 3), row 0 = 0
+    rng = np.random.default_rng(cfg.seed)
+    bs = [np.eye(n_expr, dtype=np.float32)[1:]]
+    for _ in range(n_combos):
+        b = np.zeros(n_expr, np.float32)
+        b[rng.choice(np.arange(1, n_expr), rng.integers(2, 4), replace=False)] = rng.uniform(0.3, 1.0, 1)[0]
+        bs.append(b[None])
+    bs = np.concatenate(bs)
+    b_full = bs.copy()
+    b_full[:, 0] = 0.0
+    errs, delta_errs = [], []
+    val = np.asarray(data.db.validation)[:n_ids]
+    idm = jax.jit(lambda pts, off: st.identity_code(params, mcfg, pts, off))
+    dec = jax.jit(lambda z, q: st.decode(params, mcfg, z, q))
+    for i in val:
+        neutral = np.asarray(data.db.verts[i, 0], np.float32)
+        ident = jax.tree.map(lambda a: jnp.asarray(a[i])[None], data.db.identities)
+        gt = sf.faces_in_chunks(ident, jnp.asarray(data.db.uv), bs)[0]
+        z_id = idm(jnp.asarray(canon[data.encoder_idx])[None], jnp.asarray((neutral - canon)[data.encoder_idx])[None])
+        z = jnp.concatenate([jnp.repeat(z_id, len(bs), 0), st.expression_code(params, mcfg, jnp.asarray(bs))], -1)
+        pred = canon + np.asarray(dec(z, jnp.broadcast_to(canon, (len(bs),) + canon.shape)))
+        errs.append(_errors(pred, gt).mean(-1))
+        delta = neutral + np.einsum("tk,kvc->tvc", b_full, deltas)
+        delta_errs.append(_errors(delta, gt).mean(-1))
+    errs, delta_errs = np.stack(errs), np.stack(delta_errs)
+    k = n_expr - 1
+    return {"identities": int(len(val)),
+            "static_expressions": {"shape_transformer": float(errs[:, :k].mean()),
+                                   "delta_transfer": float(delta_errs[:, :k].mean())},
+            "expression_mixes": {"shape_transformer": float(errs[:, k:].mean()),
+                                 "delta_transfer": float(delta_errs[:, k:].mean())}}
+
+
 # ---------------------------------------------------------------------------------------------- baselines
 
 def _norm_pts(data: Data, x):
@@ -615,19 +658,19 @@ def report(res: dict) -> str:
                 lines.append(f"| {k} | {v['steps']} | {v['seconds_per_shape']:.1f} | {v['mean']:.3f} |")
         lines.append(f"| encoder only | - | - | {res['projection']['encoder_only']:.3f} |")
         lines.append("")
+    if "disentangled" in res:
+        d = res["disentangled"]
+        lines += [f"## Disentangled retargeting ({d['identities']} held-out identities, "
+                  f"{d['train']['steps']} training steps)", "", "| blendweights | shape transformer | delta transfer |",
+                  "|---|---|---|"]
+        for k in ("static_expressions", "expression_mixes"):
+            lines.append(f"| {k} | {d[k]['shape_transformer']:.3f} | {d[k]['delta_transfer']:.3f} |")
+        lines.append("")
     return "\n".join(lines)
 
 
-def _json(x):
-    if isinstance(x, dict):
-        return {str(k): _json(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json(v) for v in x]
-    if isinstance(x, (np.floating, np.integer)):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    return x
+_json = io.jsonable
+
 
 
 def run(cfg: Config, out: Path, *, progress: bool = True, reuse: bool = False, sections=None) -> dict:
@@ -657,9 +700,16 @@ def run(cfg: Config, out: Path, *, progress: bool = True, reuse: bool = False, s
           "sparse": dict(n_shapes=cfg.section_shapes), "projection": dict(n_shapes=cfg.projection_shapes)}
     for name, fn in (("topology", section_topology), ("context", section_context), ("radius", section_radius),
                      ("completion", section_completion), ("sparse", section_sparse),
-                     ("projection", section_projection)):
+                     ("projection", section_projection)):  # "disentangled" below trains its own model
         if want(name):
             res[name] = fn(params, mcfg, data, cfg, **kw[name])
+    if want("disentangled"):
+        dcfg = replace(mcfg, disentangled=True)
+        drec = trained("st_disentangled", dcfg, data, replace(cfg, steps=cfg.disentangled_steps), out, reuse=reuse,
+                       progress=progress)
+        res["disentangled"] = section_disentangled(drec["params"], dcfg, data, cfg,
+                                                   n_ids=cfg.topology_shapes)
+        res["disentangled"]["train"] = {"steps": drec["history"][-1]["step"], "seconds": drec["seconds"]}
     res["seconds"] = time.perf_counter() - t0
     res = _json(res)
     if cfg.figures:
@@ -679,7 +729,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--reuse", action="store_true", help="load cached trained parameters from --out")
     ap.add_argument("--train-only", choices=["st", "st_disentangled"], help="only train this model")
     ap.add_argument("--sections", nargs="+", help="run only these sections (reconstruction, topology, context, "
-                                                  "radius, completion, sparse, projection)")
+                                                  "radius, completion, sparse, projection, disentangled)")
     ap.add_argument("--no-figures", action="store_true")
     args = ap.parse_args(argv)
     cfg = replace(Config(**PRESETS[args.preset]), figures=not args.no_figures)

@@ -42,6 +42,7 @@ import numpy as np
 import safetensors.numpy
 
 __all__ = [
+    "jsonable",
     "CheckpointError", "Checkpoint", "save_checkpoint", "load_checkpoint", "verify_checkpoint", "read_metadata",
     "save_params", "load_params", "checkpoint_path", "list_checkpoints", "latest_checkpoint",
     "save_step", "flatten_tree", "config_to_dict", "first_config_difference",
@@ -513,3 +514,17 @@ def save_step(run_dir, step: int, *, params, opt_state=None, config=None, key=No
             os.replace(old, trash)
             shutil.rmtree(trash, ignore_errors=True)
     return path
+
+
+def jsonable(x):
+    """``x`` with numpy / JAX arrays and scalars turned into lists and Python numbers, mapping keys into
+    strings and tuples into lists, recursively, so ``json.dumps`` accepts it (NaN stays NaN)."""
+    if isinstance(x, dict) or hasattr(x, "items"):
+        return {str(k): jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [jsonable(v) for v in x]
+    if isinstance(x, (np.ndarray, jax.Array)):
+        return np.asarray(x).tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    return x

@@ -71,3 +71,20 @@ def test_sections_report_every_setting(run):
     assert {"random_100", "markers_160"} <= set(res["sparse"])
     assert res["completion"] and all(c["vertices_removed"] >= 10 for c in res["completion"].values())
     assert set(res["projection"]) == {"global", "per_region", "per_vertex", "encoder_only"}
+
+
+def test_disentangled_section_and_its_delta_transfer_baseline(run):
+    cfg, out, res = run
+    d = res["disentangled"]
+    assert d["identities"] == cfg.topology_shapes and d["train"]["steps"] == cfg.disentangled_steps
+    data = exp.load_data(cfg, progress=False)
+    db = data.db
+    train = np.asarray(db.verts[db.train], np.float64).mean(0)          # mean identity, (24, V, 3)
+    errs = []
+    for i in np.asarray(db.validation)[:d["identities"]]:
+        v = np.asarray(db.verts[i], np.float64)
+        pred = v[0] + train[1:] - train[0]
+        errs.append(np.linalg.norm(pred - v[1:], axis=-1).mean())
+    np.testing.assert_allclose(d["static_expressions"]["delta_transfer"], np.mean(errs), rtol=1e-3)
+    assert np.isfinite(d["static_expressions"]["shape_transformer"])
+    assert np.isfinite(d["expression_mixes"]["shape_transformer"])

@@ -283,3 +283,10 @@ def test_invalid_inputs(tmp_path):
     with pytest.raises(ValueError, match="JSON"):
         io.save_checkpoint(tmp_path / "ck", params={"a": jnp.zeros(1)}, config={"f": object()})
     assert not (tmp_path / "ck").exists()
+
+
+def test_jsonable_converts_arrays_scalars_and_keys():
+    import json
+    doc = {1: np.float32(0.5), "a": (np.arange(3), jnp.ones(2)), "b": [np.int64(4), {"c": np.bool_(True)}]}
+    out = io.jsonable(doc)
+    assert json.loads(json.dumps(out)) == {"1": 0.5, "a": [[0, 1, 2], [1.0, 1.0]], "b": [4, {"c": True}]}

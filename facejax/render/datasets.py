@@ -55,6 +55,7 @@ import numpy as np
 from jaxtyping import Float
 from tqdm.auto import tqdm
 
+from facejax import io as _fio
 from facejax.data import synthfaces as sf
 from facejax.data.synthfaces.landmarks import landmark_uv
 from facejax.render import _mitsuba
@@ -151,21 +152,9 @@ def to_uint8(x) -> np.ndarray:
     return np.round(np.clip(np.asarray(x, np.float64), 0.0, 1.0) * 255.0).astype(np.uint8)
 
 
-def _jsonable(x):
-    if isinstance(x, Mapping):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (np.ndarray, jax.Array)):
-        return np.asarray(x).tolist()
-    if isinstance(x, np.generic):
-        return x.item()
-    return x
-
-
 def _json_bytes(doc) -> bytes:
     try:
-        return (json.dumps(_jsonable(doc), indent=1, allow_nan=False) + "\n").encode()
+        return (json.dumps(_fio.jsonable(doc), indent=1, allow_nan=False) + "\n").encode()
     except ValueError:
         raise ValueError("a .json cannot hold NaN or infinite values") from None
 
