@@ -3,7 +3,7 @@ protocols on user-supplied data.
 
     python -m experiments.shape_transformer --preset tiny --out out/experiments/st_tiny    # tests, ~2 min
     python -m experiments.shape_transformer --out out/experiments/st                       # SynthFaceDB
-    python -m experiments.shape_transformer --dataset coma --path DIR --out out/st_coma     # real data
+    python -m experiments.shape_transformer --dataset coma --path DIR --out out/st_coma --steps N   # real data
 
 Trained parameters are cached in ``OUT/params_<model>.pkl`` (with ``--reuse`` they are loaded instead of
 retrained) and training runs checkpoint to ``OUT/runs/<model>`` so an interrupted run resumes.
@@ -722,7 +722,15 @@ def run(cfg: Config, out: Path, *, progress: bool = True, reuse: bool = False, s
 
 
 def main(argv=None) -> dict:
+    import sys
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if "--dataset" in argv and argv[argv.index("--dataset") + 1:][:1] != ["synthfaces"]:
+        # a real dataset's protocol: COMA, DFAUST or MANO (experiments/shape_transformer_protocols.py)
+        from experiments import shape_transformer_protocols
+        return shape_transformer_protocols.main(argv)
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--dataset", choices=["synthfaces", "coma", "dfaust", "mano"], default="synthfaces",
+                    help="synthfaces (default) or a real dataset with --path (see shape_transformer_protocols)")
     ap.add_argument("--preset", choices=sorted(PRESETS), default="default")
     ap.add_argument("--out", type=Path, default=Path("out/experiments/shape_transformer"))
     ap.add_argument("--steps", type=int, help="override the preset's training steps")
