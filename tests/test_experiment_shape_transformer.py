@@ -1,4 +1,7 @@
-"""experiments/shape_transformer.py end to end on the tiny preset (a 12-identity database, a 30-step model)."""
+"""experiments/shape_transformer.py end to end on the tiny preset (a 12-identity database, a 30-step model).
+
+Slow (about 4 min on 2 cores, mostly compiling four baselines, two Shape Transformers and every section):
+run by `make test-slow`. The default suite covers the model, the applications and the protocol runner."""
 
 import json
 from dataclasses import replace
@@ -9,6 +12,9 @@ import pytest
 from experiments import shape_transformer as exp
 from facejax.models import shape_transformer as st
 from facejax.models import shape_transformer_apps as apps
+
+
+pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
