@@ -48,6 +48,8 @@ class Config:
     eval_shapes: int | None = 96        # validation shapes evaluated (None: all 576)
     baseline_steps: int = 3000
     implicit_width: int = 256           # DeepSDF's 512 costs 4x per point on 2 cores
+    implicit_fit_points: int = 256      # validation codes fitted on this many random vertices per shape
+    implicit_fit_steps: int = 300       # spec [R]: 800 (each step costs a training step on 2 cores)
     section_shapes: int = 8             # validation shapes in the context / completion / sparse sections
     topology_shapes: int = 4
     radius_vertices: int = 100
@@ -63,7 +65,7 @@ PRESETS = {
     "tiny": dict(database=sdb.DatabaseConfig(n_identities=12, n_validation=2, n_performance_subjects=1,
                                              n_sequences=1, frames=(10, 12)),
                  width=16, steps=30, batch=2, warmup=5, encoder_points=256, decoder_points=256, eval_shapes=4,
-                 baseline_steps=20, implicit_width=32, section_shapes=2, topology_shapes=1, radius_vertices=4,
+                 baseline_steps=20, implicit_width=32, implicit_fit_points=64, implicit_fit_steps=10, section_shapes=2, topology_shapes=1, radius_vertices=4,
                  projection_shapes=1, projection_steps=(5, 5, 5), disentangled_steps=10),
     "default": dict(),
 }
@@ -392,6 +394,19 @@ def section_projection(params, mcfg, data: Data, cfg: Config, n_shapes: int = 2)
     return res
 
 
+def section_codes(params, mcfg, data: Data, cfg: Config, history: list) -> dict:
+    """How much the codes say: per-dimension std of the validation codes beside their mean absolute value,
+    and the training loss (normalised MSE) averaged over consecutive tenths of the run."""
+    z = st_codes(params, mcfg, data, data.val_shapes[_eval_idx(data, cfg)])
+    steps = np.array([h["step"] for h in history])
+    loss = np.array([h["loss"] for h in history])
+    edges = np.linspace(0, steps.max(), 11)
+    curve = {f"{int(a) + 1}-{int(b)}": float(loss[(steps > a) & (steps <= b)].mean())
+             for a, b in zip(edges[:-1], edges[1:]) if ((steps > a) & (steps <= b)).any()}
+    return {"code_std_per_dim": float(z.std(0).mean()), "code_mean_abs": float(np.abs(z).mean()),
+            "training_loss_by_tenth": curve}
+
+
 def section_disentangled(params, mcfg, data: Data, cfg: Config, n_ids: int = 4, n_combos: int = 8) -> dict:
     """Disentangled retargeting (spec §4.4 item 12): held-out identities' codes from their neutral, driven
     by blendweights (the 24 static expressions and random mixes of 2-3 expressions at weights 0.3-1),
@@ -461,7 +476,8 @@ def _shape_sampler(data: Data, cfg: Config, extra=None):
 def baseline_reconstructions(data: Data, cfg: Config, *, progress: bool = True) -> tuple[dict, dict]:
     """Train the comparison models with the same code size and reconstruct the evaluated validation shapes
     (spec §4.4 item 2 and Table 3.3): PCA, an MLP autoencoder, the implicit offset MLP (auto-decoder;
-    validation codes fitted by Adam, lr 5e-3, 800 steps, on 1024 random vertices), and a SpiralNet++
+    validation codes fitted by Adam, lr 5e-3, ``cfg.implicit_fit_steps`` steps on ``implicit_fit_points``
+    random vertices), and a SpiralNet++
     mesh-convolution autoencoder. Returns ({name: (S, V, 3) mm}, {name: training seconds})."""
     from facejax.models import implicit_mlp, mlp_autoencoder, pca, spiralnet
     idx = _eval_idx(data, cfg)
@@ -500,16 +516,14 @@ def baseline_reconstructions(data: Data, cfg: Config, *, progress: bool = True) 
                                                implicit_mlp.init(jax.random.PRNGKey(cfg.seed), icfg, s),
                                                isample, cfg, cfg.baseline_steps, 5e-4, progress)
     rng = np.random.default_rng(cfg.seed)
-    fit_pts = min(1024, v)
-    out = []
-    for i in range(0, len(gt), 8):
-        g = gt[i:i + 8]
-        sel = np.stack([rng.choice(v, fit_pts, replace=False) for _ in g])
-        z = implicit_mlp.fit_codes(ip["net"], icfg, jnp.asarray(pts_n[sel]),
-                                   jnp.asarray((g - canon)[np.arange(len(g))[:, None], sel] / sig))
-        full = jnp.broadcast_to(jnp.asarray(pts_n), (len(g), v, 3))
-        out.append(canon + sig * np.asarray(implicit_mlp.apply(ip["net"], icfg, z, full)))
-    preds["implicit_mlp"] = np.concatenate(out)
+    fit_pts = min(cfg.implicit_fit_points, v)
+    sel = np.stack([rng.choice(v, fit_pts, replace=False) for _ in gt])
+    z = implicit_mlp.fit_codes(ip["net"], icfg, jnp.asarray(pts_n[sel]),
+                               jnp.asarray((gt - canon)[np.arange(len(gt))[:, None], sel] / sig),
+                               steps=cfg.implicit_fit_steps)
+    decode = jax.jit(lambda z: implicit_mlp.apply(ip["net"], icfg, z[None], jnp.asarray(pts_n)[None])[0])
+    out = [canon + sig * np.asarray(decode(zi)) for zi in z]
+    preds["implicit_mlp"] = np.stack(out)
     return preds, secs
 
 
@@ -675,7 +689,8 @@ _json = io.jsonable
 
 
 def run(cfg: Config, out: Path, *, progress: bool = True, reuse: bool = False, sections=None) -> dict:
-    """Every SynthFaceDB section (or those named in ``sections``); writes results.json / results.md / figures."""
+    """Every SynthFaceDB section (or those named in ``sections``; with ``reuse`` they are merged into an
+    existing results.json); writes results.json / results.md / figures."""
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     data = load_data(cfg, progress)
@@ -704,6 +719,11 @@ def run(cfg: Config, out: Path, *, progress: bool = True, reuse: bool = False, s
                      ("projection", section_projection)):  # "disentangled" below trains its own model
         if want(name):
             res[name] = fn(params, mcfg, data, cfg, **kw[name])
+    if want("codes"):
+        log = out / "runs" / "st" / _train.METRICS_FILE      # the whole run, resumed parts included
+        hist = [json.loads(line) for line in log.read_text().splitlines() if '"loss"' in line] \
+            if log.exists() else rec["history"]
+        res["codes"] = section_codes(params, mcfg, data, cfg, hist)
     if want("disentangled"):
         dcfg = replace(mcfg, disentangled=True)
         drec = trained("st_disentangled", dcfg, data, replace(cfg, steps=cfg.disentangled_steps), out, reuse=reuse,
@@ -713,6 +733,10 @@ def run(cfg: Config, out: Path, *, progress: bool = True, reuse: bool = False, s
         res["disentangled"]["train"] = {"steps": drec["history"][-1]["step"], "seconds": drec["seconds"]}
     res["seconds"] = time.perf_counter() - t0
     res = _json(res)
+    previous = out / "results.json"
+    if sections is not None and reuse and previous.exists():
+        # a partial rerun adds its sections to the earlier results of the same models
+        res = {**json.loads(previous.read_text()), **res}
     if cfg.figures:
         figure_topologies(params, mcfg, data, cfg, out)
         figure_strips(params, mcfg, data, cfg, out)
@@ -738,12 +762,18 @@ def main(argv=None) -> dict:
     ap.add_argument("--reuse", action="store_true", help="load cached trained parameters from --out")
     ap.add_argument("--train-only", choices=["st", "st_disentangled"], help="only train this model")
     ap.add_argument("--sections", nargs="+", help="run only these sections (reconstruction, topology, context, "
-                                                  "radius, completion, sparse, projection, disentangled)")
+                                                  "radius, completion, sparse, projection, codes, disentangled)")
     ap.add_argument("--no-figures", action="store_true")
+    ap.add_argument("--eval-shapes", type=int, help="validation shapes in the reconstruction table")
+    ap.add_argument("--baseline-steps", type=int, help="training steps of each baseline")
     args = ap.parse_args(argv)
     cfg = replace(Config(**PRESETS[args.preset]), figures=not args.no_figures)
     if args.steps:
         cfg = replace(cfg, steps=args.steps)
+    if args.eval_shapes:
+        cfg = replace(cfg, eval_shapes=args.eval_shapes)
+    if args.baseline_steps:
+        cfg = replace(cfg, baseline_steps=args.baseline_steps)
     args.out.mkdir(parents=True, exist_ok=True)
     if args.train_only:
         data = load_data(cfg)
