@@ -151,38 +151,39 @@ def _eval_idx(data: Data, cfg: Config) -> np.ndarray:
     return np.sort(np.random.default_rng(cfg.seed).choice(n, cfg.eval_shapes, replace=False))
 
 
-def _st_fns(params, mcfg):
-    enc = jax.jit(lambda pts, off: st.encode(params, mcfg, pts, off))
-    dec = jax.jit(lambda z, q: st.decode(params, mcfg, z, q))
-    return enc, dec
+# One compilation per shape signature for the whole run (params are arguments, the config is static),
+# rather than a new closure, and so a new compilation, for every call of a helper.
+_encode = jax.jit(st.encode, static_argnums=1, static_argnames=("chunk_size", "bn"))
+_decode = jax.jit(st.decode, static_argnums=1, static_argnames=("chunk_size", "mode", "seed", "bn", "code_axes"))
 
 
-def st_reconstruct(params, mcfg, data: Data, shapes: np.ndarray, encoder_idx=None, batch: int = 8) -> np.ndarray:
-    """Auto-encoded ``shapes`` (S, V, 3) mm: encode at ``encoder_idx`` (default all vertices), decode all."""
-    enc, dec = _st_fns(params, mcfg)
+def st_codes(params, mcfg, data: Data, shapes: np.ndarray, encoder_idx=None, batch: int = 8) -> np.ndarray:
+    """Codes (S, D) of ``shapes`` (S, V, 3) mm encoded at ``encoder_idx`` (default all vertices), in padded
+    batches of ``batch`` so every call reuses one compilation."""
     canon = data.canonical
     e_idx = np.arange(canon.shape[0]) if encoder_idx is None else encoder_idx
-    out = []
-    for i in range(0, len(shapes), batch):
-        s = shapes[i:i + batch]
-        pad = batch - len(s)
-        s = np.concatenate([s, np.repeat(s[-1:], pad, 0)]) if pad else s
-        off = s - canon
-        z = enc(jnp.broadcast_to(canon[e_idx], (batch, len(e_idx), 3)), off[:, e_idx])
-        out.append(np.asarray(canon + dec(z, jnp.broadcast_to(canon, (batch,) + canon.shape)))[:batch - pad])
-    return np.concatenate(out)
-
-
-def st_codes(params, mcfg, data: Data, shapes, batch: int = 8) -> np.ndarray:
-    enc, _ = _st_fns(params, mcfg)
-    canon = data.canonical
+    pts = jnp.broadcast_to(canon[e_idx], (batch, len(e_idx), 3))
     zs = []
     for i in range(0, len(shapes), batch):
         s = shapes[i:i + batch]
         pad = batch - len(s)
         s = np.concatenate([s, np.repeat(s[-1:], pad, 0)]) if pad else s
-        zs.append(np.asarray(enc(jnp.broadcast_to(canon, (batch,) + canon.shape), s - canon))[:batch - pad])
+        zs.append(np.asarray(_encode(params, mcfg, pts, (s - canon)[:, e_idx]))[:batch - pad])
     return np.concatenate(zs)
+
+
+def st_reconstruct(params, mcfg, data: Data, shapes: np.ndarray, encoder_idx=None, batch: int = 8) -> np.ndarray:
+    """Auto-encoded ``shapes`` (S, V, 3) mm: encode at ``encoder_idx`` (default all vertices), decode all."""
+    canon = data.canonical
+    z = st_codes(params, mcfg, data, shapes, encoder_idx, batch)
+    q = jnp.broadcast_to(canon, (batch,) + canon.shape)
+    out = []
+    for i in range(0, len(z), batch):
+        zb = z[i:i + batch]
+        pad = batch - len(zb)
+        zb = np.concatenate([zb, np.repeat(zb[-1:], pad, 0)]) if pad else zb
+        out.append(np.asarray(canon + _decode(params, mcfg, zb, q))[:batch - pad])
+    return np.concatenate(out)
 
 
 def section_reconstruction(params, mcfg, data: Data, cfg: Config, baselines: dict) -> dict:
@@ -233,10 +234,8 @@ def section_topology(params, mcfg, data: Data, cfg: Config, n_shapes: int = 4, c
     base = float(_errors(rec5, gt5).mean())
     res = {"training_topology_5k": {"vertices": int(data.canonical.shape[0]), "mean": base, "ratio": 1.0}}
     uv0, f0 = np.asarray(data.db.uv), np.asarray(data.db.faces)
-    enc = jax.jit(lambda pts, off: st.encode(params, mcfg, pts, off))
     canon = data.canonical
-    zs = np.asarray(enc(jnp.broadcast_to(canon, (len(idx),) + canon.shape), gt5 - canon))
-    decode = jax.jit(lambda z, q: st.decode(params, mcfg, z, q, chunk_size=chunk))
+    zs = st_codes(params, mcfg, data, gt5)
     for name, (uv, faces) in tqdm(test_topologies(cfg).items(), desc="topologies", leave=False):
         emb = resample.embed_uv(uv, uv0, f0)
         q = np.asarray(resample.embedded_points(emb, canon))
@@ -244,7 +243,7 @@ def section_topology(params, mcfg, data: Data, cfg: Config, n_shapes: int = 4, c
         for j, k in enumerate(idx):
             ident, b = _val_ident_b(data, k)
             gt = sf.faces_in_chunks(ident, jnp.asarray(uv), b, chunk=1)[0, 0]
-            pred = q + np.asarray(decode(jnp.asarray(zs[j:j + 1]), jnp.asarray(q[None])))[0]
+            pred = q + np.asarray(_decode(params, mcfg, zs[j:j + 1], q[None], chunk_size=chunk))[0]
             errs.append(_errors(pred, gt).mean())
             interp.append(_errors(np.asarray(resample.embedded_points(emb, rec5[j])), gt).mean())
         m = float(np.mean(errs))
@@ -262,7 +261,6 @@ def section_context(params, mcfg, data: Data, cfg: Config, sizes=(50, 100, 250, 
     gt = data.val_shapes[idx]
     canon = data.canonical
     z = st_codes(params, mcfg, data, gt)
-    dec = jax.jit(lambda z, q: st.decode(params, mcfg, z, q))
     rng = np.random.default_rng(cfg.seed)
     res = {}
     v = canon.shape[0]
@@ -272,7 +270,7 @@ def section_context(params, mcfg, data: Data, cfg: Config, sizes=(50, 100, 250, 
         for _ in range(draws if m < v else 1):
             sel = np.stack([rng.choice(v, m, replace=False) for _ in idx])
             q = canon[sel]
-            pred = q + np.asarray(dec(jnp.asarray(z), jnp.asarray(q)))
+            pred = q + np.asarray(_decode(params, mcfg, z, q))
             errs.append(_errors(pred, np.take_along_axis(gt, sel[..., None], 1)).mean())
         res[str(m)] = float(np.mean(errs))
     return res
@@ -428,14 +426,13 @@ def section_disentangled(params, mcfg, data: Data, cfg: Config, n_ids: int = 4, 
     errs, delta_errs = [], []
     val = np.asarray(data.db.validation)[:n_ids]
     idm = jax.jit(lambda pts, off: st.identity_code(params, mcfg, pts, off))
-    dec = jax.jit(lambda z, q: st.decode(params, mcfg, z, q))
     for i in val:
         neutral = np.asarray(data.db.verts[i, 0], np.float32)
         ident = jax.tree.map(lambda a: jnp.asarray(a[i])[None], data.db.identities)
         gt = sf.faces_in_chunks(ident, jnp.asarray(data.db.uv), bs)[0]
         z_id = idm(jnp.asarray(canon[data.encoder_idx])[None], jnp.asarray((neutral - canon)[data.encoder_idx])[None])
         z = jnp.concatenate([jnp.repeat(z_id, len(bs), 0), st.expression_code(params, mcfg, jnp.asarray(bs))], -1)
-        pred = canon + np.asarray(dec(z, jnp.broadcast_to(canon, (len(bs),) + canon.shape)))
+        pred = canon + np.asarray(_decode(params, mcfg, z, jnp.broadcast_to(canon, (len(bs),) + canon.shape)))
         errs.append(_errors(pred, gt).mean(-1))
         delta = neutral + np.einsum("tk,kvc->tvc", b_full, deltas)
         delta_errs.append(_errors(delta, gt).mean(-1))

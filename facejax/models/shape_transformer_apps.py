@@ -20,6 +20,8 @@ __all__ = ["reconstruct", "decode_points", "complete_shape", "encode_regions", "
            "interpolate", "local_interpolate", "sample_codes", "decode_with_radius", "project", "retarget"]
 
 PROJECT_MODES = ("global", "per_region", "per_vertex")
+# decode_with_radius is called per vertex and radius: one compilation per (config, point count)
+_decode = jax.jit(st.decode, static_argnums=1)
 
 
 def _pts(x, name: str) -> Array:
@@ -155,7 +157,7 @@ def decode_with_radius(params: dict, cfg: st.Config, z, canonical: Float[Array, 
     else:
         raise ValueError(f"mode must be 'fixed_count' or 'all_in_ball', got {mode!r}")
     q = jnp.stack([canonical[s] for s in sets])                       # (draws, K, 3), centre first
-    out = st.decode(params, cfg, jnp.broadcast_to(z, (len(sets), cfg.code)), q)
+    out = _decode(params, cfg, jnp.broadcast_to(z, (len(sets), cfg.code)), q)
     return jnp.mean(out[:, 0], axis=0)
 
 
