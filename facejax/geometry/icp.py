@@ -9,6 +9,7 @@ or on a hole / scan boundary). Units are millimetres.
 
 from __future__ import annotations
 
+import weakref
 from typing import NamedTuple
 
 import numpy as np
@@ -20,7 +21,7 @@ from facejax.geometry import mesh as _mesh
 from facejax.geometry import rigid as _rigid
 from facejax.geometry import sparse as _sparse
 
-__all__ = ["Target", "Matches", "make_target", "match", "match_cloud", "rigid_icp", "nonrigid_step"]
+__all__ = ["Target", "Matches", "make_target", "match", "reweight", "match_cloud", "rigid_icp", "nonrigid_step"]
 
 
 class Target(NamedTuple):
@@ -100,6 +101,18 @@ def match(points, target: Target, *, normals=None, valid=None, d_max: float = 10
     return Matches(points_, normals_, _weights(n, normals_, dist, good, d_max, tau_n), dist)
 
 
+def reweight(matches: Matches, *, normals=None, valid=None, d_max: float = 10.0, tau_n: float = 0.5) -> Matches:
+    """The weights :func:`match` would give the same correspondences under other source ``normals``,
+    ``valid`` mask, ``d_max`` and ``tau_n``. ``matches`` must come from an unrestricted search of the
+    same points (``d_max=inf``, ``tau_n <= -1``, no normals), so its nonzero weights mark exactly the
+    matches whose target triangle is valid; no closest-point query is repeated."""
+    good = matches.weights > 0
+    if valid is not None:
+        good = good & np.asarray(valid, bool)
+    n = None if normals is None else np.asarray(normals, np.float64)
+    return matches._replace(weights=_weights(n, matches.normals, matches.distance, good, d_max, tau_n))
+
+
 def match_cloud(points, cloud, *, cloud_normals=None, cloud_valid=None, normals=None, valid=None,
                 d_max: float = 10.0, tau_n: float = 0.5) -> Matches:
     """Nearest neighbours in a point cloud (m, 3) through a KD-tree (with optional cloud normals)."""
@@ -157,11 +170,31 @@ def rigid_icp(points, target: Target, *, normals=None, valid=None, iterations: i
 POINT_TO_PLANE_SOLVES = (False, True, "projected")
 
 
+_DIAGONAL_POSITIONS: dict = {}
+
+
+def _gram_plus_diagonal(G: sp.csr_matrix, w: float, d: np.ndarray) -> sp.csr_matrix:
+    """``w G + diag(d)`` for a CSR ``G`` (V, V) that stores its whole diagonal (a Laplacian's Gram
+    matrix does): one pass over G's values instead of a sparse sum, which runs every ICP step."""
+    ref, on_diag = _DIAGONAL_POSITIONS.get(id(G.indices), (None, None))
+    if ref is None or ref() is not G.indices:   # keyed on the index array, which copies of G share
+        rows = np.repeat(np.arange(G.shape[0]), np.diff(G.indptr))
+        on_diag = np.flatnonzero(G.indices == rows)
+        _DIAGONAL_POSITIONS.clear()             # one sparsity pattern at a time is all ICP needs
+        _DIAGONAL_POSITIONS[id(G.indices)] = (weakref.ref(G.indices), on_diag)
+    if len(on_diag) != G.shape[0]:
+        return (w * G + sp.diags(d)).tocsr()
+    out = sp.csr_matrix((w * G.data, G.indices, G.indptr), shape=G.shape)
+    out.data[on_diag] += d[G.indices[on_diag]]
+    return out
+
+
 def nonrigid_step(X, matches: Matches, laplacian: sp.spmatrix, reference, *, w_icp: float = 1.0,
                   w_laplacian: float = 1.0, point_to_plane: bool | str = False, landmarks=None,
                   landmark_targets=None, w_landmarks: float = 10.0, shape_mask=None, shape_targets=None,
                   w_shape: float = 0.0, laplacian_gram: sp.spmatrix | None = None,
-                  solver: _sparse.WarmSolver | None = None) -> np.ndarray:
+                  solver: _sparse.WarmSolver | None = None,
+                  preconditioner_weights: tuple[float, float] | None = None) -> np.ndarray:
     """One linear solve of the non-rigid ICP energy (spec 01, Sec. 2.6) for template positions
     ``X`` (V, 3): ICP + Laplacian ``||L X - L reference||^2`` + landmarks + shape preservation on
     ``shape_mask``. Returns (V, 3).
@@ -177,7 +210,10 @@ def nonrigid_step(X, matches: Matches, laplacian: sp.spmatrix, reference, *, w_i
     regulariser is weak they are stiffer tangentially than exact point-to-plane. In the 10k-vertex
     registration benchmark both give the same mean error to 1e-3 mm (``benchmarks/registration.py``).
     laplacian_gram: ``L^T L`` if already computed; solver: a :class:`facejax.geometry.sparse.WarmSolver`
-    reused across steps (V x V forms) instead of a fresh factorisation per step.
+    reused across steps (V x V forms) instead of a fresh factorisation per step;
+    preconditioner_weights: ``(w_laplacian, w_shape)`` at which that solver builds the matrix it
+    factorises when it needs a new factor (default this step's weights), e.g. the middle of the
+    coming steps' weights, so one factor preconditions them all well.
     """
     X = np.asarray(X, np.float64)
     V = len(X)
@@ -199,10 +235,11 @@ def nonrigid_step(X, matches: Matches, laplacian: sp.spmatrix, reference, *, w_i
             raise ValueError(f"landmark indices must be in [0, {V})")
         np.add.at(diag, lm_rows, w_landmarks)
         np.add.at(rhs, lm_rows, w_landmarks * lt)
-    if shape_mask is not None and w_shape > 0:
-        sm = np.asarray(shape_mask, bool)
-        diag[sm] += w_shape
+    sm = np.zeros(V, bool) if shape_mask is None else np.asarray(shape_mask, bool)
+    if w_shape > 0 and sm.any():
         rhs[sm] += w_shape * np.asarray(shape_targets, np.float64)[sm]
+    diag_fixed = diag                  # landmarks: the part that does not follow the schedule
+    diag = diag_fixed + (w_shape * sm if w_shape > 0 else 0.0)
     if point_to_plane is True:
         nk = matches.normals
         blocks = (w_icp * c)[:, None, None] * nk[:, :, None] * nk[:, None, :]      # (V, 3, 3) c n n^T
@@ -216,8 +253,9 @@ def nonrigid_step(X, matches: Matches, laplacian: sp.spmatrix, reference, *, w_i
     if point_to_plane == "projected":
         n = matches.normals
         q = X + n * np.sum((q - X) * n, axis=1, keepdims=True)
-    A = (w_laplacian * LtL + sp.diags(diag + w_icp * c)).tocsr()
+    A = _gram_plus_diagonal(LtL, w_laplacian, diag + w_icp * c)
     rhs += (w_icp * c)[:, None] * q
     if solver is not None:
-        return solver(A, rhs, X)
+        wl, ws = (w_laplacian, w_shape) if preconditioner_weights is None else preconditioner_weights
+        return solver(A, rhs, X, preconditioner=lambda: _gram_plus_diagonal(LtL, wl, diag_fixed + ws * sm + w_icp * c))
     return _sparse.solve_host(_sparse.factorize(A, check=False), rhs)

@@ -67,8 +67,12 @@ class Schedule:
     # how point-to-plane steps are solved (see icp.nonrigid_step): "projected" (V x V, warm-started
     # CG on a reused factor) or True (the exact 3V x 3V system, one factorisation per step)
     point_to_plane_solve: bool | str = "projected"
-    # V x V steps: CG preconditioned by the last factor, refactorised when CG needs more steps
+    # V x V steps: CG preconditioned by a Cholesky factor shared by consecutive steps
     warm_solver: bool = True
+    # how many factors the warm solver plans for the ICP steps: the range of the Laplacian weight is
+    # split into this many equal parts on a log scale, and each part's steps share one factor built
+    # at the part's geometric-mean weights (CG then needs few steps at either end of the part)
+    warm_factorizations: int = 2
 
 
 DEFAULT_SCHEDULE = Schedule()
@@ -84,8 +88,13 @@ class Registration(NamedTuple):
     stage_verts: list
 
 
-def _distance_report(X, target, template_valid):
-    m = _icp.match(X, target, valid=template_valid, d_max=np.inf, tau_n=-1.0)
+def _unrestricted_matches(X, target, template_valid):
+    return _icp.match(X, target, valid=template_valid, d_max=np.inf, tau_n=-1.0)
+
+
+def _distance_report(X, target, template_valid, matches=None):
+    """Distances from ``X`` to the scan; ``matches``: :func:`_unrestricted_matches` of ``X`` if known."""
+    m = _unrestricted_matches(X, target, template_valid) if matches is None else matches
     d = m.distance[m.weights > 0]
     if len(d) == 0:
         return {"mean_mm": float("nan"), "p95_mm": float("nan"), "matched": 0}
@@ -124,18 +133,43 @@ def _check_inputs(template, faces, landmarks, landmark_index, basis):
     return X, lm, idx
 
 
-def _dense_stages(X, faces, L, target, lm, idx, template_valid, schedule, stages, stage_verts, progress):
+def _factor_plan(schedule: Schedule) -> list[tuple[bool, tuple[float, float]]]:
+    """Per ICP step (all stages in order): (starts a new part, (w_laplacian, w_shape) of its factor)."""
+    w = np.array([[st.at(k)["w_laplacian"], st.at(k)["w_shape"]] for st in schedule.icp for k in range(st.steps)])
+    if len(w) == 0:
+        return []
+    n = max(1, min(schedule.warm_factorizations, len(w)))
+    logw = np.log(w[:, 0])
+    span = logw.max() - logw.min()
+    part = np.zeros(len(w), int) if span == 0 else np.minimum(((logw.max() - logw) / span * n).astype(int), n - 1)
+    plan = []
+    for i, q in enumerate(part):
+        rows = w[part == q]
+        mid = tuple(float(np.sqrt(rows[:, j].max() * max(rows[:, j].min(), 1e-12))) for j in range(2))
+        plan.append((i == 0 or q != part[i - 1], mid))
+    return plan
+
+
+def _dense_stages(X, faces, L, target, lm, idx, template_valid, schedule, stages, stage_verts, progress,
+                  unrestricted):
+    """The ICP stages from ``X``; ``unrestricted``: :func:`_unrestricted_matches` of ``X``, reweighted
+    for each stage's first step instead of searching again (as the end-of-stage report is)."""
     shape_mask = ~template_valid
     start = X.copy()
     LtL = (L.T @ L).tocsr()
     solver = _sparse.WarmSolver() if schedule.warm_solver else None
+    plan = iter(_factor_plan(schedule))
     for s_i, stage in enumerate(schedule.icp):
         matches = None
         n_fac, n_it = (solver.factorizations, len(solver.iterations)) if solver else (0, 0)
         for k in tqdm(range(stage.steps), desc=f"stage {3 + s_i}", disable=not progress, leave=False):
             p = stage.at(k)
+            new_part, pre_weights = next(plan)
+            if solver is not None and new_part:
+                solver.reset()
             normals = np.asarray(_vertex_normals(X, faces), np.float64)
-            matches = _icp.match(X, target, normals=normals, valid=template_valid, d_max=p["d_max"], tau_n=stage.tau_n)
+            search = dict(normals=normals, valid=template_valid, d_max=p["d_max"], tau_n=stage.tau_n)
+            matches = _icp.reweight(unrestricted, **search) if k == 0 else _icp.match(X, target, **search)
             if not (matches.weights > 0).any():
                 raise ValueError(f"stage {3 + s_i} step {k}: no valid correspondences (d_max {p['d_max']:.2f} mm); "
                                  "is the template aligned with the scan?")
@@ -144,13 +178,14 @@ def _dense_stages(X, faces, L, target, lm, idx, template_valid, schedule, stages
                                    point_to_plane=stage.point_to_plane and schedule.point_to_plane_solve,
                                    landmarks=idx, landmark_targets=lm, w_landmarks=stage.w_landmarks,
                                    shape_mask=shape_mask, shape_targets=start, w_shape=p["w_shape"],
-                                   laplacian_gram=LtL, solver=solver)
+                                   laplacian_gram=LtL, solver=solver, preconditioner_weights=pre_weights)
         stages.append({"name": f"{3 + s_i}: {'point-to-plane' if stage.point_to_plane else 'point-to-point'} ICP",
                        "solves": stage.steps, "valid_correspondences": int((matches.weights > 0).sum()),
                        **({"factorizations": solver.factorizations - n_fac,
                            "cg_iterations": solver.iterations[n_it:]} if solver else {}),
                        "energy": _energies(X, L, X_prev, idx, lm, matches, stage.point_to_plane, shape_mask, start),
-                       **_distance_report(X, target, template_valid)})
+                       **_distance_report(X, target, template_valid,
+                                          unrestricted := _unrestricted_matches(X, target, template_valid))})
         stage_verts.append(X.copy())
     return X
 
@@ -190,9 +225,10 @@ def register(template, faces, scan_verts, scan_faces, landmarks, landmark_index,
                      laplacian_weight=schedule.laplacian_weight, laplacian=L)
     X2 = np.asarray(_lap.apply(d, jnp.asarray(X1, jnp.float32), handle_targets=jnp.asarray(lm, jnp.float32)), np.float64)
     stages.append({"name": "2: landmarks + strong Laplacian", "solves": 1,
-                   "energy": _energies(X2, L, X1, idx, lm), **_distance_report(X2, target, tv)})
+                   "energy": _energies(X2, L, X1, idx, lm),
+                   **_distance_report(X2, target, tv, unrestricted := _unrestricted_matches(X2, target, tv))})
     stage_verts.append(X2)
-    X = _dense_stages(X2, faces, L, target, lm, idx, tv, schedule, stages, stage_verts, progress)
+    X = _dense_stages(X2, faces, L, target, lm, idx, tv, schedule, stages, stage_verts, progress, unrestricted)
     return Registration(X, stages, stage_verts)
 
 
@@ -225,9 +261,10 @@ def register_neutral(template, faces, scan_verts, scan_faces, landmarks, landmar
                                contour_targets=None if sel is None else jnp.asarray(np.concatenate(pts), jnp.float32)),
                     np.float64)
     stages = [{"name": "1: similarity on landmarks", "solves": 0, "scale": float(s), **_distance_report(X1, target, tv)},
-              {"name": "2: landmarks + contours + Laplacian", "solves": 1, **_distance_report(X2, target, tv)}]
+              {"name": "2: landmarks + contours + Laplacian", "solves": 1,
+               **_distance_report(X2, target, tv, unrestricted := _unrestricted_matches(X2, target, tv))}]
     stage_verts = [X1, X2]
-    X = _dense_stages(X2, faces, L, target, lm, idx, tv, schedule, stages, stage_verts, progress)
+    X = _dense_stages(X2, faces, L, target, lm, idx, tv, schedule, stages, stage_verts, progress, unrestricted)
     return Registration(X, stages, stage_verts)
 
 

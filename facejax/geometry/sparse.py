@@ -160,7 +160,10 @@ class WarmSolver:
     measured against the step still to be taken, not against ``‖b‖``, which for positions mostly
     measures the positions themselves. When CG has not converged after ``max_iterations`` steps,
     the current ``A`` is factorised instead and solved directly; that factor preconditions the
-    following calls. A factorisation costs about as much as 40-50 CG steps at 10k unknowns (each
+    following calls. A caller that knows where the sequence is going can do better: ``reset()`` and
+    pass ``preconditioner`` (the matrix to factorise instead of ``A``), e.g. the system at the middle
+    of a stretch of the weight schedule, so that one factor serves the whole stretch (registration
+    plans its factors this way, :class:`facejax.geometry.registration.Schedule`). A factorisation costs about as much as 40-50 CG steps at 10k unknowns (each
     step is one solve with the factor and one product with ``A``), so ``max_iterations`` about 10
     keeps both cheap. ``factorizations`` and ``iterations`` (per call; -1 = direct solve) record
     what happened. In registration (rtol 1e-2) the final meshes are within 0.03 mm (max) of those
@@ -175,48 +178,70 @@ class WarmSolver:
         self.factorizations = 0
         self.iterations: list[int] = []
 
-    def __call__(self, A, b, x0=None) -> np.ndarray:
+    def __call__(self, A, b, x0=None, preconditioner=None) -> np.ndarray:
+        """Solve ``A x = b`` from ``x0``. ``preconditioner``: optional callable returning the matrix
+        to factorise when a new factor is needed (default ``A`` itself): a matrix of the sequence
+        chosen to be close to the coming ones, e.g. at the middle of a weight schedule."""
         A = sp.csr_matrix(A, dtype=np.float64)
         b = np.asarray(b, np.float64)
         if b.ndim not in (1, 2) or b.shape[0] != A.shape[0] or A.shape[0] != A.shape[1]:
             raise ValueError(f"WarmSolver needs square A (n, n) and b (n,) or (n, k), got {A.shape} and {b.shape}")
         b2 = b[:, None] if b.ndim == 1 else b
+        x0 = np.zeros_like(b2) if x0 is None else np.asarray(x0, np.float64).reshape(b2.shape)
+        shape = (lambda x: x[:, 0]) if b.ndim == 1 else (lambda x: x)
         if self.factor is not None and self.factor.n == A.shape[0]:
-            x0 = np.zeros_like(b2) if x0 is None else np.asarray(x0, np.float64).reshape(b2.shape)
             x, it = _pcg(A, b2, x0, self.factor, self.rtol, self.max_iterations)
             if x is not None:
                 self.iterations.append(it)
-                return x[:, 0] if b.ndim == 1 else x
+                return shape(x)
+        if preconditioner is not None:
+            M = sp.csr_matrix(preconditioner(), dtype=np.float64)
+            if M.shape != A.shape:
+                raise ValueError(f"preconditioner() must return a {A.shape} matrix, got {M.shape}")
+            self.factor = factorize(M, check=False)
+            self.factorizations += 1
+            x, it = _pcg(A, b2, x0, self.factor, self.rtol, self.max_iterations)
+            if x is not None:
+                self.iterations.append(it)
+                return shape(x)
         self.factor = factorize(A, check=False)
         self.factorizations += 1
         self.iterations.append(-1)
-        x = _host_solve(self.factor, b2)
-        return x[:, 0] if b.ndim == 1 else x
+        return shape(_host_solve(self.factor, b2))
+
+    def reset(self) -> None:
+        """Drop the current factor: the next call factorises (its ``preconditioner`` or ``A``)."""
+        self.factor = None
 
 
 def _pcg(A, b, x, factor, rtol, max_iterations):
     """Column-wise PCG from ``x``: (x, iterations), or (None, max_iterations) if not converged."""
     x = np.array(x, np.float64, order="C")
     r = np.ascontiguousarray(b - A @ x)
+    dot = lambda u, v: np.einsum("ij,ij->j", u, v)
+    rr = dot(r, r)
     # relative to the starting residual: x0 is a good guess (the previous iterate), and ||b|| mostly
     # measures the positions themselves, not the step still to be solved
-    stop = np.maximum(rtol * np.linalg.norm(r, axis=0), 1e-14 * np.linalg.norm(b, axis=0))
-    z = np.zeros_like(r)
+    stop2 = np.maximum(rtol * rtol * rr, 1e-28 * dot(b, b))
+    z, p = np.zeros_like(r), np.zeros_like(r)
+    rz = np.ones(r.shape[1])
     with factor._lock:   # one CHOLMOD workspace; direct calls skip _host_solve's copies
         for it in range(max_iterations + 1):
-            if np.all(np.einsum("ij,ij->j", r, r) <= stop * stop):
+            if np.all(rr <= stop2):
                 return x, it
             if it == max_iterations:
                 break
             factor._host.solve(r, z)
-            rz_new = np.einsum("ij,ij->j", r, z)
-            p = z.copy() if it == 0 else z + np.divide(rz_new, rz, out=np.zeros_like(rz), where=rz > 0) * p
+            rz_new = dot(r, z)
+            p *= np.divide(rz_new, rz, out=np.zeros_like(rz), where=rz > 0) if it else 0.0
+            p += z
             rz = rz_new
             Ap = A @ p
-            pAp = np.einsum("ij,ij->j", p, Ap)
+            pAp = dot(p, Ap)
             alpha = np.divide(rz, pAp, out=np.zeros_like(rz), where=pAp > 0)
             x += alpha * p
             r -= alpha * Ap
+            rr = dot(r, r)
     return None, max_iterations
 
 

@@ -3,6 +3,7 @@
 import jax
 import numpy as np
 import pytest
+import scipy.sparse as sp
 from hypothesis import given, settings, strategies as st
 from scipy.spatial.transform import Rotation
 
@@ -126,3 +127,32 @@ def test_projected_point_to_plane_iterates_to_the_exact_point_to_plane_solution(
     assert gaps[-1] < 1e-6                                 # ... but the iteration reaches it
     with pytest.raises(ValueError, match="point_to_plane"):
         icp.nonrigid_step(SRC, m, L, SRC, point_to_plane="plane")
+
+
+def test_reweight_gives_the_weights_of_a_fresh_search():
+    """Reweighting an unrestricted search under other normals / mask / d_max / tau_n equals a new
+    search of the same points with those settings (the registration reuses end-of-stage searches)."""
+    smile = np.asarray(sf.face(IDENT, TGT_TOP.uv, sf.one_hot("smile")), np.float64)
+    target = icp.make_target(smile, TGT_TOP.faces)
+    normals = np.asarray(vertex_normals(SRC, TEMPLATE.faces))
+    valid = np.arange(len(SRC)) % 3 > 0
+    free = icp.match(SRC, target, valid=valid, d_max=np.inf, tau_n=-1.0)
+    for d_max, tau_n in ((10.0, 0.5), (2.0, 0.8), (np.inf, 0.0)):
+        fresh = icp.match(SRC, target, normals=normals, valid=valid, d_max=d_max, tau_n=tau_n)
+        again = icp.reweight(free, normals=normals, valid=valid, d_max=d_max, tau_n=tau_n)
+        assert (fresh.weights > 0).sum() > 0
+        np.testing.assert_allclose(again.weights, fresh.weights, atol=1e-12)
+        np.testing.assert_allclose(again.points, fresh.points)
+
+
+def test_gram_plus_diagonal_matches_the_sparse_sum():
+    L = lp.row_normalized_laplacian(SRC, TEMPLATE.faces)
+    G = (L.T @ L).tocsr()
+    d = np.random.default_rng(0).uniform(0.0, 2.0, G.shape[0])
+    ref = (3.5 * G + sp.diags(d)).toarray()
+    np.testing.assert_allclose(icp._gram_plus_diagonal(G, 3.5, d).toarray(), ref, rtol=1e-13, atol=1e-12)
+    np.testing.assert_allclose(icp._gram_plus_diagonal(G, 3.5, 2 * d).toarray(), (3.5 * G + sp.diags(2 * d)).toarray(),
+                               rtol=1e-13, atol=1e-12)             # the cached diagonal positions are reused
+    H = sp.csr_matrix(np.array([[0.0, 1.0], [1.0, 2.0]]))      # (0, 0) not stored: the general sum
+    H.eliminate_zeros()
+    np.testing.assert_allclose(icp._gram_plus_diagonal(H, 2.0, np.array([1.0, 1.0])).toarray(), [[1.0, 2.0], [2.0, 5.0]])

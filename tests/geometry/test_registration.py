@@ -2,6 +2,8 @@
 
 import jax
 import jax.numpy as jnp
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -85,3 +87,34 @@ def test_bad_inputs_raise(setup):
         reg.register(neutral, TOP.faces, sc.verts, sc.faces, landmarks, LM_IDX, template_valid=np.zeros(len(neutral), bool))
     with pytest.raises(ValueError, match="no valid vertex"):
         reg.register(neutral, TOP.faces, sc.verts, sc.faces, landmarks, LM_IDX, scan_valid=np.zeros(len(sc.verts), bool))
+
+
+def test_factor_plan_splits_the_laplacian_weight_range():
+    """Each part of the plan spans an equal share of log(w_laplacian), is contiguous, and its factor
+    sits at the geometric middle of its steps' weights."""
+    sch = reg.DEFAULT_SCHEDULE
+    w = np.array([[st.at(k)["w_laplacian"], st.at(k)["w_shape"]] for st in sch.icp for k in range(st.steps)])
+    for n in (1, 2, 3):
+        plan = reg._factor_plan(dataclasses.replace(sch, warm_factorizations=n))
+        assert len(plan) == len(w) and plan[0][0]
+        starts = np.flatnonzero([p[0] for p in plan])
+        assert len(starts) == n
+        for a, b in zip(starts, list(starts[1:]) + [len(w)]):
+            seg = w[a:b]
+            assert all(plan[i][1] == plan[a][1] for i in range(a, b))
+            np.testing.assert_allclose(plan[a][1], np.sqrt(seg.max(0) * seg.min(0)))
+            assert np.log(seg[:, 0].max() / seg[:, 0].min()) <= np.log(w[:, 0].max() / w[:, 0].min()) / n + 1e-9
+
+
+def test_planned_warm_solves_match_exact_solves(setup):
+    """The default warm solver (two planned factors, CG in between) ends within a small distance of
+    factorising every step exactly, and uses only the planned factorisations."""
+    neutral, basis, sc, landmarks, gt = setup
+    kw = dict(template_valid=VALID, scan_valid=sc.confidence > 0.3)
+    warm = reg.register(neutral, TOP.faces, sc.verts, sc.faces, landmarks, LM_IDX, basis, **kw)
+    exact = reg.register(neutral, TOP.faces, sc.verts, sc.faces, landmarks, LM_IDX, basis,
+                         schedule=dataclasses.replace(reg.DEFAULT_SCHEDULE, warm_solver=False), **kw)
+    assert sum(s["factorizations"] for s in warm.stages[2:]) == reg.DEFAULT_SCHEDULE.warm_factorizations
+    assert all(i > 0 for s in warm.stages[2:] for i in s["cg_iterations"])
+    gap = np.linalg.norm(warm.verts - exact.verts, axis=1)
+    assert gap.mean() < 0.02 and np.percentile(gap, 99) < 0.2, (gap.mean(), np.percentile(gap, 99))

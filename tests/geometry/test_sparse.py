@@ -325,3 +325,24 @@ def test_warm_solver_rejects_bad_shapes(system):
         sparse.WarmSolver()(A, B[:-1])
     with pytest.raises(ValueError, match="rtol"):
         sparse.WarmSolver(rtol=0.0)
+
+
+def test_warm_solver_factorises_the_given_preconditioner_and_still_solves_a(system):
+    """After ``reset`` the next call factorises ``preconditioner()`` (not A), then CG on that factor
+    solves A itself to the requested residual reduction: only the speed depends on the preconditioner."""
+    A, _, B = system
+    n = A.shape[0]
+    solver = sparse.WarmSolver(rtol=1e-8, max_iterations=60)
+    near = (1.2 * A).tocsr()      # not A: CG on its factor needs (few) iterations
+    calls = []
+    x = solver(A, B, preconditioner=lambda: calls.append(1) or near)
+    assert calls == [1] and solver.factorizations == 1
+    assert solver.iterations[0] > 0                        # solved by CG on the other matrix's factor ...
+    assert _rel(x, spla.spsolve(A.tocsc(), B)) < 1e-6      # ... to A's solution
+    solver(A, B, preconditioner=lambda: calls.append(1) or near)
+    assert calls == [1]                                     # the factor is kept while CG converges
+    solver.reset()
+    solver(A, B, preconditioner=lambda: calls.append(1) or near)
+    assert calls == [1, 1] and solver.factorizations == 2
+    with pytest.raises(ValueError, match="preconditioner"):
+        sparse.WarmSolver()(A, B, preconditioner=lambda: sp.eye(n + 1))
