@@ -32,6 +32,7 @@ from jaxtyping import Float, Int
 from facejax.geometry import mesh as _mesh
 from facejax.render import _mitsuba
 from facejax.render import camera as _camera
+from facejax.render import detail as _detail
 from facejax.render import diffusion as _diffusion
 
 __all__ = ["SKIN_IOR", "F0", "LABEL_NAMES", "fresnel_schlick", "SkinRender", "irradiance", "render", "srgb",
@@ -209,7 +210,7 @@ def irradiance(verts: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"], *
 
 
 def _camera_scenes(mi, ply: Path, spec: np.ndarray, sensor: dict, emitters: dict, roughness: np.ndarray,
-                   extras: dict) -> tuple[dict, dict]:
+                   extras: dict, normal_map: np.ndarray | None = None) -> tuple[dict, dict]:
     """The beauty scene (path tracer, emitters visible behind the skin) and the coverage + AOV scene
     (the skin alone emitting 1, the extra shapes black: its image is exactly the antialiased mask of
     the visible skin)."""
@@ -228,8 +229,14 @@ def _camera_scenes(mi, ply: Path, spec: np.ndarray, sensor: dict, emitters: dict
         skin.add_attribute("vertex_roughness_mix", 1, ((roughness - lo) / (hi - lo)).astype(np.float32))
         lobe = {"type": "blendbsdf", "weight": {"type": "mesh_attribute", "name": "vertex_roughness_mix"},
                 "smooth": coat(lo), "rough": coat(hi)}
-    skin.set_bsdf(mi.load_dict({"type": "blendbsdf", "weight": {"type": "mesh_attribute", "name": "vertex_specular"},
-                                "black": black, "coat": lobe}))
+    bsdf = {"type": "blendbsdf", "weight": {"type": "mesh_attribute", "name": "vertex_specular"},
+            "black": black, "coat": lobe}
+    if normal_map is not None:
+        # Mitsuba's bitmap puts v = 0 on the first row; ours (sample_texture) puts v = 1 there
+        bitmap = mi.Bitmap(np.ascontiguousarray(normal_map[::-1], np.float32))
+        bsdf = {"type": "normalmap", "bsdf": bsdf,
+                "normalmap": {"type": "bitmap", "bitmap": bitmap, "raw": True, "filter_type": "bilinear"}}
+    skin.set_bsdf(mi.load_dict(bsdf))
     beauty = {"type": "scene", "skin": skin, "sensor": sensor, **emitters, **extras,
               "integrator": {"type": "path", "max_depth": 3}}
     # coverage: the skin emits red, the extras green, so R is the visible skin's coverage and R + G
@@ -290,7 +297,8 @@ def render(verts: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"], cam: 
            uv=None, specular=0.5, roughness: float = 0.3, envmap: dict | None = None, lights=(), spp: int = 64,
            irradiance_samples: int = 128, diffusion: bool | _diffusion.SkinDiffusion = True, seed: int = 0,
            exposure: float = 1.0, check_visible: bool = True, extras: dict | None = None,
-           extra_labels: dict | None = None, skin_labels=None, landmarks=None) -> SkinRender:
+           extra_labels: dict | None = None, skin_labels=None, landmarks=None, normal_map=None,
+           displacement=None, displacement_scale: float = 1.0) -> SkinRender:
     """Render skin (V vertices, mm) from ``cam`` (:mod:`facejax.render.camera`).
 
     albedo: (V, 3) linear diffuse albedo in [0, 1] per vertex, or an (H, W, 3) UV texture sampled at
@@ -307,11 +315,21 @@ def render(verts: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"], cam: 
     (name -> a name in :data:`LABEL_NAMES`, default "background"); skin_labels: (V,) indices into
     :data:`LABEL_NAMES` for skin regions (default all "skin"; e.g. from
     ``facejax.data.synthfaces.layout.regions``); landmarks: (N, 3) points to project, visible when in
-    front of the camera, inside the image and not hidden by any surface. The environment shows
+    front of the camera, inside the image and not hidden by any surface; normal_map: (H, W, 3)
+    tangent-space normal map in [0, 1] over ``uv`` (:mod:`facejax.render.detail`), per pixel in the
+    specular layer and at the vertices for the diffuse one; displacement: (H, W) heights (mm, times
+    ``displacement_scale``) over ``uv`` that move the vertices along their normals before anything
+    else (the outputs show the displaced surface). The environment shows
     behind everything; ``mask`` (the visible skin's own coverage) says where the skin is; depth,
     normals and position are those of the first surface hit. Deterministic for a fixed ``seed``.
     """
     v, f, uv = _check_mesh(verts, faces, uv)
+    if displacement is not None:
+        v = _detail.displace(v, f, uv, displacement, displacement_scale)
+    if normal_map is not None:
+        normal_map = _detail._image("normal_map", normal_map, 3)
+        if normal_map.min() < 0.0 or normal_map.max() > 1.0:
+            raise ValueError("normal_map values must be in [0, 1] (2 c - 1 is the normal)")
     if np.ndim(albedo) == 3:
         if uv is None:
             raise ValueError("an albedo texture needs the mesh's uv (V, 2)")
@@ -338,7 +356,8 @@ def render(verts: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"], cam: 
         raise ValueError(f"landmarks must be finite (N, 3), got shape {lm.shape}")
     seconds = {}
     t0 = time.perf_counter()
-    normals = np.asarray(_mesh.vertex_normals(v, f), np.float64)
+    normals = (np.asarray(_mesh.vertex_normals(v, f), np.float64) if normal_map is None
+               else _detail.perturbed_normals(v, f, uv, normal_map))
     E = irradiance(v, f, envmap=envmap, lights=lights, samples=irradiance_samples, seed=seed, specular=rho,
                    normals=normals, occluders=extras)
     seconds["irradiance"] = time.perf_counter() - t0
@@ -360,7 +379,8 @@ def render(verts: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"], cam: 
         _write_ply(ply, v, f, uv, {"exit": exit_radiance},
                    {"label": np.repeat(_face_labels(vl, f)[:, None].astype(np.float64), 3, 1)})
         sensor = _camera.to_mitsuba(cam, spp, seed=seed)
-        beauty, cover = (mi.load_dict(d) for d in _camera_scenes(mi, ply, rho, sensor, emitters, m, extras))
+        beauty, cover = (mi.load_dict(d) for d in _camera_scenes(mi, ply, rho, sensor, emitters, m, extras,
+                                                                         normal_map))
         labels_scene = mi.load_dict(_label_scene(ply, _camera.to_mitsuba(cam, 1, seed=seed), extras, label_ids))
     rgb = np.asarray(mi.render(beauty, seed=seed), np.float64)
     seconds["camera"] = time.perf_counter() - t0
