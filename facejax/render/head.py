@@ -55,7 +55,7 @@ from facejax.render import _mitsuba
 from facejax.render.skin import LABEL_NAMES
 
 __all__ = ["LABEL_NAMES", "LABELS", "EYEBALL_RADIUS", "CORNEA_RADIUS", "CORNEA_OFFSET", "Style", "style",
-           "eyes", "mouth", "hair", "hairline", "shoulders", "background", "scene", "extra_labels",
+           "eyes", "mouth", "hair", "hair_strands", "hairline", "shoulders", "background", "scene", "extra_labels",
            "open_topology", "iris_colour"]
 
 # Segmentation labels (ids = index into skin.LABEL_NAMES)
@@ -642,6 +642,100 @@ def hair(ident: dict, b=None, *, colour=None, length_mm: float | None = None, th
     return {"hair": _shape(v, f, bsdf, uv=uv)}
 
 
+def _hair_sigma_a(colour: np.ndarray, beta_n: float = 0.3) -> np.ndarray:
+    """Absorption coefficient (per unit fibre radius) of a hair whose multiply scattered colour is
+    ``colour``, by Chiang et al. 2016's fit, at Mitsuba's default azimuthal roughness 0.3."""
+    c = np.clip(np.asarray(colour, np.float64), 1e-3, 0.999)
+    poly = 5.969 - 0.215 * beta_n + 2.532 * beta_n ** 2 - 10.73 * beta_n ** 3 + 5.574 * beta_n ** 4 + 0.245 * beta_n ** 5
+    return (np.log(c) / poly) ** 2
+
+
+def _curves_file(strands: np.ndarray, radii: np.ndarray) -> str:
+    """Write strands (S, K, 3) with radii (S, K) as Mitsuba's curve text format (one ``x y z r`` line
+    per control point, an empty line between curves), named by content. Returns the file name."""
+    rows = np.concatenate([strands, radii[..., None]], -1)
+    text = "\n\n".join("\n".join(" ".join(f"{x:.4f}" for x in pt) for pt in strand) for strand in rows) + "\n"
+    data = text.encode()
+    path = _mesh_dir() / f"{hashlib.sha1(data).hexdigest()[:20]}.txt"
+    if not path.exists():
+        tmp = path.with_suffix(".tmp")
+        tmp.write_bytes(data)
+        tmp.replace(path)
+    return str(path)
+
+
+def hair_strands(ident: dict, b=None, *, colour=None, length_mm: float | None = None,
+                 thickness_mm: float | None = None, n_strands: int = 8000, points: int = 12,
+                 radius_mm: float = 0.15, seed: int = 0) -> dict[str, dict]:
+    """Strand hair for ``ident`` under blendweights ``b``: shape ``hair``, ``n_strands`` polylines of
+    ``points`` control points (Mitsuba ``linearcurve``) with Mitsuba's ``hair`` BSDF (Chiang et al.
+    2016, absorption fitted to the hair colour of :func:`style`).
+
+    Roots are spread over the scalp (the same region as :func:`hair`: from :func:`hairline` to the
+    crown, all round the head) in proportion to its area. Each strand is combed down the scalp in the
+    canonical frame by up to ``length_mm``, no further than 2 mm below the hairline, with a gentle
+    wave, at a height above the skin that grows from 0.5 mm at the hairline to a random layer of the
+    hair's thickness (default as for the shell), so the strands fill the shell's volume; long hair
+    hangs from the skull's widest section as the shell does. Radius ``radius_mm`` at the root, half
+    that at the tip (strands are fewer and thicker than real hair, about 100k of 0.03-0.05 mm, to
+    cover the scalp at render resolutions). Deterministic for a fixed ``seed``."""
+    _check_ident(ident)
+    b = _check_b(b)
+    st = style(ident, _seed(seed))
+    colour = np.asarray(st.hair_colour) if colour is None else _rgb(colour, "colour")
+    length = st.hair_length_mm if length_mm is None else _positive(length_mm, "length_mm", 400.0)
+    thick = float(np.clip(4.0 + 0.05 * length, 4.0, 14.0)) if thickness_mm is None else \
+        _positive(thickness_mm, "thickness_mm", 30.0)
+    radius = _positive(radius_mm, "radius_mm", 2.0)
+    for name, n, lo in (("n_strands", n_strands, 1), ("points", points, 2)):
+        if isinstance(n, bool) or int(n) != n or n < lo:
+            raise ValueError(f"{name} must be an integer >= {lo}, got {n!r}")
+    n_strands, points = int(n_strands), int(points)
+    rng = np.random.default_rng(_identity_hash(ident, _seed(seed)) % (2 ** 32))
+    hs, hh = float(ident["height_scale"]), float(ident["head_height"])
+    fy_top = (15.0 + 0.97 * hh) / hs
+    # roots: area-weighted over a canonical grid of the scalp (columns wrap round the back)
+    n_around, n_up = 96, 24
+    fx = np.linspace(-_RING, _RING, n_around, endpoint=False) + _RING / n_around
+    hl = hairline(fx, length)
+    FY = hl[None] + np.linspace(0.0, 1.0, n_up)[:, None] ** 1.3 * (fy_top - hl)[None]
+    FX = np.broadcast_to(fx, FY.shape)
+    grid = _surface(ident, FX, FY, b).reshape(-1, 3)
+    tri = _grid_faces(n_around, n_up, True)
+    area = 0.5 * np.linalg.norm(np.cross(grid[tri[:, 1]] - grid[tri[:, 0]], grid[tri[:, 2]] - grid[tri[:, 0]]), axis=1)
+    pick = rng.choice(len(tri), n_strands, p=area / area.sum())
+    w = rng.dirichlet(np.ones(3), n_strands)
+    cfx, cfy = FX.ravel()[tri[pick]], FY.ravel()[tri[pick]]
+    cfx = np.where(cfx - cfx[:, :1] > _RING, cfx - 2 * _RING, np.where(cfx[:, :1] - cfx > _RING, cfx + 2 * _RING, cfx))
+    fx0, fy0 = np.sum(w * cfx, 1), np.sum(w * cfy, 1)
+    # the path down the scalp
+    t = np.linspace(0.0, 1.0, points)[None]
+    reach = np.maximum(np.minimum(length, fy0 - (hairline(fx0, length) - 2.0)), 1.0)
+    SFY = fy0[:, None] - t * reach[:, None]
+    wave = 1.5 * rng.uniform(0.3, 1.0, (n_strands, 1))
+    SFX = fx0[:, None] + wave * np.sin(2 * np.pi * t * reach[:, None] / rng.uniform(20, 40, (n_strands, 1))
+                                       + rng.uniform(0, 2 * np.pi, (n_strands, 1)))
+    above = np.clip((SFY - hairline(SFX, length)) / 10.0, 0.0, 1.0)
+    height = 0.5 + (thick - 0.5) * rng.uniform(0.15, 1.0, (n_strands, 1)) * above ** 2 * (3 - 2 * above)
+    eps = 0.5
+    P = _surface(ident, np.stack([SFX, SFX + eps, SFX - eps, SFX, SFX]), np.stack([SFY, SFY, SFY, SFY + eps, SFY - eps]), b)
+    normal = np.cross(P[1] - P[2], P[3] - P[4])
+    normal /= np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)
+    strands = P[0] + height[..., None] * normal
+    hang = float(np.clip((length - 60.0) / 60.0, 0.0, 1.0))
+    if hang > 0 and (SFY < 15.0).any():      # as the shell: below the widest section, a curtain
+        top = _surface(ident, SFX, np.full_like(SFY, 15.0), b) + height[..., None] * normal
+        drop = np.maximum(15.0 - SFY, 0.0) * hs
+        curtain = top - np.stack([np.zeros_like(drop), drop, np.zeros_like(drop)], -1)
+        curtain[..., [0, 2]] = top[..., [0, 2]] * (1.0 + 0.0015 * drop[..., None])
+        strands = np.where((SFY < 15.0)[..., None], (1 - hang) * strands + hang * curtain, strands)
+    if not np.isfinite(strands).all():
+        raise ValueError("generated hair strands are not finite (check the identity and blendweights)")
+    radii = np.broadcast_to(radius * (1.0 - 0.5 * t), (n_strands, points))
+    bsdf = {"type": "hair", "sigma_a": {"type": "rgb", "value": _hair_sigma_a(colour).tolist()}}
+    return {"hair": {"type": "linearcurve", "filename": _curves_file(strands, radii), "bsdf": bsdf}}
+
+
 # ---------------------------------------------------------------------------------------- shoulders
 
 def _neck(ident) -> tuple[float, np.ndarray, np.ndarray]:
@@ -719,12 +813,15 @@ def background(colour=(0.3, 0.3, 0.3), *, distance_mm: float = 400.0, size_mm: f
 _eyes, _mouth, _hair, _shoulders, _background = eyes, mouth, hair, shoulders, background
 
 
-def scene(ident: dict, b=None, *, eyes: bool = True, mouth: bool = True, hair: bool = True,
+def scene(ident: dict, b=None, *, eyes: bool = True, mouth: bool = True, hair: bool | str = True,
           shoulders: bool = True, background: bool = True, seed: int = 0) -> dict[str, dict]:
     """Every non-skin part of a head for ``ident`` under blendweights ``b`` (None: neutral), each
     component switched on or off, appearance from :func:`style` (``seed``). Returns name -> Mitsuba
     shape dict (names in :data:`LABELS`), ready for ``skin.render(..., extras=...)``; render the skin
-    with :func:`open_topology` so the eyes and the mouth show through their openings."""
+    with :func:`open_topology` so the eyes and the mouth show through their openings. hair: True or
+    "shell" (:func:`hair`), "strands" (:func:`hair_strands`), or False."""
+    if hair not in (True, False, "shell", "strands"):
+        raise ValueError(f"hair must be True, False, 'shell' or 'strands', got {hair!r}")
     _check_ident(ident)
     b = _check_b(b)
     seed = _seed(seed)
@@ -735,7 +832,7 @@ def scene(ident: dict, b=None, *, eyes: bool = True, mouth: bool = True, hair: b
     if mouth:
         out.update(_mouth(ident, b))
     if hair:
-        out.update(_hair(ident, b, seed=seed))
+        out.update(hair_strands(ident, b, seed=seed) if hair == "strands" else _hair(ident, b, seed=seed))
     if shoulders:
         out.update(_shoulders(ident, seed=seed))
     if background:

@@ -21,6 +21,8 @@ test renders a white sphere under a uniform environment of radiance 1 to 1. Unit
 
 from __future__ import annotations
 
+import atexit
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -241,7 +243,7 @@ def _camera_scenes(mi, ply: Path, spec: np.ndarray, sensor: dict, emitters: dict
               "integrator": {"type": "path", "max_depth": 3}}
     # coverage: the skin emits red, the extras green, so R is the visible skin's coverage and R + G
     # that of any surface (for averaging the AOVs)
-    glowing = lambda d, radiance: {**{a: b for a, b in d.items() if a != "emitter"}, "bsdf": black,
+    glowing = lambda d, radiance: {**{a: b for a, b in _emitting_form(d).items() if a != "emitter"}, "bsdf": black,
                                    "emitter": {"type": "area", "radiance": radiance}}
     rgb = lambda *c: {"type": "rgb", "value": list(c)}
     cover = {"type": "scene", "sensor": sensor, **{k: glowing(d, rgb(0.0, 1.0, 0.0)) for k, d in extras.items()},
@@ -251,10 +253,56 @@ def _camera_scenes(mi, ply: Path, spec: np.ndarray, sensor: dict, emitters: dict
     return beauty, cover
 
 
+_CURVES = ("linearcurve", "bsplinecurve")
+_TUBES: dict[str, str] = {}
+_TUBE_DIR: list[Path] = []       # one folder per process, removed at exit
+
+
+def _tube_ply(curve_file: str, sides: int = 4) -> str:
+    """A triangle-mesh stand-in for the curves in ``curve_file`` (Mitsuba's ``x y z r`` text format):
+    a ``sides``-gon tube along each polyline whose mean width equals the curve's diameter. Curves
+    cannot carry Mitsuba area emitters, which the mask and label passes give every surface."""
+    if curve_file in _TUBES and Path(_TUBES[curve_file]).exists():
+        return _TUBES[curve_file]
+    strands = [np.array([[float(x) for x in line.split()] for line in block.splitlines() if line.strip()])
+               for block in Path(curve_file).read_text().split("\n\n") if block.strip()]
+    verts, faces, base = [], [], 0
+    ang = 2 * np.pi * np.arange(sides) / sides
+    scale = np.pi / (sides * np.sin(np.pi / sides))      # circumradius of a polygon of mean width 2 r
+    for s in strands:
+        p, r = s[:, :3], s[:, 3] * scale
+        d = np.gradient(p, axis=0)
+        d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+        a = np.cross(d, np.where(np.abs(d[:, 1:2]) < 0.9, [[0.0, 1.0, 0.0]], [[1.0, 0.0, 0.0]]))
+        a /= np.linalg.norm(a, axis=1, keepdims=True)
+        c = np.cross(d, a)
+        ring = p[:, None] + r[:, None, None] * (np.cos(ang)[None, :, None] * a[:, None] + np.sin(ang)[None, :, None] * c[:, None])
+        verts.append(ring.reshape(-1, 3))
+        k, j = np.meshgrid(np.arange(len(p) - 1), np.arange(sides), indexing="ij")
+        v00, v01 = base + k * sides + j, base + k * sides + (j + 1) % sides
+        v10, v11 = v00 + sides, v01 + sides
+        faces.append(np.stack([np.stack([v00, v01, v11], -1), np.stack([v00, v11, v10], -1)], 2).reshape(-1, 3))
+        base += len(p) * sides
+    if not _TUBE_DIR:
+        _TUBE_DIR.append(Path(tempfile.mkdtemp(prefix="facejax-tubes-")))
+        atexit.register(shutil.rmtree, _TUBE_DIR[0], True)
+    out = _TUBE_DIR[0] / f"{len(_TUBES)}.ply"
+    _write_ply(out, np.concatenate(verts), np.concatenate(faces), None, {})
+    _TUBES[curve_file] = str(out)
+    return str(out)
+
+
+def _emitting_form(d: dict) -> dict:
+    """``d`` as a shape that can carry an area emitter (curves become their tube stand-in)."""
+    if d.get("type") in _CURVES:
+        return {"type": "ply", "filename": _tube_ply(d["filename"]), **({"to_world": d["to_world"]} if "to_world" in d else {})}
+    return d
+
+
 def _label_scene(ply: Path, sensor: dict, extras: dict, extra_labels: dict) -> dict:
     """Every surface emits its label index (the skin per face), so one sample per pixel reads it back."""
     black = {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.0, 0.0, 0.0]}}
-    shapes = {k: {**{a: b for a, b in d.items() if a != "emitter"}, "bsdf": black,
+    shapes = {k: {**{a: b for a, b in _emitting_form(d).items() if a != "emitter"}, "bsdf": black,
                   "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [float(extra_labels[k])] * 3}}}
               for k, d in extras.items()}
     skin = {"type": "ply", "filename": str(ply), "bsdf": black,

@@ -418,3 +418,65 @@ def test_eyes_show_sclera_iris_and_pupil_and_leave_an_opening_when_off(tmp_path)
 def test_bad_input_raises(call, message):
     with pytest.raises(ValueError, match=message):
         call()
+
+
+def _curves(d):
+    """Control points (S, K, 4) of a curve shape dict's file (x, y, z, radius)."""
+    text = open(d["filename"]).read()
+    return np.array([[[float(x) for x in line.split()] for line in block.splitlines()]
+                     for block in text.strip().split("\n\n")])
+
+
+def test_strand_hair_is_seeded_sized_and_combed_down():
+    d = head.hair_strands(IDENT, n_strands=300, points=9, radius_mm=0.2)["hair"]
+    assert d["type"] == "linearcurve" and d["bsdf"]["type"] == "hair"
+    c = _curves(d)
+    assert c.shape == (300, 9, 4)
+    np.testing.assert_allclose(c[:, 0, 3], 0.2, atol=1e-4)
+    np.testing.assert_allclose(c[:, -1, 3], 0.1, atol=1e-4)                 # tapering to the tip
+    assert head.hair_strands(IDENT, n_strands=300, points=9, radius_mm=0.2)["hair"]["filename"] == d["filename"]
+    assert head.hair_strands(IDENT, n_strands=300, points=9, radius_mm=0.2, seed=1)["hair"]["filename"] != d["filename"]
+    assert (c[:, -1, 1] <= c[:, 0, 1] + 1e-6).mean() > 0.95                 # combed down (or hanging)
+    short, long = (_curves(head.hair_strands(IDENT, n_strands=300, length_mm=n)["hair"]) for n in (25.0, 180.0))
+    assert long[..., 1].min() < short[..., 1].min() - 45.0
+    # darker hair absorbs more, in every channel
+    s_dark, s_fair = head._hair_sigma_a([0.05, 0.04, 0.03]), head._hair_sigma_a([0.7, 0.55, 0.35])
+    assert (s_dark > s_fair).all() and (s_fair > 0).all()
+
+
+def test_strand_labels_and_mask_follow_the_curves_themselves():
+    """The mask and label passes use a tube stand-in for curves (curves cannot emit): its hair pixels
+    must be where the curves really are (a depth AOV of the curves alone), and strands hide skin."""
+    mi = _mitsuba.mi()
+    top = head.open_topology(sf.topology.grid_for("5k"))
+    v, alb = _verts(top), np.asarray(_albedo(IDENT, jnp.asarray(top.uv)))
+    cam = camera.camera(96, 96, eye=(0.0, 0.0, 700.0), target=(0.0, 10.0, 0.0), fov_deg=28)
+    ex = head.scene(IDENT, hair="strands", eyes=False, mouth=False, shoulders=False, background=False)
+    r = skin.render(v, top.faces, cam, albedo=alb, uv=top.uv, spp=4, irradiance_samples=8, envmap=ENV,
+                    extras=ex, extra_labels=head.extra_labels(ex), diffusion=False)
+    bare = skin.render(v, top.faces, cam, albedo=alb, uv=top.uv, spp=4, irradiance_samples=8, envmap=ENV,
+                       diffusion=False)
+    # coverage of the curves and of their stand-in: each in front of a white environment, black
+    black = {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.0, 0.0, 0.0]}}
+    cover = lambda shape: 1.0 - np.asarray(mi.render(mi.load_dict({
+        "type": "scene", "hair": {**shape, "bsdf": black}, "env": ENV, "sensor": camera.to_mitsuba(cam, 256),
+        "integrator": {"type": "path", "max_depth": 1}})), np.float64)[..., 0]
+    curves, tubes = cover(ex["hair"]), cover(skin._emitting_form(ex["hair"]))
+    assert curves.sum() > 300
+    assert tubes.sum() == pytest.approx(curves.sum(), rel=0.1)               # the same width ...
+    assert np.abs(tubes - curves).mean() < 0.1 * curves.mean()              # ... in the same places
+    label = r.labels == skin.LABEL_NAMES.index("hair")
+    assert label.sum() > 100 and (curves[label] > 0).mean() > 0.97          # labelled hair is real hair
+    assert r.mask.sum() < bare.mask.sum() - 50                             # the fringe covers forehead skin
+    assert r.mask[label].mean() < 0.2
+
+
+@pytest.mark.parametrize("call, message", [
+    (lambda: head.hair_strands(IDENT, n_strands=0), "n_strands"),
+    (lambda: head.hair_strands(IDENT, points=1), "points"),
+    (lambda: head.hair_strands(IDENT, radius_mm=-1.0), "radius_mm"),
+    (lambda: head.scene(IDENT, hair="wig"), "hair must be"),
+])
+def test_bad_strand_input_raises(call, message):
+    with pytest.raises(ValueError, match=message):
+        call()
