@@ -665,10 +665,11 @@ def _curves_file(strands: np.ndarray, radii: np.ndarray) -> str:
 
 
 def hair_strands(ident: dict, b=None, *, colour=None, length_mm: float | None = None,
-                 thickness_mm: float | None = None, n_strands: int = 8000, points: int = 12,
+                 thickness_mm: float | None = None, n_strands: int | None = None, points: int = 12,
                  radius_mm: float = 0.15, seed: int = 0) -> dict[str, dict]:
     """Strand hair for ``ident`` under blendweights ``b``: shape ``hair``, ``n_strands`` polylines of
-    ``points`` control points (Mitsuba ``linearcurve``) with Mitsuba's ``hair`` BSDF (Chiang et al.
+    ``points`` control points (Mitsuba ``linearcurve``; default ``n_strands``: about three layers of
+    strands over the scalp, 8,000 to 30,000 with shorter hair needing more) with Mitsuba's ``hair`` BSDF (Chiang et al.
     2016, absorption fitted to the hair colour of :func:`style`).
 
     Roots are spread over the scalp (the same region as :func:`hair`: from :func:`hairline` to the
@@ -687,6 +688,8 @@ def hair_strands(ident: dict, b=None, *, colour=None, length_mm: float | None = 
     thick = float(np.clip(4.0 + 0.05 * length, 4.0, 14.0)) if thickness_mm is None else \
         _positive(thickness_mm, "thickness_mm", 30.0)
     radius = _positive(radius_mm, "radius_mm", 2.0)
+    if n_strands is None:    # about three layers over a 400 cm^2 scalp, each strand 2 r wide along its reach
+        n_strands = int(np.clip(3 * 40000.0 / (2 * radius * min(length, 100.0)), 8000, 30000))
     for name, n, lo in (("n_strands", n_strands, 1), ("points", points, 2)):
         if isinstance(n, bool) or int(n) != n or n < lo:
             raise ValueError(f"{name} must be an integer >= {lo}, got {n!r}")

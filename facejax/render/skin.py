@@ -240,7 +240,8 @@ def _camera_scenes(mi, ply: Path, spec: np.ndarray, sensor: dict, emitters: dict
                 "normalmap": {"type": "bitmap", "bitmap": bitmap, "raw": True, "filter_type": "bilinear"}}
     skin.set_bsdf(mi.load_dict(bsdf))
     beauty = {"type": "scene", "skin": skin, "sensor": sensor, **emitters, **extras,
-              "integrator": {"type": "path", "max_depth": 3}}
+              # hair's colour comes from light scattered through many fibres: deeper paths with curves
+              "integrator": {"type": "path", "max_depth": 10 if any(d.get("type") in _CURVES for d in extras.values()) else 3}}
     # coverage: the skin emits red, the extras green, so R is the visible skin's coverage and R + G
     # that of any surface (for averaging the AOVs)
     glowing = lambda d, radiance: {**{a: b for a, b in _emitting_form(d).items() if a != "emitter"}, "bsdf": black,
