@@ -26,7 +26,7 @@ from facejax.geometry import mesh as _mesh
 from facejax.geometry import sparse as _sparse
 
 __all__ = ["row_normalized_laplacian", "selection_matrix", "vertex_path_selection", "resample_polyline",
-           "Deformer", "prepare", "apply", "deform"]
+           "Deformer", "prepare", "apply", "apply_host", "deform"]
 
 
 def row_normalized_laplacian(verts, faces, *, kind: str = "cotangent", min_weight: float = 1e-3) -> sp.csr_matrix:
@@ -148,15 +148,17 @@ def prepare(rest_verts, faces, *, handles=None, handle_weight: float = 100.0, ha
     free = np.setdiff1d(np.arange(n), hard)
     if len(free) == 0:
         raise ValueError("every vertex is a hard handle: nothing to solve")
-    Aff = A[free][:, free]
+    # without hard handles every vertex is free: skip the (large) row and column selections
+    rows = (lambda M: M.tocsr()) if len(hard) == 0 else (lambda M: M.tocsr()[free])
+    Af = rows(A)
     return Deformer(
-        factor=_sparse.factorize(Aff),
+        factor=_sparse.factorize(Af if len(hard) == 0 else Af[:, free]),
         free=free, hard=hard,
-        lap_rhs=(laplacian_weight * LtL)[free].tocsr(),
-        handle_rhs=(handle_weight * Sh.T).tocsr()[free],
-        contour_rhs=(contour_weight * Sc.T).tocsr()[free],
-        shape_rhs=sp.diags(s).tocsr()[free],
-        hard_rhs=(-A[free][:, hard]).tocsr(),
+        lap_rhs=rows(laplacian_weight * LtL),
+        handle_rhs=rows(handle_weight * Sh.T),
+        contour_rhs=rows(contour_weight * Sc.T),
+        shape_rhs=rows(sp.diags(s)),
+        hard_rhs=(-Af[:, hard]).tocsr(),
         n_verts=n,
     )
 
@@ -167,30 +169,51 @@ def _matmul(mat: sp.csr_matrix, x):
     return _mesh.laplacian_apply(mat, x)
 
 
+def _targets(d: Deformer, reference, handle_targets, hard_targets, contour_targets, shape_targets, xp, dtype):
+    """Checked (reference, soft, hard, contour, shape) targets as ``xp`` arrays (jnp or np)."""
+    ref = xp.asarray(reference) if dtype is None else xp.asarray(reference, dtype)
+    if ref.shape != (d.n_verts, 3):
+        raise ValueError(f"reference must be ({d.n_verts}, 3), got {ref.shape}")
+
+    def target(name, x, rows):
+        x = xp.zeros((rows, 3), ref.dtype) if x is None else xp.asarray(x, ref.dtype)
+        if x.shape != (rows, 3):
+            raise ValueError(f"{name} must be ({rows}, 3), got {x.shape}")
+        return x
+
+    return (ref, target("handle_targets", handle_targets, d.handle_rhs.shape[1]),
+            target("hard_targets", hard_targets, len(d.hard)),
+            target("contour_targets", contour_targets, d.contour_rhs.shape[1]),
+            ref if shape_targets is None else target("shape_targets", shape_targets, d.n_verts))
+
+
+def _rhs(d: Deformer, matmul, ref, hs, hh, ct, st):
+    return (matmul(d.lap_rhs, ref) + matmul(d.handle_rhs, hs) + matmul(d.contour_rhs, ct)
+            + matmul(d.shape_rhs, st) + matmul(d.hard_rhs, hh))
+
+
 def apply(d: Deformer, reference: Float[Array, "V 3"], *, handle_targets=None, hard_targets=None,
           contour_targets=None, shape_targets=None) -> Float[Array, "V 3"]:
     """Solve the prepared system: ``reference`` (V, 3) gives ``X_ref`` of the Laplacian term;
     targets: soft handles (Hs, 3), hard handles (H, 3), contour points (K, 3), shape targets (V, 3)
     (default: ``reference``). Jit-compatible and differentiable in all arrays."""
-    ref = jnp.asarray(reference)
-    if ref.shape != (d.n_verts, 3):
-        raise ValueError(f"reference must be ({d.n_verts}, 3), got {ref.shape}")
-
-    def target(name, x, rows):
-        x = jnp.zeros((rows, 3), ref.dtype) if x is None else jnp.asarray(x, ref.dtype)
-        if x.shape != (rows, 3):
-            raise ValueError(f"{name} must be ({rows}, 3), got {x.shape}")
-        return x
-
-    hs = target("handle_targets", handle_targets, d.handle_rhs.shape[1])
-    hh = target("hard_targets", hard_targets, len(d.hard))
-    ct = target("contour_targets", contour_targets, d.contour_rhs.shape[1])
-    st = ref if shape_targets is None else target("shape_targets", shape_targets, d.n_verts)
-    rhs = (_matmul(d.lap_rhs, ref) + _matmul(d.handle_rhs, hs) + _matmul(d.contour_rhs, ct)
-           + _matmul(d.shape_rhs, st) + _matmul(d.hard_rhs, hh))
-    x_free = _sparse.solve(d.factor, rhs)
+    ref, hs, hh, ct, st = _targets(d, reference, handle_targets, hard_targets, contour_targets, shape_targets,
+                                   jnp, None)
+    x_free = _sparse.solve(d.factor, _rhs(d, _matmul, ref, hs, hh, ct, st))
     out = jnp.zeros((d.n_verts, 3), ref.dtype).at[d.free].set(x_free.astype(ref.dtype))
     return out.at[d.hard].set(hh) if len(d.hard) else out
+
+
+def apply_host(d: Deformer, reference, *, handle_targets=None, hard_targets=None, contour_targets=None,
+               shape_targets=None) -> np.ndarray:
+    """:func:`apply` on the host in float64 numpy (no JAX dispatch, not differentiable): for host loops
+    such as registration."""
+    ref, hs, hh, ct, st = _targets(d, reference, handle_targets, hard_targets, contour_targets, shape_targets,
+                                   np, np.float64)
+    out = np.zeros((d.n_verts, 3))
+    out[d.free] = _sparse.solve_host(d.factor, _rhs(d, lambda m, x: m @ x, ref, hs, hh, ct, st))
+    out[d.hard] = hh
+    return out
 
 
 def deform(rest_verts, faces, *, handles=None, handle_targets=None, hard_handles=None, hard_targets=None,

@@ -223,7 +223,7 @@ def register(template, faces, scan_verts, scan_faces, landmarks, landmark_index,
     # Stage 2: landmarks + strong Laplacian around the stage-1 shape.
     d = _lap.prepare(X1, faces, handles=idx, handle_weight=schedule.landmark_weight,
                      laplacian_weight=schedule.laplacian_weight, laplacian=L)
-    X2 = np.asarray(_lap.apply(d, jnp.asarray(X1, jnp.float32), handle_targets=jnp.asarray(lm, jnp.float32)), np.float64)
+    X2 = _lap.apply_host(d, X1, handle_targets=lm)
     stages.append({"name": "2: landmarks + strong Laplacian", "solves": 1,
                    "energy": _energies(X2, L, X1, idx, lm),
                    **_distance_report(X2, target, tv, unrestricted := _unrestricted_matches(X2, target, tv))})
@@ -257,9 +257,7 @@ def register_neutral(template, faces, scan_verts, scan_faces, landmarks, landmar
     sel = sp.vstack(sels).tocsr() if sels else None
     d = _lap.prepare(X1, faces, handles=idx, handle_weight=100.0, contours=sel, contour_weight=100.0,
                      laplacian_weight=1.0, laplacian=L)
-    X2 = np.asarray(_lap.apply(d, jnp.asarray(X1, jnp.float32), handle_targets=jnp.asarray(lm, jnp.float32),
-                               contour_targets=None if sel is None else jnp.asarray(np.concatenate(pts), jnp.float32)),
-                    np.float64)
+    X2 = _lap.apply_host(d, X1, handle_targets=lm, contour_targets=None if sel is None else np.concatenate(pts))
     stages = [{"name": "1: similarity on landmarks", "solves": 0, "scale": float(s), **_distance_report(X1, target, tv)},
               {"name": "2: landmarks + contours + Laplacian", "solves": 1,
                **_distance_report(X2, target, tv, unrestricted := _unrestricted_matches(X2, target, tv))}]

@@ -42,6 +42,27 @@ def test_matches_a_direct_scipy_solve_of_the_same_energy():
     b = L.T @ (L @ REST) + 10.0 * S.T @ targets + shape_w[:, None] * REST
     ref = spla.spsolve(A.tocsc(), b)
     assert np.abs(x - ref).max() < 1e-8
+    # the host path solves the same system
+    host = lp.apply_host(d, REST, handle_targets=targets)
+    assert isinstance(host, np.ndarray) and np.abs(host - ref).max() < 1e-8
+
+
+def test_host_apply_matches_the_jax_apply_with_hard_handles_and_contours():
+    rng = np.random.default_rng(7)
+    h = rng.choice(N, 20, replace=False)
+    hard = rng.choice(np.setdiff1d(np.arange(N), h), 6, replace=False)
+    path = np.argsort(REST[:, 0])[:: N // 12][:8]
+    sel = lp.vertex_path_selection(REST, path, 10)
+    d = lp.prepare(REST, TOP.faces, handles=h, hard_handles=hard, contours=sel, shape_weights=np.full(N, 0.1))
+    kw = dict(handle_targets=REST[h] + 1.0, hard_targets=REST[hard] - 0.5, contour_targets=sel @ REST + 0.3,
+              shape_targets=REST + 0.2)
+    with jax.enable_x64(True):
+        x = np.asarray(lp.apply(d, jnp.asarray(REST), **{k: jnp.asarray(v) for k, v in kw.items()}))
+    host = lp.apply_host(d, REST, **kw)
+    assert np.abs(host - x).max() < 1e-9
+    np.testing.assert_array_equal(host[hard], kw["hard_targets"])
+    with pytest.raises(ValueError, match="handle_targets"):
+        lp.apply_host(d, REST, handle_targets=np.zeros((3, 3)))
 
 
 @settings(max_examples=10, deadline=None)
