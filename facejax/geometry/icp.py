@@ -223,7 +223,9 @@ def nonrigid_step(X, matches: Matches, laplacian: sp.spmatrix, reference, *, w_i
         raise ValueError(f"matches and laplacian must be for {V} vertices, got {c.shape} and {L.shape}")
     if point_to_plane not in POINT_TO_PLANE_SOLVES:
         raise ValueError(f"point_to_plane must be one of {POINT_TO_PLANE_SOLVES}, got {point_to_plane!r}")
-    LtL = (L.T @ L).tocsr() if laplacian_gram is None else sp.csr_matrix(laplacian_gram)
+    # kept as the same object when already CSR, so its cached diagonal positions are found again
+    LtL = (L.T @ L).tocsr() if laplacian_gram is None else (
+        laplacian_gram if sp.isspmatrix_csr(laplacian_gram) else sp.csr_matrix(laplacian_gram))
     rhs = w_laplacian * (LtL @ np.asarray(reference, np.float64))
     diag = np.zeros(V)
     if landmarks is not None:
