@@ -457,6 +457,9 @@ def _fn_name(fn) -> str | None:
         return None
     if not callable(fn):
         raise ValueError(f"extras_fn must be a callable extras_fn(ident, b) -> dict of Mitsuba shapes, got {fn!r}")
+    if isinstance(fn, functools.partial):   # e.g. partial(head.scene, hair="strands"): keep the settings
+        args = [*map(repr, fn.args), *(f"{k}={v!r}" for k, v in sorted(fn.keywords.items()))]
+        return f"{_fn_name(fn.func)}({', '.join(args)})"
     return f"{getattr(fn, '__module__', '?')}.{getattr(fn, '__qualname__', type(fn).__name__)}"
 
 
@@ -701,7 +704,8 @@ def projection_pairs(out_dir, *, subjects: Sequence[int], expressions: Sequence[
     ``landmarks_source`` / ``landmarks_aligned`` (68, 2) (OpenCV pixels), ``light_yaw_deg`` and the
     subject, expression and view. resolution: a StyleGAN2 size in {64, ..., 1024}.
 
-    For the full heads of :mod:`facejax.render.head` pass ``extras_fn=head.scene`` and
+    For the full heads of :mod:`facejax.render.head` pass ``extras_fn=head.scene`` (strand hair:
+    ``functools.partial(head.scene, hair="strands")``) and
     ``vertices=head.open_topology(sf.topology.grid_for("50k"))``: the closed SynthFaceDB sheet covers
     the eyes and the mouth, the open one lets them show, and its skin mask then leaves them out (spec
     08: eyes and inner mouth are not skin). ``extras_fn`` is only called, never imported here.

@@ -424,3 +424,15 @@ def test_multiview_calibration_and_ground_truth(tmp_path):
         assert set(geo) == {"verts", "landmarks_ibug68"}
     with pytest.raises(ValueError, match="resolution"):
         datasets.multiview(tmp_path / "bad", subjects=[0], rig="thesis", resolution=0, **FAST)
+
+
+def test_extras_names_record_partial_settings():
+    """The manifest names an extras function with its bound settings, so datasets built with different
+    settings (shell vs strand hair) are told apart."""
+    import functools
+
+    from facejax.render import datasets, head
+    assert datasets._fn_name(head.scene) == "facejax.render.head.scene"
+    assert datasets._fn_name(functools.partial(head.scene, hair="strands")) == "facejax.render.head.scene(hair='strands')"
+    assert datasets._fn_name(functools.partial(head.scene, hair="strands")) != datasets._fn_name(
+        functools.partial(head.scene, hair="shell"))
