@@ -156,8 +156,12 @@ def _ply(verts, faces, uv=None) -> str:
     header = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(verts)}\n"
               + "".join(f"property float {k}\n" for k in cols)
               + f"element face {len(faces)}\nproperty list uchar int vertex_indices\nend_header\n").encode()
-    data = header + vert.tobytes() + face.tobytes()
-    path = _mesh_dir() / f"{hashlib.sha1(data).hexdigest()[:20]}.ply"
+    return _write_once(header + vert.tobytes() + face.tobytes(), ".ply")
+
+
+def _write_once(data: bytes, suffix: str) -> str:
+    """``data`` in the process's folder under a name from its content (written once, atomically)."""
+    path = _mesh_dir() / f"{hashlib.sha1(data).hexdigest()[:20]}{suffix}"
     if not path.exists():
         tmp = path.with_suffix(".tmp")
         tmp.write_bytes(data)
@@ -564,6 +568,19 @@ def _hair_colour_texture(colour: np.ndarray, seed: int, cols: int = 1024) -> np.
     return np.clip(colour[None, None] * mod[None, :, None], 0.0, 1.0).repeat(4, 0)
 
 
+def _hair_settings(ident, b, seed, colour, length_mm, thickness_mm):
+    """Checked (b, colour, length, thickness) of a hair: the given values, else :func:`style`'s, and a
+    thickness of ``clip(4 + 0.05 length, 4, 14)`` mm."""
+    _check_ident(ident)
+    b = _check_b(b)
+    st = style(ident, _seed(seed))
+    colour = np.asarray(st.hair_colour) if colour is None else _rgb(colour, "colour")
+    length = st.hair_length_mm if length_mm is None else _positive(length_mm, "length_mm", 400.0)
+    thick = float(np.clip(4.0 + 0.05 * length, 4.0, 14.0)) if thickness_mm is None else \
+        _positive(thickness_mm, "thickness_mm", 30.0)
+    return b, colour, length, thick
+
+
 def hair(ident: dict, b=None, *, colour=None, length_mm: float | None = None, thickness_mm: float | None = None,
          seed: int = 0, n_around: int = 160, n_up: int = 32) -> dict[str, dict]:
     """A hair shell for ``ident`` under blendweights ``b``: shape ``hair``.
@@ -580,13 +597,7 @@ def hair(ident: dict, b=None, *, colour=None, length_mm: float | None = None, th
     BSDF (two-sided): 88 % diffuse with strand-clump texture, 12 % anisotropic GGX mirror
     (roughness 0.35 across the strands, 0.06 along them), which gives the band-like sheen of hair;
     Mitsuba's ``hair`` BSDF needs curve geometry (one fibre per curve), not a shell."""
-    _check_ident(ident)
-    b = _check_b(b)
-    st = style(ident, _seed(seed))
-    colour = np.asarray(st.hair_colour) if colour is None else _rgb(colour, "colour")
-    length = st.hair_length_mm if length_mm is None else _positive(length_mm, "length_mm", 400.0)
-    thick = float(np.clip(4.0 + 0.05 * length, 4.0, 14.0)) if thickness_mm is None else \
-        _positive(thickness_mm, "thickness_mm", 30.0)
+    b, colour, length, thick = _hair_settings(ident, b, seed, colour, length_mm, thickness_mm)
     for name, n, lo in (("n_around", n_around, 16), ("n_up", n_up, 4)):
         if isinstance(n, bool) or int(n) != n or n < lo:
             raise ValueError(f"{name} must be an integer >= {lo}, got {n!r}")
@@ -655,13 +666,7 @@ def _curves_file(strands: np.ndarray, radii: np.ndarray) -> str:
     per control point, an empty line between curves), named by content. Returns the file name."""
     rows = np.concatenate([strands, radii[..., None]], -1)
     text = "\n\n".join("\n".join(" ".join(f"{x:.4f}" for x in pt) for pt in strand) for strand in rows) + "\n"
-    data = text.encode()
-    path = _mesh_dir() / f"{hashlib.sha1(data).hexdigest()[:20]}.txt"
-    if not path.exists():
-        tmp = path.with_suffix(".tmp")
-        tmp.write_bytes(data)
-        tmp.replace(path)
-    return str(path)
+    return _write_once(text.encode(), ".txt")
 
 
 def hair_strands(ident: dict, b=None, *, colour=None, length_mm: float | None = None,
@@ -680,13 +685,7 @@ def hair_strands(ident: dict, b=None, *, colour=None, length_mm: float | None = 
     hangs from the skull's widest section as the shell does. Radius ``radius_mm`` at the root, half
     that at the tip (strands are fewer and thicker than real hair, about 100k of 0.03-0.05 mm, to
     cover the scalp at render resolutions). Deterministic for a fixed ``seed``."""
-    _check_ident(ident)
-    b = _check_b(b)
-    st = style(ident, _seed(seed))
-    colour = np.asarray(st.hair_colour) if colour is None else _rgb(colour, "colour")
-    length = st.hair_length_mm if length_mm is None else _positive(length_mm, "length_mm", 400.0)
-    thick = float(np.clip(4.0 + 0.05 * length, 4.0, 14.0)) if thickness_mm is None else \
-        _positive(thickness_mm, "thickness_mm", 30.0)
+    b, colour, length, thick = _hair_settings(ident, b, seed, colour, length_mm, thickness_mm)
     radius = _positive(radius_mm, "radius_mm", 2.0)
     if n_strands is None:    # about three layers over a 400 cm^2 scalp, each strand 2 r wide along its reach
         n_strands = int(np.clip(3 * 40000.0 / (2 * radius * min(length, 100.0)), 8000, 30000))
