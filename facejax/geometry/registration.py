@@ -135,10 +135,13 @@ def _check_inputs(template, faces, landmarks, landmark_index, basis):
 
 def _factor_plan(schedule: Schedule) -> list[tuple[bool, tuple[float, float]]]:
     """Per ICP step (all stages in order): (starts a new part, (w_laplacian, w_shape) of its factor)."""
+    n = schedule.warm_factorizations
+    if isinstance(n, bool) or int(n) != n or n < 1:
+        raise ValueError(f"Schedule.warm_factorizations must be an integer >= 1, got {n!r}")
     w = np.array([[st.at(k)["w_laplacian"], st.at(k)["w_shape"]] for st in schedule.icp for k in range(st.steps)])
     if len(w) == 0:
         return []
-    n = max(1, min(schedule.warm_factorizations, len(w)))
+    n = min(int(n), len(w))
     logw = np.log(w[:, 0])
     span = logw.max() - logw.min()
     part = np.zeros(len(w), int) if span == 0 else np.minimum(((logw.max() - logw) / span * n).astype(int), n - 1)

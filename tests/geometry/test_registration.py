@@ -104,6 +104,8 @@ def test_factor_plan_splits_the_laplacian_weight_range():
             assert all(plan[i][1] == plan[a][1] for i in range(a, b))
             np.testing.assert_allclose(plan[a][1], np.sqrt(seg.max(0) * seg.min(0)))
             assert np.log(seg[:, 0].max() / seg[:, 0].min()) <= np.log(w[:, 0].max() / w[:, 0].min()) / n + 1e-9
+    with pytest.raises(ValueError, match="warm_factorizations"):
+        reg._factor_plan(dataclasses.replace(sch, warm_factorizations=0))
 
 
 def test_planned_warm_solves_match_exact_solves(setup):
