@@ -109,14 +109,17 @@ class Deformer(NamedTuple):
 
 def prepare(rest_verts, faces, *, handles=None, handle_weight: float = 100.0, hard_handles=None,
             contours=None, contour_weight: float = 100.0, laplacian_weight: float = 1.0,
-            shape_weights=None, laplacian: sp.spmatrix | None = None, kind: str = "cotangent") -> Deformer:
+            shape_weights=None, laplacian: sp.spmatrix | None = None, kind: str = "cotangent",
+            factor_method: str = "auto") -> Deformer:
     """Build and factorise the deformation system on a rest mesh.
 
     handles: (Hs,) vertex indices with soft constraints (weight ``handle_weight``); hard_handles:
     (H,) vertices fixed exactly at their targets; contours: a (K, V) selection matrix
     (:func:`selection_matrix`, :func:`vertex_path_selection`, stacked with ``scipy.sparse.vstack``)
     weighted by ``contour_weight``; shape_weights: (V,) non-negative per-vertex weights pulling towards
-    shape targets; laplacian: a precomputed (V, V) Laplacian (default: :func:`row_normalized_laplacian`).
+    shape targets; laplacian: a precomputed (V, V) Laplacian (default: :func:`row_normalized_laplacian`);
+    factor_method: :func:`facejax.geometry.sparse.factorize`'s ``method`` ("superlu" factorises
+    faster and solves slower than the default CHOLMOD: for a deformer applied once or twice).
     """
     v = np.asarray(rest_verts, np.float64)
     _mesh.validate(v, faces)
@@ -152,7 +155,7 @@ def prepare(rest_verts, faces, *, handles=None, handle_weight: float = 100.0, ha
     rows = (lambda M: M.tocsr()) if len(hard) == 0 else (lambda M: M.tocsr()[free])
     Af = rows(A)
     return Deformer(
-        factor=_sparse.factorize(Af if len(hard) == 0 else Af[:, free]),
+        factor=_sparse.factorize(Af if len(hard) == 0 else Af[:, free], method=factor_method),
         free=free, hard=hard,
         lap_rhs=rows(laplacian_weight * LtL),
         handle_rhs=rows(handle_weight * Sh.T),

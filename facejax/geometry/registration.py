@@ -224,8 +224,9 @@ def register(template, faces, scan_verts, scan_faces, landmarks, landmark_index,
                    "energy": _energies(X1, L, X1, idx, lm), **_distance_report(X1, target, tv)})
     stage_verts.append(X1)
     # Stage 2: landmarks + strong Laplacian around the stage-1 shape.
+    # one solve with this factor: SuperLU, whose factorisation is faster than CHOLMOD's
     d = _lap.prepare(X1, faces, handles=idx, handle_weight=schedule.landmark_weight,
-                     laplacian_weight=schedule.laplacian_weight, laplacian=L)
+                     laplacian_weight=schedule.laplacian_weight, laplacian=L, factor_method="superlu")
     X2 = _lap.apply_host(d, X1, handle_targets=lm)
     stages.append({"name": "2: landmarks + strong Laplacian", "solves": 1,
                    "energy": _energies(X2, L, X1, idx, lm),
@@ -259,7 +260,7 @@ def register_neutral(template, faces, scan_verts, scan_faces, landmarks, landmar
         pts.append(_lap.resample_polyline(poly, n))
     sel = sp.vstack(sels).tocsr() if sels else None
     d = _lap.prepare(X1, faces, handles=idx, handle_weight=100.0, contours=sel, contour_weight=100.0,
-                     laplacian_weight=1.0, laplacian=L)
+                     laplacian_weight=1.0, laplacian=L, factor_method="superlu")
     X2 = _lap.apply_host(d, X1, handle_targets=lm, contour_targets=None if sel is None else np.concatenate(pts))
     stages = [{"name": "1: similarity on landmarks", "solves": 0, "scale": float(s), **_distance_report(X1, target, tv)},
               {"name": "2: landmarks + contours + Laplacian", "solves": 1,

@@ -13,6 +13,11 @@ Methods (``factorize(..., method=...)``):
 * ``"cholmod"`` (the default on CPU): ``cholespy.CholeskySolverD`` factors the lower triangle once;
   each solve is a ``jax.pure_callback`` into the cached factor, always in float64 on the host
   (inputs are upcast and the result cast back to ``b``'s dtype).
+* ``"superlu"``: SciPy's SuperLU with SPD settings (symmetric mode, minimum-degree ordering of
+  ``A + Aᵀ``, diagonal pivots); used like ``"cholmod"``. On SynthFaceDB's bi-Laplacian systems it
+  factorises about 1.8x faster than cholespy's CHOLMOD (whose wheel bundles reference BLAS) but each
+  solve is about 2.5x slower: the better choice for a factor used once or twice. LU solves any
+  nonsingular matrix, so indefiniteness is not detected (the symmetry and diagonal checks apply).
 * ``"jax"`` (the default when ``jax.default_backend() == "gpu"``): the matrix is kept as CSR arrays
   and every solve calls ``jax.experimental.sparse.linalg.spsolve``, which is cuSOLVER's sparse QR
   on CUDA GPUs (refactorising on every call: no factor reuse) and SciPy's ``spsolve`` on CPU. Enable
@@ -46,7 +51,8 @@ from jaxtyping import Array, Float
 
 __all__ = ["Factor", "factorize", "solve", "solve_host", "operator", "CholmodSolver", "WarmSolver"]
 
-_METHODS = ("auto", "cholmod", "jax")
+_METHODS = ("auto", "cholmod", "superlu", "jax")
+_HOST_METHODS = ("cholmod", "superlu")
 
 
 @dataclass(frozen=True, eq=False)  # eq=False: hashed by identity, so it can be a static jit argument
@@ -54,7 +60,7 @@ class Factor:
     """A factorised SPD matrix: what :func:`solve` needs, plus the matrix itself.
 
     ``n``: size; ``dtype``: the dtype ``A`` was given in (the factor itself is float64);
-    ``method``: ``"cholmod"`` or ``"jax"``; ``matrix``: float64 CSR copy of the symmetrised ``A``
+    ``method``: ``"cholmod"``, ``"superlu"`` or ``"jax"``; ``matrix``: float64 CSR copy of the symmetrised ``A``
     (for validation, matrix-vector products and fallbacks). The host solver is private.
     """
 
@@ -62,7 +68,7 @@ class Factor:
     dtype: np.dtype
     method: str
     matrix: sp.csr_matrix = field(repr=False)
-    _host: Any = field(default=None, repr=False)  # cholespy.CholeskySolverD for "cholmod"
+    _host: Any = field(default=None, repr=False)  # CholeskySolverD ("cholmod") or _SuperLU ("superlu")
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)  # one CHOLMOD workspace
 
 
@@ -110,9 +116,9 @@ def factorize(A, *, method: str = "auto", sym_rtol: float | None = None, check: 
         raise ValueError(f"factorize needs a positive definite matrix, but diagonal entry A[{i},{i}] = "
                          f"{diag[i]:.3g} is not positive")
     A.sort_indices()  # canonical CSR: operator() builds a sorted BCOO from it
-    host = _cholmod(A) if method == "cholmod" else None
+    host = _cholmod(A) if method == "cholmod" else _SuperLU(A) if method == "superlu" else None
     factor = Factor(n=n, dtype=in_dtype, method=method, matrix=A, _host=host)
-    if check and method == "cholmod":
+    if check and method in _HOST_METHODS:
         _probe(factor)
     return factor
 
@@ -133,7 +139,7 @@ def solve(factor: Factor, b: Float[Array, "n *k"]) -> Float[Array, "n *k"]:
     if not jnp.issubdtype(b.dtype, jnp.floating):
         raise ValueError(f"solve needs a real floating b, got dtype {b.dtype}")
     b2 = b[:, None] if b.ndim == 1 else b
-    if factor.method == "cholmod" and not isinstance(b, jax.core.Tracer):
+    if factor.method in _HOST_METHODS and not isinstance(b, jax.core.Tracer):
         # Eager call (nothing traces it): solve directly, skipping a per-factor callback compile.
         x = jnp.asarray(_host_solve(factor, np.asarray(b2)))
     else:
@@ -312,6 +318,22 @@ def _cholmod(A: sp.csr_matrix):
         raise ValueError(f"factorize needs a positive definite matrix; CHOLMOD failed: {e}") from e
 
 
+class _SuperLU:
+    """SuperLU behind cholespy's ``solve(b, x)`` interface (x written in place)."""
+
+    def __init__(self, A: sp.csr_matrix):
+        import scipy.sparse.linalg as spla
+
+        try:
+            self._lu = spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                                 options={"SymmetricMode": True})
+        except RuntimeError as e:   # "Factor is exactly singular"
+            raise ValueError(f"factorize needs a positive definite matrix; SuperLU failed: {e}") from e
+
+    def solve(self, b: np.ndarray, x: np.ndarray) -> None:
+        x[...] = self._lu.solve(b)
+
+
 def _probe(factor: Factor) -> None:
     r = np.random.default_rng(0).standard_normal(factor.n)
     x = _host_solve(factor, r[:, None])[:, 0]
@@ -344,7 +366,7 @@ def _host_solve_bits(factor: Factor, bits) -> np.ndarray:
 
 
 def _apply(factor: Factor, b: Float[Array, "n k"]) -> Float[Array, "n k"]:
-    if factor.method == "cholmod" and b.dtype == jnp.float64:
+    if factor.method in _HOST_METHODS and b.dtype == jnp.float64:
         # JAX converts callback operands and results to the callback thread's default dtypes, which
         # a scoped `jax.enable_x64` does not reach (float64 would be rounded to float32): ship the
         # float64 bits as uint32 pairs both ways.
@@ -352,7 +374,7 @@ def _apply(factor: Factor, b: Float[Array, "n k"]) -> Float[Array, "n k"]:
         bits = jax.pure_callback(partial(_host_solve_bits, factor), out, jax.lax.bitcast_convert_type(b, jnp.uint32),
                                  vmap_method="expand_dims")
         return jax.lax.bitcast_convert_type(bits, jnp.float64)
-    if factor.method == "cholmod":
+    if factor.method in _HOST_METHODS:
         return jax.pure_callback(partial(_host_solve, factor), jax.ShapeDtypeStruct(b.shape, b.dtype), b,
                                  vmap_method="expand_dims")
     csr = factor.matrix

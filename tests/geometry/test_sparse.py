@@ -346,3 +346,19 @@ def test_warm_solver_factorises_the_given_preconditioner_and_still_solves_a(syst
     assert calls == [1, 1] and solver.factorizations == 2
     with pytest.raises(ValueError, match="preconditioner"):
         sparse.WarmSolver()(A, B, preconditioner=lambda: sp.eye(n + 1))
+
+
+def test_superlu_method_solves_like_cholmod_in_jit_vmap_and_grad(system):
+    A, factor, B = system
+    lu = sparse.factorize(A, method="superlu")
+    assert lu.method == "superlu"
+    with jax.enable_x64(True):
+        ref = spla.spsolve(A, B)
+        assert _rel(sparse.solve(lu, B), ref) < 1e-8
+        assert _rel(sparse.solve_host(lu, B), ref) < 1e-8
+        batch = np.stack([B, 2 * B])
+        assert _rel(jax.jit(jax.vmap(lambda bb: sparse.solve(lu, bb)))(batch), np.stack([ref, 2 * ref])) < 1e-8
+        g = jax.grad(lambda bb: jnp.sum(sparse.solve(lu, bb) ** 2))(jnp.asarray(B[:, 0]))
+        assert _rel(g, 2 * spla.spsolve(A, ref[:, 0])) < 1e-8
+    with pytest.raises(ValueError, match="positive definite"):
+        sparse.factorize(_path_laplacian(10), method="superlu")     # exactly singular
