@@ -16,6 +16,7 @@ then the dense stages), ``register_subject`` registers all expressions of a subj
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -193,6 +194,16 @@ def _dense_stages(X, faces, L, target, lm, idx, template_valid, schedule, stages
     return X
 
 
+def _stage1(X0, lm, idx, basis):
+    """Stage 1: linear model + rigid fit to the landmarks (Eq. 2.1), or rigid only: (X1, weights or None)."""
+    if basis is None:
+        R, t = (np.asarray(a, np.float64) for a in _rigid.kabsch(X0[idx], lm))
+        return X0 @ R.T + t, None
+    fit = _bs.fit_to_landmarks(jnp.asarray(lm, jnp.float32), jnp.asarray(X0, jnp.float32),
+                               jnp.asarray(basis, jnp.float32), jnp.asarray(idx))
+    return np.asarray(fit.mesh, np.float64), np.asarray(fit.w)
+
+
 def register(template, faces, scan_verts, scan_faces, landmarks, landmark_index, basis=None, *,
              template_valid=None, scan_valid=None, schedule: Schedule = DEFAULT_SCHEDULE,
              laplacian: sp.spmatrix | None = None, progress: bool = False) -> Registration:
@@ -209,24 +220,21 @@ def register(template, faces, scan_verts, scan_faces, landmarks, landmark_index,
     tv = np.ones(V, bool) if template_valid is None else np.asarray(template_valid, bool)
     if tv.shape != (V,) or not tv.any():
         raise ValueError(f"template_valid must be ({V},) with at least one True")
-    target = _icp.make_target(scan_verts, scan_faces, scan_valid)
     L = _lap.row_normalized_laplacian(X0, faces) if laplacian is None else sp.csr_matrix(laplacian)
+    # Stage 2's matrix depends only on L and the landmark indices, so it is factorised on the second
+    # core while the scan's search tree is built and stage 1 runs (SuperLU releases the GIL; libigl's
+    # tree build does not, so the two overlap). SuperLU: its factorisation is faster than CHOLMOD's.
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        stage2 = pool.submit(_lap.prepare, X0, faces, handles=idx, handle_weight=schedule.landmark_weight,
+                             laplacian_weight=schedule.laplacian_weight, laplacian=L, factor_method="superlu")
+        target = _icp.make_target(scan_verts, scan_faces, scan_valid)
+        X1, w = _stage1(X0, lm, idx, basis)
+        d = stage2.result()
     stages, stage_verts = [], []
-    # Stage 1: linear model + rigid (Eq. 2.1), or rigid only.
-    if basis is None:
-        R, t = (np.asarray(a, np.float64) for a in _rigid.kabsch(X0[idx], lm))
-        X1, w = X0 @ R.T + t, None
-    else:
-        fit = _bs.fit_to_landmarks(jnp.asarray(lm, jnp.float32), jnp.asarray(X0, jnp.float32),
-                                   jnp.asarray(basis, jnp.float32), jnp.asarray(idx))
-        X1, w = np.asarray(fit.mesh, np.float64), np.asarray(fit.w)
     stages.append({"name": "1: linear model + rigid", "solves": 1, "weights": None if w is None else w.tolist(),
                    "energy": _energies(X1, L, X1, idx, lm), **_distance_report(X1, target, tv)})
     stage_verts.append(X1)
     # Stage 2: landmarks + strong Laplacian around the stage-1 shape.
-    # one solve with this factor: SuperLU, whose factorisation is faster than CHOLMOD's
-    d = _lap.prepare(X1, faces, handles=idx, handle_weight=schedule.landmark_weight,
-                     laplacian_weight=schedule.laplacian_weight, laplacian=L, factor_method="superlu")
     X2 = _lap.apply_host(d, X1, handle_targets=lm)
     stages.append({"name": "2: landmarks + strong Laplacian", "solves": 1,
                    "energy": _energies(X2, L, X1, idx, lm),

@@ -160,7 +160,7 @@ class WarmSolver:
     """Solves a sequence of nearby SPD systems ``A_k x = b_k`` (host, numpy), e.g. the steps of
     non-rigid ICP, whose matrices change only through weights.
 
-    Each call runs preconditioned conjugate gradients (one independent CG per column of ``b``)
+    Each call runs preconditioned conjugate gradients (block CG over the columns of ``b``)
     preconditioned by the Cholesky factor of an earlier matrix of the sequence, starting from ``x0``
     (e.g. the previous iterate), until ``‖b - A x‖ <= rtol ‖b - A x0‖`` per column: the residual is
     measured against the step still to be taken, not against ``‖b‖``, which for positions mostly
@@ -221,16 +221,21 @@ class WarmSolver:
 
 
 def _pcg(A, b, x, factor, rtol, max_iterations):
-    """Column-wise PCG from ``x``: (x, iterations), or (None, max_iterations) if not converged."""
+    """Block PCG from ``x`` (O'Leary 1980): (x, iterations), or (None, max_iterations) if not converged.
+
+    The columns of ``b`` share ``A`` (x, y, z of a V x V system), so one search direction per column
+    is kept and each step minimises the A-norm error of every column over the span of all of them:
+    never more steps than separate CGs, for the same cost per step (one solve with the factor and
+    one product with ``A``, each on all columns at once). In registration it takes about 10% fewer
+    steps than column-wise CG (``benchmarks/registration.py``)."""
     x = np.array(x, np.float64, order="C")
     r = np.ascontiguousarray(b - A @ x)
-    dot = lambda u, v: np.einsum("ij,ij->j", u, v)
-    rr = dot(r, r)
+    norms2 = lambda u: np.einsum("ij,ij->j", u, u)
+    rr = norms2(r)
     # relative to the starting residual: x0 is a good guess (the previous iterate), and ||b|| mostly
     # measures the positions themselves, not the step still to be solved
-    stop2 = np.maximum(rtol * rtol * rr, 1e-28 * dot(b, b))
-    z, p = np.zeros_like(r), np.zeros_like(r)
-    rz = np.ones(r.shape[1])
+    stop2 = np.maximum(rtol * rtol * rr, 1e-28 * norms2(b))
+    z, p, zr_old = np.zeros_like(r), None, None
     with factor._lock:   # one CHOLMOD workspace; direct calls skip _host_solve's copies
         for it in range(max_iterations + 1):
             if np.all(rr <= stop2):
@@ -238,17 +243,21 @@ def _pcg(A, b, x, factor, rtol, max_iterations):
             if it == max_iterations:
                 break
             factor._host.solve(r, z)
-            rz_new = dot(r, z)
-            p *= np.divide(rz_new, rz, out=np.zeros_like(rz), where=rz > 0) if it else 0.0
-            p += z
-            rz = rz_new
-            Ap = A @ p
-            pAp = dot(p, Ap)
-            alpha = np.divide(rz, pAp, out=np.zeros_like(rz), where=pAp > 0)
-            x += alpha * p
-            r -= alpha * Ap
-            rr = dot(r, r)
+            zr = z.T @ r                                   # (k, k) symmetric positive semi-definite
+            p = z.copy() if p is None else z + p @ _small_solve(zr_old, zr)
+            zr_old = zr
+            q = A @ p
+            step = _small_solve(p.T @ q, zr)
+            x += p @ step
+            r -= q @ step
+            rr = norms2(r)
     return None, max_iterations
+
+
+def _small_solve(M, R):
+    """``M⁺ R`` for a small symmetric positive semi-definite ``M``: the pseudo-inverse keeps block CG
+    going when columns become dependent or one has converged exactly (a zero row and column)."""
+    return np.linalg.pinv(M, rcond=1e-12, hermitian=True) @ R
 
 
 def operator(factor: Factor, dtype=None) -> lx.FunctionLinearOperator:

@@ -310,6 +310,38 @@ def test_warm_solver_follows_a_drifting_sequence_of_systems(system):
     assert solver.factorizations == sum(i == -1 for i in solver.iterations)
 
 
+def _warm_solver_on(A_old, A, b, x0, rtol=1e-6):
+    """A WarmSolver whose factor is ``A_old``'s, run once on ``A x = b`` from ``x0``: (x, CG steps)."""
+    solver = sparse.WarmSolver(rtol=rtol, max_iterations=200)
+    solver(A_old, np.zeros(A.shape[0]))
+    x = solver(A, b, x0)
+    return x, solver.iterations[-1]
+
+
+def test_block_cg_takes_no_more_steps_than_separate_cgs_and_survives_dependent_columns(system):
+    """The columns share A, so block CG searches all their directions at once: it needs fewer steps
+    than the slowest column alone, and it still solves every column when two are equal (a
+    singular block) or one starts at its exact solution (a zero residual)."""
+    A, _, B = system
+    n = A.shape[0]
+    rng = np.random.default_rng(3)
+    A_new = (A + sp.diags(0.05 * A.diagonal().mean() * rng.uniform(0.0, 1.0, n))).tocsr()
+    exact = spla.spsolve(A_new.tocsc(), B)
+    x0 = exact + rng.normal(0.0, 1.0, exact.shape)
+    x, steps = _warm_solver_on(A, A_new, A_new @ exact, x0)
+    single = [_warm_solver_on(A, A_new, A_new @ exact[:, j], x0[:, j])[1] for j in range(3)]
+    # never more in exact arithmetic; here clearly fewer (measured 46 against 62, 62, 62)
+    assert 0 < steps < max(single), (steps, single)
+    assert _rel(x, exact) < 1e-5
+    # columns 0 and 1 equal; column 2 already solved exactly
+    b = A_new @ exact[:, [0, 0, 2]]
+    start = np.stack([x0[:, 0], x0[:, 0], exact[:, 2]], axis=1)
+    x, steps = _warm_solver_on(A, A_new, b, start)
+    assert steps > 0 and np.isfinite(x).all()
+    for j in range(3):
+        assert _rel(x[:, j], exact[:, [0, 0, 2][j]]) < 1e-5
+
+
 def test_warm_solver_refactorises_when_the_system_changes_too_much(system):
     A, _, B = system
     solver = sparse.WarmSolver(rtol=1e-8, max_iterations=3)
