@@ -164,25 +164,32 @@ class WarmSolver:
     preconditioned by the Cholesky factor of an earlier matrix of the sequence, starting from ``x0``
     (e.g. the previous iterate), until ``‖b - A x‖ <= rtol ‖b - A x0‖`` per column: the residual is
     measured against the step still to be taken, not against ``‖b‖``, which for positions mostly
-    measures the positions themselves. When CG has not converged after ``max_iterations`` steps,
+    measures the positions themselves. Before CG, the step is first taken along the previous call's
+    step ``x - x0`` (the error minimised in the A-norm over its span, one product with ``A``):
+    consecutive steps of a converging iteration point the same way, so CG starts closer, while the
+    stopping rule stays relative to ``x0`` (in registration: about 20% fewer CG steps;
+    ``recycle=False`` turns this off).
+    When CG has not converged after ``max_iterations`` steps,
     the current ``A`` is factorised instead and solved directly; that factor preconditions the
     following calls. A caller that knows where the sequence is going can do better: ``reset()`` and
     pass ``preconditioner`` (the matrix to factorise instead of ``A``), e.g. the system at the middle
     of a stretch of the weight schedule, so that one factor serves the whole stretch (registration
-    plans its factors this way, :class:`facejax.geometry.registration.Schedule`). A factorisation costs about as much as 40-50 CG steps at 10k unknowns (each
-    step is one solve with the factor and one product with ``A``), so ``max_iterations`` about 10
-    keeps both cheap. ``factorizations`` and ``iterations`` (per call; -1 = direct solve) record
-    what happened. In registration (rtol 1e-2) the final meshes are within 0.03 mm (max) of those
-    from exact solves at every step (``benchmarks/registration.py``, ``solver_deviation``).
+    plans its factors this way, :class:`facejax.geometry.registration.Schedule`). A factorisation
+    costs about as much as 40-50 CG steps at 10k unknowns (each step is one solve with the factor
+    and one product with ``A``), so ``max_iterations`` about 10 keeps both cheap. ``factorizations``
+    and ``iterations`` (per call; -1 = direct solve) record what happened. In registration (rtol
+    1e-2) the final meshes are within 0.01 mm on average of those from exact solves at every step
+    (``benchmarks/registration.py``, ``solver_deviation``).
     """
 
-    def __init__(self, *, rtol: float = 1e-2, max_iterations: int = 10):
+    def __init__(self, *, rtol: float = 1e-2, max_iterations: int = 10, recycle: bool = True):
         if not (rtol > 0 and max_iterations >= 0):
             raise ValueError(f"need rtol > 0 and max_iterations >= 0, got {rtol}, {max_iterations}")
-        self.rtol, self.max_iterations = rtol, max_iterations
+        self.rtol, self.max_iterations, self.recycle = rtol, max_iterations, bool(recycle)
         self.factor: Factor | None = None
         self.factorizations = 0
         self.iterations: list[int] = []
+        self._last_step: np.ndarray | None = None
 
     def __call__(self, A, b, x0=None, preconditioner=None) -> np.ndarray:
         """Solve ``A x = b`` from ``x0``. ``preconditioner``: optional callable returning the matrix
@@ -194,40 +201,47 @@ class WarmSolver:
             raise ValueError(f"WarmSolver needs square A (n, n) and b (n,) or (n, k), got {A.shape} and {b.shape}")
         b2 = b[:, None] if b.ndim == 1 else b
         x0 = np.zeros_like(b2) if x0 is None else np.asarray(x0, np.float64).reshape(b2.shape)
-        shape = (lambda x: x[:, 0]) if b.ndim == 1 else (lambda x: x)
+        x = self._solve(A, b2, x0, preconditioner)
+        self._last_step = x - x0 if self.recycle else None
+        return x[:, 0] if b.ndim == 1 else x
+
+    def _solve(self, A, b, x0, preconditioner):
+        last = self._last_step if self._last_step is not None and self._last_step.shape == b.shape else None
         if self.factor is not None and self.factor.n == A.shape[0]:
-            x, it = _pcg(A, b2, x0, self.factor, self.rtol, self.max_iterations)
+            x, it = _pcg(A, b, x0, self.factor, self.rtol, self.max_iterations, last)
             if x is not None:
                 self.iterations.append(it)
-                return shape(x)
+                return x
         if preconditioner is not None:
             M = sp.csr_matrix(preconditioner(), dtype=np.float64)
             if M.shape != A.shape:
                 raise ValueError(f"preconditioner() must return a {A.shape} matrix, got {M.shape}")
             self.factor = factorize(M, check=False)
             self.factorizations += 1
-            x, it = _pcg(A, b2, x0, self.factor, self.rtol, self.max_iterations)
+            x, it = _pcg(A, b, x0, self.factor, self.rtol, self.max_iterations, last)
             if x is not None:
                 self.iterations.append(it)
-                return shape(x)
+                return x
         self.factor = factorize(A, check=False)
         self.factorizations += 1
         self.iterations.append(-1)
-        return shape(_host_solve(self.factor, b2))
+        return _host_solve(self.factor, b)
 
     def reset(self) -> None:
         """Drop the current factor: the next call factorises (its ``preconditioner`` or ``A``)."""
         self.factor = None
 
 
-def _pcg(A, b, x, factor, rtol, max_iterations):
+def _pcg(A, b, x, factor, rtol, max_iterations, direction=None):
     """Block PCG from ``x`` (O'Leary 1980): (x, iterations), or (None, max_iterations) if not converged.
 
     The columns of ``b`` share ``A`` (x, y, z of a V x V system), so one search direction per column
     is kept and each step minimises the A-norm error of every column over the span of all of them:
     never more steps than separate CGs, for the same cost per step (one solve with the factor and
     one product with ``A``, each on all columns at once). In registration it takes about 10% fewer
-    steps than column-wise CG (``benchmarks/registration.py``)."""
+    steps than column-wise CG (``benchmarks/registration.py``). ``direction`` (n, k): first minimise
+    the error over its span (a Galerkin step); the stopping rule stays relative to the residual at
+    the given ``x``."""
     x = np.array(x, np.float64, order="C")
     r = np.ascontiguousarray(b - A @ x)
     norms2 = lambda u: np.einsum("ij,ij->j", u, u)
@@ -235,6 +249,12 @@ def _pcg(A, b, x, factor, rtol, max_iterations):
     # relative to the starting residual: x0 is a good guess (the previous iterate), and ||b|| mostly
     # measures the positions themselves, not the step still to be solved
     stop2 = np.maximum(rtol * rtol * rr, 1e-28 * norms2(b))
+    if direction is not None:
+        Ad = A @ direction
+        step = _small_solve(direction.T @ Ad, direction.T @ r)
+        x += direction @ step
+        r -= Ad @ step
+        rr = norms2(r)
     z, p, zr_old = np.zeros_like(r), None, None
     with factor._lock:   # one CHOLMOD workspace; direct calls skip _host_solve's copies
         for it in range(max_iterations + 1):

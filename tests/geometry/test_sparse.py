@@ -305,8 +305,9 @@ def test_warm_solver_follows_a_drifting_sequence_of_systems(system):
         assert (np.linalg.norm(bk - Ak @ x, axis=0) <= 1e-6 * r0 * (1 + 1e-6)).all()
         assert _rel(x, spla.spsolve(Ak.tocsc(), bk)) < 1e-6
     assert solver.iterations[0] == -1                      # the first call has nothing to warm-start from
-    # warm CG does the work: at most one refactorisation, and at least 6 of the 8 calls solved by CG
-    assert solver.factorizations <= 2 and sum(i > 0 for i in solver.iterations) >= 6
+    # warm CG does the work: at most one refactorisation, and at least 6 of the 8 calls solved without
+    # one (0 CG steps: the step along the previous call's step already met the tolerance)
+    assert solver.factorizations <= 2 and sum(i >= 0 for i in solver.iterations) >= 6
     assert solver.factorizations == sum(i == -1 for i in solver.iterations)
 
 
@@ -340,6 +341,30 @@ def test_block_cg_takes_no_more_steps_than_separate_cgs_and_survives_dependent_c
     assert steps > 0 and np.isfinite(x).all()
     for j in range(3):
         assert _rel(x[:, j], exact[:, [0, 0, 2][j]]) < 1e-5
+
+
+def test_recycling_the_previous_step_saves_cg_steps_and_keeps_the_tolerance(system):
+    """A converging iteration (solutions approaching x* along a fixed direction, as ICP's iterates do)
+    with slowly drifting matrices: starting each solve along the previous step needs fewer CG steps,
+    and every solve still meets ``‖b - A x‖ <= rtol ‖b - A x0‖`` against the same ``x0``."""
+    A, _, B = system
+    n = A.shape[0]
+    rng = np.random.default_rng(4)
+    d0 = A.diagonal().mean()
+    mats = [(A + sp.diags(0.02 * d0 * (1 + 0.1 * k) * rng.uniform(0.5, 1.0, n))).tocsr() for k in range(8)]
+    star, e = B, rng.normal(0.0, 5.0, B.shape)
+    steps = {}
+    for recycle in (False, True):
+        solver = sparse.WarmSolver(rtol=1e-4, max_iterations=100, recycle=recycle)
+        solver(A, np.zeros(n))                               # factor A; the systems below differ from it
+        x = star + e
+        for k, Ak in enumerate(mats):
+            bk = Ak @ (star + 0.5 ** (k + 1) * e)
+            r0 = np.linalg.norm(bk - Ak @ x, axis=0)
+            x = solver(Ak, bk, x)
+            assert (np.linalg.norm(bk - Ak @ x, axis=0) <= 1e-4 * r0 * (1 + 1e-9)).all()
+        steps[recycle] = sum(solver.iterations[2:])          # from the third call: a step to recycle
+    assert steps[True] < 0.5 * steps[False], steps          # measured: 41 against 196
 
 
 def test_warm_solver_refactorises_when_the_system_changes_too_much(system):
