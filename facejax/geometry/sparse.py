@@ -237,9 +237,9 @@ def _pcg(A, b, x, factor, rtol, max_iterations, direction=None):
 
     The columns of ``b`` share ``A`` (x, y, z of a V x V system), so one search direction per column
     is kept and each step minimises the A-norm error of every column over the span of all of them:
-    never more steps than separate CGs in exact arithmetic, for the same cost per step (one solve with the factor and
-    one product with ``A``, each on all columns at once). In registration it takes about 10% fewer
-    steps than column-wise CG (``benchmarks/registration.py``). ``direction`` (n, k): first minimise
+    in exact arithmetic never more steps than separate CGs, for the same cost per step (one solve
+    with the factor and one product with ``A``, each on all columns at once). In registration it
+    takes about 10% fewer steps than column-wise CG (``benchmarks/registration.py``). ``direction`` (n, k): first minimise
     the error over its span (a Galerkin step); the stopping rule stays relative to the residual at
     the given ``x``."""
     x = np.array(x, np.float64, order="C")
