@@ -206,26 +206,28 @@ class WarmSolver:
         return x[:, 0] if b.ndim == 1 else x
 
     def _solve(self, A, b, x0, preconditioner):
-        last = self._last_step if self._last_step is not None and self._last_step.shape == b.shape else None
-        if self.factor is not None and self.factor.n == A.shape[0]:
-            x, it = _pcg(A, b, x0, self.factor, self.rtol, self.max_iterations, last)
-            if x is not None:
-                self.iterations.append(it)
-                return x
+        if self.factor is not None and self.factor.n == A.shape[0] and (x := self._cg(A, b, x0)) is not None:
+            return x
         if preconditioner is not None:
             M = sp.csr_matrix(preconditioner(), dtype=np.float64)
             if M.shape != A.shape:
                 raise ValueError(f"preconditioner() must return a {A.shape} matrix, got {M.shape}")
             self.factor = factorize(M, check=False)
             self.factorizations += 1
-            x, it = _pcg(A, b, x0, self.factor, self.rtol, self.max_iterations, last)
-            if x is not None:
-                self.iterations.append(it)
+            if (x := self._cg(A, b, x0)) is not None:
                 return x
         self.factor = factorize(A, check=False)
         self.factorizations += 1
         self.iterations.append(-1)
         return _host_solve(self.factor, b)
+
+    def _cg(self, A, b, x0):
+        """Block PCG on the current factor, from ``x0`` along the last step: x, or None if not converged."""
+        last = self._last_step if self._last_step is not None and self._last_step.shape == b.shape else None
+        x, it = _pcg(A, b, x0, self.factor, self.rtol, self.max_iterations, last)
+        if x is not None:
+            self.iterations.append(it)
+        return x
 
     def reset(self) -> None:
         """Drop the current factor: the next call factorises (its ``preconditioner`` or ``A``)."""
@@ -239,9 +241,9 @@ def _pcg(A, b, x, factor, rtol, max_iterations, direction=None):
     is kept and each step minimises the A-norm error of every column over the span of all of them:
     in exact arithmetic never more steps than separate CGs, for the same cost per step (one solve
     with the factor and one product with ``A``, each on all columns at once). In registration it
-    takes about 10% fewer steps than column-wise CG (``benchmarks/registration.py``). ``direction`` (n, k): first minimise
-    the error over its span (a Galerkin step); the stopping rule stays relative to the residual at
-    the given ``x``."""
+    takes about 10% fewer steps than column-wise CG (``benchmarks/registration.py``).
+    ``direction`` (n, k): first minimise the error over its span (a Galerkin step); the stopping rule
+    stays relative to the residual at the given ``x``."""
     x = np.array(x, np.float64, order="C")
     r = np.ascontiguousarray(b - A @ x)
     norms2 = lambda u: np.einsum("ij,ij->j", u, u)
