@@ -18,6 +18,8 @@ Protocols.
   Gaussian noise. All sources of one target share the split, so the same held-out expression arrives
   from several sources: "cross-source spread" is the mean distance between those retargets (the thesis
   asks that they agree).
+  A perfect-source row (:func:`target_rig_fit`) retargets each target onto itself from its held-out
+  shapes: what it leaves is, up to the fit's regularisers, what the target's rig cannot represent.
 * (b) performances: one ``perf_kind`` performance per source (blendweights, head motion, noise),
   retargeted onto every target with models on all 20 shapes; the ground truth is the target with the
   same blendweights. "Jitter" is the mean norm of the second temporal difference of the error field
@@ -546,6 +548,37 @@ def ablate_shapes(data, cfg, sources, targets, layout) -> list[dict]:
     return rows
 
 
+def target_rig_fit(data: Data, cfg: Config, layout, targets, lam_reg_ls: float = 1e-3) -> dict:
+    """Protocol A with a perfect source: each target's own rig (its training shapes) fitted to its
+    held-out shapes directly (canonical frame, no noise, no motion) and evaluated on the target's
+    patches, i.e. the target retargeted onto itself. What is left is, up to the fit's regularisers
+    (hence the least-squares row), what the rig's patch shapes cannot represent. ``thesis``: with the thesis's weights (``ours`` with the ALM step,
+    ``ours_local`` without); ``least_squares``: per-patch least squares (λ_O = 0, a ridge of
+    ``lam_reg_ls`` for conditioning), stitched as usual. Returns {"thesis": {method: mean},
+    "least_squares": mean, "per_expression": {expression: {"thesis": mean, "least_squares": mean}}}
+    (mm, face region)."""
+    w = data.rigid_weights
+    err = {"ours": [], "ours_local": [], "least_squares": []}
+    per_expr = {}
+    for t in targets:
+        train, val = ev.leave_out_split(RIG, cfg.n_out, cfg.seed + t)
+        G = data.T[t, val]
+        tgt = target_models(data.T[t, train], layout, data.faces, skull(data, "target", t))
+        own = source_models(data.T[t, train], layout, lam_reg=cfg.lam_reg, lam_o=cfg.lam_o)
+        Y, _ = retarget_methods(own, tgt, None, G, w, ("ours", "ours_local"), cfg.max_iters)
+        plain = source_models(data.T[t, train], layout, lam_reg=lam_reg_ls, lam_o=0.0)
+        Y["least_squares"] = retarget_methods(plain, tgt, None, G, w, ("ours_local",), cfg.max_iters)[0]["ours_local"]
+        for m in err:
+            e = region_errors(Y[m], G, data.region)
+            err[m].append(e)
+            for i, ek in zip(val, e):
+                per_expr.setdefault(sf.EXPRESSIONS[i], {k: [] for k in err})[m].append(float(ek.mean()))
+    mean = {m: float(np.concatenate(v).mean()) for m, v in err.items()}
+    return {"thesis": {"ours": mean["ours"], "ours_local": mean["ours_local"]}, "least_squares": mean["least_squares"],
+            "per_expression": {k: {"thesis": float(np.mean(v["ours_local"])), "least_squares": float(np.mean(v["least_squares"]))}
+                               for k, v in sorted(per_expr.items(), key=lambda kv: sf.INDEX[kv[0]])}}
+
+
 def local_vs_global(data, cfg, sources, layout) -> list[dict]:
     """Reconstruct each held-out source shape (the first target's split) with ``K`` shapes chosen from the
     other 19 (neutral included): the local patch model (fit + blend) vs the global rig (fit), each moved
@@ -655,6 +688,22 @@ def _f(x, spec=".3f"):
     return "–" if x is None or (isinstance(x, float) and not np.isfinite(x)) else format(x, spec)
 
 
+def _target_rig_lines(a: dict, r: dict) -> list[str]:
+    """Protocol A with a perfect source (:func:`target_rig_fit`), beside the figure."""
+    f = a.get("target_rig_fit")
+    if not f:
+        return []
+    goal = ISSUE_RATIO * r["best"]
+    worst = max(f["per_expression"], key=lambda k: f["per_expression"][k]["thesis"])
+    return [f"A perfect source (each target retargeted onto itself from its held-out shapes, no noise or motion) "
+            f"leaves {f['thesis']['ours_local']:.3f} mm with the thesis's weights ({f['thesis']['ours']:.3f} mm "
+            f"with the ALM step; {f['least_squares']:.3f} mm as plain per-patch least squares; worst held-out "
+            f"expression {worst}, {f['per_expression'][worst]['thesis']:.3f} mm), against {goal:.3f} mm = "
+            f"{ISSUE_RATIO} x {r['best_baseline']} needed: "
+            + ("out of reach of the rig's patch shapes, not of the transfer." if f["thesis"]["ours"] > goal
+               else "within the rig's reach.")]
+
+
 def tables(res: dict) -> str:
     """The Markdown report of a :func:`run` result."""
     c, a, b = res["config"], res["leave_out"], res.get("performances")
@@ -679,6 +728,7 @@ def tables(res: dict) -> str:
           f"Ours on 4 training shapes (first pair, same noise and motion): mean {a['training']['ours']:.3f} mm, "
           f"local only {a['training']['ours_local']:.3f} mm, target neutral {a['training']['neutral']:.3f} mm "
           f"(thesis weights λ_Reg = {c['lam_reg']:g}, λ_O = {c['lam_o']:g}).",
+          *_target_rig_lines(a, r),
           "Wall seconds per frame (including each pair's jit compilation of the patch fit and deformation "
           "transfer, whose factors are static jit data): "
           + ", ".join(f"{m} {a['seconds_per_frame'][m]:.3f}" for m in METHODS) + "."]
@@ -789,6 +839,7 @@ def run(cfg: Config, out: Path | None = None, performances: bool = True) -> dict
                  "held_out": {str(t): [sf.EXPRESSIONS[i] for i in v] for t, v in lo["val"].items()},
                  "per_expression": lo["per_expression"],
                  "training": training, "training_shapes": [sf.EXPRESSIONS[i] for i in tr],
+                 "target_rig_fit": target_rig_fit(data, cfg, layout, targets),
                  "seconds_per_frame": lo["seconds_per_frame"]}
     res = {"config": {**asdict(cfg), "vertices": V, "patches_actual": layout.n_patches,
                       "mean_patch_size": float(layout.sizes.mean()),

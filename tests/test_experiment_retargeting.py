@@ -141,3 +141,17 @@ def test_training_shape_is_exact_without_regularisers(tiny):
     err = {m: ex.region_errors(Y[m], data.T[0, shapes], data.region).mean() for m in Y}
     assert err["ours_local"] < 0.05 and err["ours"] < 0.1, err   # the ALM adds its own fit residual
     assert err["ours_local"] < 0.2 * err["delta"], err
+
+
+def test_target_rig_fit_is_a_best_case(tiny):
+    """The target retargeted onto itself from its held-out shapes (a perfect source: no noise, no
+    motion, no source/target mismatch) does better than the actual retargets from other sources, and
+    its rig explains most of the held-out motion (far below doing nothing)."""
+    out, res, _, _ = tiny
+    lo = res["leave_out"]
+    f = lo["target_rig_fit"]
+    assert set(f["per_expression"]) == set(lo["per_expression"])
+    assert f["thesis"]["ours_local"] < lo["summary"]["ours_local"]["mean"]
+    assert f["thesis"]["ours"] < lo["summary"]["ours"]["mean"]
+    assert 0 < f["least_squares"] < 0.8 * lo["summary"][ex.REFERENCE]["mean"]
+    assert f"{f['least_squares']:.3f} mm as plain per-patch least squares" in (out / "results.md").read_text()
