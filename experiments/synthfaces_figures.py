@@ -116,6 +116,19 @@ def identity_specificity(n_identities: int) -> dict:
             "min": float(min(per_expr.values())), "min_expression": min(per_expr, key=per_expr.get)}
 
 
+def expression_magnitudes(n_identities: int) -> dict:
+    """How far each one-hot expression moves the face (mm): per expression, the mean displacement over
+    the face region and the largest over all vertices, averaged over identities; the scale against
+    which the nonlinearity residual should be read."""
+    top = sf.topology.grid_for("5k")
+    ids = sf.sample_identities(jax.random.PRNGKey(1), n_identities)
+    shapes = np.asarray(sf.faces_for(ids, top.uv, jnp.eye(sf.N_EXPRESSIONS)))
+    d = np.linalg.norm(shapes[:, 1:] - shapes[:, :1], axis=-1)                # (I, 23, V)
+    face = face_region(top.uv)
+    return {name: {"face_mean_mm": float(d[:, e][:, face].mean()), "max_mm": float(d[:, e].max(-1).mean())}
+            for e, name in enumerate(sf.EXPRESSIONS[1:])}
+
+
 def topology_independence() -> dict:
     """Max distance (mm) between the same faces on the 5k grid and on an irregular topology that
     shares every 5th grid UV point."""
@@ -139,7 +152,8 @@ def main(argv=None) -> dict:
            "nonlinearity": nonlinearity(p["n_nonlin"], p["n_combos"]),
            "nonlinearity_dense": nonlinearity(p["n_nonlin"], p["n_combos"], dense=True),
            "identity_specificity": identity_specificity(p["n_specific"]),
-           "topology_independence": topology_independence()}
+           "topology_independence": topology_independence(),
+           "expression_magnitudes": expression_magnitudes(p["n_nonlin"])}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(res, indent=1))
@@ -159,7 +173,10 @@ def main(argv=None) -> dict:
         f"| generator re-evaluated on another topology | exact | {n['self_reproduction_max_mm']:.2e} mm |",
         f"| identity specificity (relative RMS), mean over expressions | >= 20% | {100 * i['mean']:.1f}% "
         f"(lowest: {i['min_expression']} {100 * i['min']:.1f}%) |",
-        f"| grid vs irregular at shared UV | <= 1e-4 mm | {t['max_mm']:.2e} mm |"])
+        f"| grid vs irregular at shared UV | <= 1e-4 mm | {t['max_mm']:.2e} mm |", "",
+        "How far each one-hot expression moves the face (mean over identities):", "",
+        "| expression | mean over the face region (mm) | largest vertex (mm) |", "|---|---|---|"]
+        + [f"| {k} | {v['face_mean_mm']:.2f} | {v['max_mm']:.1f} |" for k, v in res["expression_magnitudes"].items()])
     (out / "results.md").write_text(table + "\n")
     print(table)
     return res

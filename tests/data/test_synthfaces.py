@@ -68,6 +68,17 @@ def test_linear_blendshapes_cannot_reproduce_combinations():
     assert res["avg_mean_mm"] > 100 * res["self_reproduction_max_mm"]
 
 
+def test_expression_magnitudes_are_anatomically_plausible():
+    """The scale the nonlinearity residual is read against: a full jaw opening drops the chin by a few
+    centimetres and moves the face most; eyelids travel about an eye opening (~10 mm)."""
+    res = figs.expression_magnitudes(2)
+    assert set(res) == set(sf.EXPRESSIONS[1:])
+    assert max(res, key=lambda k: res[k]["face_mean_mm"]) == "jaw_open"
+    assert 20.0 < res["jaw_open"]["max_mm"] < 45.0
+    assert 7.0 < res["eyes_closed_left"]["max_mm"] < 16.0 and 7.0 < res["eyes_closed_right"]["max_mm"] < 16.0
+    assert all(0 < v["face_mean_mm"] < v["max_mm"] for v in res.values())
+
+
 def test_identity_specificity_every_expression():
     res = figs.identity_specificity(8)
     assert res["mean"] >= 0.2
