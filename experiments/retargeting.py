@@ -552,11 +552,12 @@ def target_rig_fit(data: Data, cfg: Config, layout, targets, lam_reg_ls: float =
     """Protocol A with a perfect source: each target's own rig (its training shapes) fitted to its
     held-out shapes directly (canonical frame, no noise, no motion) and evaluated on the target's
     patches, i.e. the target retargeted onto itself. What is left is, up to the fit's regularisers
-    (hence the least-squares row), what the rig's patch shapes cannot represent. ``thesis``: with the thesis's weights (``ours`` with the ALM step,
-    ``ours_local`` without); ``least_squares``: per-patch least squares (λ_O = 0, a ridge of
-    ``lam_reg_ls`` for conditioning), stitched as usual. Returns {"thesis": {method: mean},
-    "least_squares": mean, "per_expression": {expression: {"thesis": mean, "least_squares": mean}}}
-    (mm, face region)."""
+    (hence the least-squares row), what the rig's patch shapes cannot represent.
+
+    ``thesis``: with the thesis's weights (``ours`` with the ALM step, ``ours_local`` without);
+    ``least_squares``: per-patch least squares (λ_O = 0, a ridge of ``lam_reg_ls`` for conditioning),
+    stitched as usual. Returns {"thesis": {method: mean}, "least_squares": mean, "per_expression":
+    {expression: {"thesis": mean, "least_squares": mean}}} (mm, face region)."""
     w = data.rigid_weights
     err = {"ours": [], "ours_local": [], "least_squares": []}
     per_expr = {}
@@ -567,16 +568,18 @@ def target_rig_fit(data: Data, cfg: Config, layout, targets, lam_reg_ls: float =
         own = source_models(data.T[t, train], layout, lam_reg=cfg.lam_reg, lam_o=cfg.lam_o)
         Y, _ = retarget_methods(own, tgt, None, G, w, ("ours", "ours_local"), cfg.max_iters)
         plain = source_models(data.T[t, train], layout, lam_reg=lam_reg_ls, lam_o=0.0)
-        Y["least_squares"] = retarget_methods(plain, tgt, None, G, w, ("ours_local",), cfg.max_iters)[0]["ours_local"]
+        Y["least_squares"] = retarget_methods(plain, tgt, None, G, w, ("ours_local",),
+                                              cfg.max_iters)[0]["ours_local"]
         for m in err:
             e = region_errors(Y[m], G, data.region)
             err[m].append(e)
             for i, ek in zip(val, e):
                 per_expr.setdefault(sf.EXPRESSIONS[i], {k: [] for k in err})[m].append(float(ek.mean()))
     mean = {m: float(np.concatenate(v).mean()) for m, v in err.items()}
-    return {"thesis": {"ours": mean["ours"], "ours_local": mean["ours_local"]}, "least_squares": mean["least_squares"],
-            "per_expression": {k: {"thesis": float(np.mean(v["ours_local"])), "least_squares": float(np.mean(v["least_squares"]))}
-                               for k, v in sorted(per_expr.items(), key=lambda kv: sf.INDEX[kv[0]])}}
+    per_expr = {k: {"thesis": float(np.mean(v["ours_local"])), "least_squares": float(np.mean(v["least_squares"]))}
+                for k, v in sorted(per_expr.items(), key=lambda kv: sf.INDEX[kv[0]])}
+    return {"thesis": {"ours": mean["ours"], "ours_local": mean["ours_local"]},
+            "least_squares": mean["least_squares"], "per_expression": per_expr}
 
 
 def local_vs_global(data, cfg, sources, layout) -> list[dict]:
@@ -700,8 +703,8 @@ def _target_rig_lines(a: dict, r: dict) -> list[str]:
             f"with the ALM step; {f['least_squares']:.3f} mm as plain per-patch least squares; worst held-out "
             f"expression {worst}, {f['per_expression'][worst]['thesis']:.3f} mm), against {goal:.3f} mm = "
             f"{ISSUE_RATIO} x {r['best_baseline']} needed: "
-            + ("out of reach of the rig's patch shapes, not of the transfer." if f["thesis"]["ours"] > goal
-               else "within the rig's reach.")]
+            + ("out of reach of the rig's patch shapes, not of the transfer."
+               if min(f["least_squares"], *f["thesis"].values()) > goal else "within the rig's reach.")]
 
 
 def tables(res: dict) -> str:

@@ -84,8 +84,8 @@ def run(cfg: E.Config, *, progress: bool = True) -> dict:
                               seed=cfg.seed)
     err = lambda pred_off: float(np.linalg.norm(pred_off - val_off, axis=-1).mean())   # noqa: E731
     q = jnp.broadcast_to(data.canonical, (cfg.batch,) + data.canonical.shape)
-    out = {"code": mcfg.code, "steps": cfg.steps, "lr": cfg.lr, "batch": cfg.batch, "decoder_points": cfg.decoder_points,
-           "n_val_shapes": len(val), "mean_shape_mm": err(np.zeros_like(val_off)),
+    out = {"code": mcfg.code, "steps": cfg.steps, "lr": cfg.lr, "batch": cfg.batch,
+           "decoder_points": cfg.decoder_points, "n_val_shapes": len(val), "mean_shape_mm": err(np.zeros_like(val_off)),
            "pca_reconstruction_mm": err(np.asarray(pca.reconstruct(model, val_off)))}
 
     # the whole autoencoder, as in experiments.shape_transformer
