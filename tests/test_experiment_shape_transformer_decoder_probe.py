@@ -1,4 +1,7 @@
-"""experiments/shape_transformer_decoder_probe.py on the tiny preset (a 12-identity database, 12 steps)."""
+"""experiments/shape_transformer_decoder_probe.py on the tiny preset (a 12-identity database, 12 steps).
+
+Slow (about 1 min on 2 cores, nearly all compilation of two models): run by `make test-slow`, like the
+main Shape Transformer experiment's test; the default suite covers the model and the training loop."""
 
 import json
 
@@ -6,6 +9,8 @@ import numpy as np
 import pytest
 
 from experiments import shape_transformer_decoder_probe as probe
+
+pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
