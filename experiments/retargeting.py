@@ -376,6 +376,7 @@ def run_leave_out(data: Data, cfg: Config, layout, sources, targets, methods=MET
     source ALMs (ALM-coefficient transfer). Returns ``errors`` {method: pooled (n, V_region)},
     ``summary``, ``pairs`` (per-pair means), ``spread`` {method: cross-source spread}, ``outputs``
     {(s, t): {method: (n_out, V, 3)}, "gt": ..., "X": ...}, ``val`` {t: held-out indices},
+    ``target_models`` {t: TargetModels on the whole training split} (when some pair used it),
     ``per_expression`` {expression: {"pairs": n, method: mean over those pairs}} and ``seconds_per_frame``
     (wall time including the per-pair jit compilation of the patch fit and deformation transfer)."""
     lam_o = cfg.lam_o if lam_o is None else lam_o
@@ -383,6 +384,7 @@ def run_leave_out(data: Data, cfg: Config, layout, sources, targets, methods=MET
     errors = {m: [] for m in methods}
     spread_parts = {m: [] for m in methods}
     pairs, outputs, vals, secs, per_expr = [], {}, {}, {m: 0.0 for m in methods}, {}
+    target_split_models = {}
     n_frames = 0
     skulls_t = {t: skull(data, "target", t) for t in targets}
     skulls_s = {s: skull(data, "source", s) for s in sources} if source_alm else {}
@@ -423,11 +425,13 @@ def run_leave_out(data: Data, cfg: Config, layout, sources, targets, methods=MET
             bar.update()
         for m in methods:
             spread_parts[m].append(cross_source_spread(per_target[m], data.region))
+        if tuple(train.tolist()) in tgt_cache:
+            target_split_models[t] = tgt_cache[tuple(train.tolist())]
     bar.close()
     errors = {m: np.concatenate(v) for m, v in errors.items()}
     spread = {m: (None if any(x is None for x in v) else float(np.mean(v))) for m, v in spread_parts.items()}
     return {"errors": errors, "summary": {m: summarise(e, data) for m, e in errors.items()}, "pairs": pairs,
-            "spread": spread, "outputs": outputs, "val": vals,
+            "spread": spread, "outputs": outputs, "val": vals, "target_models": target_split_models,
             "per_expression": {k: {"pairs": len(v[methods[0]]), **{m: float(np.mean(x)) for m, x in v.items()}}
                                for k, v in sorted(per_expr.items(), key=lambda kv: sf.INDEX[kv[0]])},
             "seconds_per_frame": {m: v / max(n_frames, 1) for m, v in secs.items()}}
@@ -548,7 +552,8 @@ def ablate_shapes(data, cfg, sources, targets, layout) -> list[dict]:
     return rows
 
 
-def target_rig_fit(data: Data, cfg: Config, layout, targets, lam_reg_ls: float = 1e-3) -> dict:
+def target_rig_fit(data: Data, cfg: Config, layout, targets, lam_reg_ls: float = 1e-3,
+                   target_split_models: dict | None = None) -> dict:
     """Protocol A with a perfect source: each target's own rig (its training shapes) fitted to its
     held-out shapes directly (canonical frame, no noise, no motion) and evaluated on the target's
     patches, i.e. the target retargeted onto itself. What is left is, up to the fit's regularisers
@@ -556,15 +561,19 @@ def target_rig_fit(data: Data, cfg: Config, layout, targets, lam_reg_ls: float =
 
     ``thesis``: with the thesis's weights (``ours`` with the ALM step, ``ours_local`` without);
     ``least_squares``: per-patch least squares (λ_O = 0, a ridge of ``lam_reg_ls`` for conditioning),
-    stitched as usual. Returns {"thesis": {method: mean}, "least_squares": mean, "per_expression":
-    {expression: {"thesis": mean, "least_squares": mean}}} (mm, face region)."""
+    stitched as usual. ``target_split_models`` {t: TargetModels of the split's training shapes} (from
+    :func:`run_leave_out`) are reused instead of built again. Returns {"thesis": {method: mean},
+    "least_squares": mean, "per_expression": {expression: {"thesis": mean, "least_squares": mean}}}
+    (mm, face region)."""
     w = data.rigid_weights
     err = {"ours": [], "ours_local": [], "least_squares": []}
     per_expr = {}
     for t in targets:
         train, val = ev.leave_out_split(RIG, cfg.n_out, cfg.seed + t)
         G = data.T[t, val]
-        tgt = target_models(data.T[t, train], layout, data.faces, skull(data, "target", t))
+        tgt = (target_split_models or {}).get(t)
+        if tgt is None:
+            tgt = target_models(data.T[t, train], layout, data.faces, skull(data, "target", t))
         own = source_models(data.T[t, train], layout, lam_reg=cfg.lam_reg, lam_o=cfg.lam_o)
         Y, _ = retarget_methods(own, tgt, None, G, w, ("ours", "ours_local"), cfg.max_iters)
         plain = source_models(data.T[t, train], layout, lam_reg=lam_reg_ls, lam_o=0.0)
@@ -842,7 +851,8 @@ def run(cfg: Config, out: Path | None = None, performances: bool = True) -> dict
                  "held_out": {str(t): [sf.EXPRESSIONS[i] for i in v] for t, v in lo["val"].items()},
                  "per_expression": lo["per_expression"],
                  "training": training, "training_shapes": [sf.EXPRESSIONS[i] for i in tr],
-                 "target_rig_fit": target_rig_fit(data, cfg, layout, targets),
+                 "target_rig_fit": target_rig_fit(data, cfg, layout, targets,
+                                                  target_split_models=lo["target_models"]),
                  "seconds_per_frame": lo["seconds_per_frame"]}
     res = {"config": {**asdict(cfg), "vertices": V, "patches_actual": layout.n_patches,
                       "mean_patch_size": float(layout.sizes.mean()),
