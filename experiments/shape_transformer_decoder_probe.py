@@ -44,7 +44,8 @@ PRESETS = {"tiny": dict(E.PRESETS["tiny"], steps=12), "default": dict(steps=600)
 def _decoder_loss(mcfg: st.Config):
     def loss_fn(params, batch, key):
         pred = st.decode(params, mcfg, batch["z"], batch["queries"], bn="batch")
-        return jnp.mean(jnp.square((pred - batch["targets"]) / params["norm"]["offset_scale"])), {}
+        scale = jax.lax.stop_gradient(params["norm"]["offset_scale"])   # the normaliser is never trained
+        return jnp.mean(jnp.square((pred - batch["targets"]) / scale)), {}
     return loss_fn
 
 
