@@ -127,7 +127,8 @@ def run(out_dir: str | Path = "out/demo", *, n_identities: int = 8, steps: int =
     t0 = time.perf_counter()
     cfg = sfdb.DatabaseConfig(n_identities=n_identities, n_validation=1, n_performance_subjects=2,
                               n_sequences=3, frames=(90, 150))
-    db = sfdb.load_database(sfdb.build_database(cfg, out / "synthfacedb"))
+    # overwrite: the folder is the demo's own, rebuilt when --identities changes
+    db = sfdb.load_database(sfdb.build_database(cfg, out / "synthfacedb", overwrite=True))
     t_db = time.perf_counter() - t0
     sheet = contact_sheet(db, out / "contact_sheet.png", identities=range(min(8, n_identities)))
     strip = performance_strip(db, out / "performance_strip.png")

@@ -9,10 +9,13 @@ On-disk layout. One checkpoint is one directory::
                             sha256 and byte size of tensors.safetensors, shape/dtype of every key
 
 The directory is built under a hidden temporary name in the same parent, each file fsynced, then
-renamed onto its final name with ``os.replace`` and the parent fsynced, so a reader sees either
-the whole checkpoint or none of it. A killed writer leaves only a hidden ``.step_*.tmp-*`` folder,
-which every listing here ignores. A run directory holds ``step_XXXXXXXX`` checkpoints; see
-``save_step``, ``list_checkpoints`` and ``latest_checkpoint``.
+published with :func:`facejax.atomic.publish_dir`: a free name is renamed onto, an existing
+checkpoint is swapped out atomically, so the path holds the old checkpoint or the new one at every
+instant, also when the writer is killed. Leftovers of killed writers (hidden ``.step_*.tmp-*``
+folders) are deleted by the next save, load or listing of that path. A save never replaces what
+is not a checkpoint (a file, or a folder holding anything else): it raises ``CheckpointError``.
+Every load checks the sha256 of the tensors unless told ``verify=False``. A run directory holds
+``step_XXXXXXXX`` checkpoints; see ``save_step``, ``list_checkpoints`` and ``latest_checkpoint``.
 
 Trees are stored as flat leaves, independent of their treedef: optax states (NamedTuples, tuples)
 are restored exactly by passing a template tree (e.g. ``optimizer.init(params)``, or
@@ -26,11 +29,10 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import os
 import re
 import shutil
-import tempfile
-import uuid
 import warnings
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -40,6 +42,8 @@ import jax.numpy as jnp
 import ml_dtypes
 import numpy as np
 import safetensors.numpy
+
+from facejax import atomic
 
 __all__ = [
     "jsonable",
@@ -53,10 +57,13 @@ FORMAT_VERSION = 1
 TENSORS_FILE = "tensors.safetensors"
 META_FILE = "meta.json"
 _STEP_DIR = re.compile(r"^step_(\d+)$")
+_LEFTOVER_STEP = re.compile(r"^\.(step_\d+)\.(?:tmp|old)-")
 _TREES = ("params", "opt_state", "ema_params")
 # safetensors' numpy reader cannot decode these; they travel as raw bits of the same width.
 _BITS_ONLY = {"bfloat16": np.uint16, "float8_e4m3fn": np.uint8, "float8_e5m2": np.uint8}
 _MISSING = "<missing>"
+_PLAIN_NAME = re.compile(r"[A-Za-z0-9_.-]+")
+PARAMS_FORMAT = "facejax-params"
 
 
 class CheckpointError(ValueError):
@@ -244,62 +251,49 @@ def _key_from_json(d):
 # ----------------------------------------------------------------------------- atomic files
 
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+def _checkpoint_like(path: Path) -> bool:
+    """Whether the existing ``path`` may be replaced by a save: an empty folder, or one holding
+    nothing but a checkpoint's two files with metadata of this format (even a corrupt one)."""
+    if path.is_symlink() or not path.is_dir():
+        return False
+    names = set(os.listdir(path))
+    if not names:
+        return True
+    if not names <= {TENSORS_FILE, META_FILE} or META_FILE not in names:
+        return False
+    head = (path / META_FILE).read_bytes()[:4096]
+    return f'"format": "{FORMAT}"'.encode() in head
 
 
-def _write_synced(path: Path, data: bytes) -> None:
-    with open(path, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-
-
-def _atomic_write_file(path: Path, data: bytes) -> None:
-    """Temp file in the same directory, fsync, os.replace onto ``path``, fsync the directory."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.tmp-", dir=path.parent)
-    os.close(fd)
-    try:
-        _write_synced(Path(tmp), data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
-
-
-def _atomic_write_dir(final: Path, files: dict[str, bytes]) -> None:
-    """Build ``final`` under a hidden temporary name, then rename it into place (see module doc)."""
-    parent = final.parent
-    parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.tmp-", dir=parent))
-    old = None
+def _write_checkpoint_dir(final: Path, files: dict[str, bytes]) -> None:
+    """Build ``final`` under a hidden temporary sibling, then publish it (see :mod:`facejax.atomic`)."""
+    final.parent.mkdir(parents=True, exist_ok=True)
+    atomic.recover(final)
+    if final.exists() or final.is_symlink():
+        if not _checkpoint_like(final):
+            what = "a file" if final.is_file() else "a folder that is not a facejax checkpoint"
+            raise CheckpointError(f"{final} exists and is {what}; refusing to replace it "
+                                  "(save to a new path, or move it away yourself)")
+    tmp = atomic.temp_sibling(final)
+    tmp.mkdir()
     try:
         for name, data in files.items():
-            _write_synced(tmp / name, data)
-        _fsync_dir(tmp)
-        if final.exists():
-            # os.replace cannot rename onto a non-empty directory: move the old one aside first.
-            old = parent / f".{final.name}.old-{uuid.uuid4().hex[:8]}"
-            os.replace(final, old)
-        try:
-            os.replace(tmp, final)
-        except BaseException:
-            if old is not None:
-                os.replace(old, final)
-                old = None
-            raise
-        _fsync_dir(parent)
+            with open(tmp / name, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+        atomic.publish_dir(tmp, final)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
+
+
+def _recover_quietly(path: Path) -> None:
+    """Readers repair a crashed writer's leftovers when they can; a read-only folder is fine."""
+    try:
+        atomic.recover(path)
+    except OSError:
+        pass
 
 
 def _encode(flat: dict[str, np.ndarray]) -> tuple[bytes, dict]:
@@ -359,29 +353,79 @@ def save_checkpoint(path, *, params, opt_state=None, step: int = 0, config=None,
         meta_bytes = json.dumps(meta, indent=1).encode()
     except TypeError as e:
         raise ValueError(f"metadata is not JSON-serialisable: {e}") from None
-    _atomic_write_dir(path, {TENSORS_FILE: blob, META_FILE: meta_bytes})
+    _write_checkpoint_dir(path, {TENSORS_FILE: blob, META_FILE: meta_bytes})
     return path
 
 
 def read_metadata(path) -> dict:
-    """The checkpoint's metadata (meta.json), format-checked; tensors are not read."""
+    """The checkpoint's metadata (meta.json), format- and structure-checked; tensors are not read."""
     path = Path(path)
+    _recover_quietly(path)
     meta_path = path / META_FILE
     if not meta_path.is_file():
-        raise CheckpointError(f"{path}: not a checkpoint ({META_FILE} is missing)")
+        hint = " (a file, not a checkpoint folder)" if path.is_file() else ""
+        raise CheckpointError(f"{path}: not a checkpoint ({META_FILE} is missing){hint}")
     try:
         meta = json.loads(meta_path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise CheckpointError(f"{meta_path}: corrupt metadata ({e})") from None
+    if not isinstance(meta, dict):
+        raise CheckpointError(f"{meta_path}: expected a JSON object, found {type(meta).__name__}")
     if meta.get("format") != FORMAT:
         raise CheckpointError(f"{meta_path}: format is {meta.get('format')!r}, expected {FORMAT!r}")
-    if not isinstance(meta.get("version"), int) or meta["version"] > FORMAT_VERSION:
+    if not _is_int(meta.get("version")) or meta["version"] > FORMAT_VERSION:
         raise CheckpointError(f"{meta_path}: format version {meta.get('version')!r} is newer than "
                               f"this reader ({FORMAT_VERSION})")
+    _check_meta(meta, meta_path)
     return meta
 
 
-def _read_tensors(path: Path, meta: dict) -> bytes:
+def _is_int(x) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _check_meta(meta: dict, where: Path) -> None:
+    """Every field ``load_checkpoint`` reads has the type and form ``save_checkpoint`` writes."""
+    def bad(field, expected, found):
+        raise CheckpointError(f"{where}: field {field!r} must be {expected}, found {found!r}"[:400])
+
+    if not _is_int(meta.get("step")) or meta["step"] < 0:
+        bad("step", "a non-negative integer", meta.get("step"))
+    for field in ("config", "metadata"):
+        v = meta.get(field, _MISSING)
+        if not (isinstance(v, dict) or (field == "config" and v is None)):
+            bad(field, "an object" + (" or null" if field == "config" else ""), v)
+    key = meta.get("key", _MISSING)
+    if key is not None:
+        if not (isinstance(key, dict) and isinstance(key.get("shape"), list)
+                and all(_is_int(d) and d >= 0 for d in key["shape"]) and isinstance(key.get("data"), list)
+                and all(_is_int(d) and 0 <= d < 2 ** 32 for d in key["data"])
+                and len(key["data"]) == math.prod(key["shape"])
+                and (key.get("impl") is None or isinstance(key.get("impl"), str))):
+            bad("key", "null or {impl, shape, data} with uint32 data of that shape", key)
+    trees = meta.get("trees")
+    if not (isinstance(trees, list) and all(t in _TREES for t in trees) and len(set(trees)) == len(trees)):
+        bad("trees", f"a list of distinct names from {list(_TREES)}", trees)
+    t = meta.get("tensors")
+    if not (isinstance(t, dict) and isinstance(t.get("file"), str) and _PLAIN_NAME.fullmatch(t["file"])
+            and isinstance(t.get("sha256"), str) and re.fullmatch(r"[0-9a-f]{64}", t["sha256"])
+            and _is_int(t.get("bytes")) and t["bytes"] >= 0):
+        bad("tensors", "{file: a plain file name, sha256: 64 hex digits, bytes: an integer >= 0}", t)
+    entries = meta.get("entries")
+    if not isinstance(entries, dict):
+        bad("entries", "an object mapping tensor keys to {shape, dtype, kinds}", entries)
+    for k, e in entries.items():
+        segs = k.split("/")
+        if segs[0] not in trees:
+            bad(f"entries.{k}", f"a key under one of the stored trees {trees}", k)
+        if not (isinstance(e, dict) and isinstance(e.get("shape"), list)
+                and all(_is_int(d) and d >= 0 for d in e["shape"]) and isinstance(e.get("dtype"), str)
+                and isinstance(e.get("kinds"), str) and len(e["kinds"]) == len(segs) - 1
+                and set(e["kinds"]) <= set("dsa")):
+            bad(f"entries.{k}", "{shape: [ints], dtype: a name, kinds: one of d/s/a per key segment}", e)
+
+
+def _read_tensors(path: Path, meta: dict, verify: bool = True) -> bytes:
     tpath = path / meta["tensors"]["file"]
     if not tpath.is_file():
         raise CheckpointError(f"{tpath}: tensor file is missing")
@@ -389,9 +433,10 @@ def _read_tensors(path: Path, meta: dict) -> bytes:
     want = meta["tensors"]["bytes"]
     if len(blob) != want:
         raise CheckpointError(f"{tpath}: truncated or padded: expected {want} bytes, found {len(blob)}")
-    digest = hashlib.sha256(blob).hexdigest()
-    if digest != meta["tensors"]["sha256"]:
-        raise CheckpointError(f"{tpath}: corrupt: sha256 is {digest}, metadata says {meta['tensors']['sha256']}")
+    if verify:
+        digest = hashlib.sha256(blob).hexdigest()
+        if digest != meta["tensors"]["sha256"]:
+            raise CheckpointError(f"{tpath}: corrupt: sha256 is {digest}, metadata says {meta['tensors']['sha256']}")
     return blob
 
 
@@ -404,12 +449,13 @@ def verify_checkpoint(path) -> dict:
 
 
 def load_checkpoint(path, *, params_template=None, opt_state_template=None, config=None,
-                    ema_params_template=None) -> Checkpoint:
+                    ema_params_template=None, verify: bool = True) -> Checkpoint:
     """Load a checkpoint written by ``save_checkpoint``.
 
     Templates (pytrees of arrays or ``jax.ShapeDtypeStruct``) fix the structure, and every key must
     match in shape and dtype with nothing extra; without one, dicts/lists are rebuilt. The EMA tree
     defaults to ``params_template``. When ``config`` is given it must equal the stored config.
+    ``verify=False`` skips the sha256 of the tensor file (its size is always checked).
     Raises ``CheckpointError`` naming the file and the first problem.
     """
     path = Path(path)
@@ -420,7 +466,7 @@ def load_checkpoint(path, *, params_template=None, opt_state_template=None, conf
             field, given, stored = diff
             raise CheckpointError(f"{path}: config field {field!r} differs: checkpoint has {stored!r}, "
                                   f"caller has {given!r}")
-    tensors = _decode(_read_tensors(path, meta), meta["entries"], path / meta["tensors"]["file"])
+    tensors = _decode(_read_tensors(path, meta, verify), meta["entries"], path / meta["tensors"]["file"])
     if ema_params_template is None:
         ema_params_template = params_template
     trees = {}
@@ -436,27 +482,65 @@ def load_checkpoint(path, *, params_template=None, opt_state_template=None, conf
                       metadata=meta["metadata"], ema_params=trees["ema_params"])
 
 
+def _digest(flat: dict[str, np.ndarray]) -> str:
+    """sha256 over the keys, dtypes, shapes and bytes of a flat tree, independent of file layout."""
+    h = hashlib.sha256()
+    for k in sorted(flat):
+        a = np.ascontiguousarray(flat[k])
+        h.update(f"{k}\0{a.dtype.str}\0{a.shape}\0".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _safetensors_header(blob: bytes) -> dict | None:
+    """The JSON header of a safetensors blob, or None when it is not one."""
+    if len(blob) < 8:
+        return None
+    n = int.from_bytes(blob[:8], "little")
+    try:
+        header = json.loads(blob[8:8 + n]) if 8 + n <= len(blob) else None
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return None
+    return header if isinstance(header, dict) else None
+
+
 def save_params(path, params) -> Path:
-    """Write params alone as one safetensors file (keys ``a/b/0/c``, no prefix), atomically."""
+    """Write params alone as one safetensors file (keys ``a/b/0/c``, no prefix), atomically, with a
+    sha256 of the arrays in its metadata. Refuses to replace anything but a safetensors file."""
     path = Path(path)
+    if path.is_dir() or (path.exists() and _safetensors_header(path.read_bytes()) is None):
+        raise CheckpointError(f"{path} exists and is not a safetensors file; refusing to replace it")
     flat = {k.split("/", 1)[1]: v for k, v in flatten_tree(params, "p").items()}
-    blob, entries = _encode(flat)
-    if any(e["dtype"] in _BITS_ONLY for e in entries.values()):
+    if any(a.dtype.name in _BITS_ONLY for a in flat.values()):
         raise ValueError("save_params stores plain safetensors; use save_checkpoint for bfloat16/float8")
-    _atomic_write_file(path, blob)
+    blob = safetensors.numpy.save(flat, metadata={"format": PARAMS_FORMAT, "sha256": _digest(flat)})
+    atomic.recover(path)
+    atomic.write_file(path, blob)
     return path
 
 
-def load_params(path, template=None):
+def load_params(path, template=None, *, verify: bool = True):
     """Read a params-only safetensors file: nested dicts (all-digit keys -> lists) without a
-    template, or the template's structure with every key, shape and dtype checked."""
+    template, or the template's structure with every key, shape and dtype checked. Files written
+    by :func:`save_params` carry a sha256 of their arrays, checked unless ``verify=False``; other
+    safetensors files have none to check."""
     path = Path(path)
     try:
-        raw = safetensors.numpy.load(path.read_bytes())
+        blob = path.read_bytes()
     except FileNotFoundError:
         raise CheckpointError(f"{path}: file is missing") from None
+    except IsADirectoryError:
+        raise CheckpointError(f"{path}: is a folder, expected a safetensors file") from None
+    try:
+        raw = safetensors.numpy.load(blob)
     except Exception as e:
         raise CheckpointError(f"{path}: cannot parse safetensors data (truncated or corrupt?): {e}") from None
+    meta = (_safetensors_header(blob) or {}).get("__metadata__") or {}
+    if verify and isinstance(meta, dict) and meta.get("format") == PARAMS_FORMAT:
+        digest = _digest(raw)
+        if digest != meta.get("sha256"):
+            raise CheckpointError(f"{path}: corrupt: sha256 of the arrays is {digest}, the file says "
+                                  f"{meta.get('sha256')!r}")
     tensors = {f"params/{k}": v for k, v in raw.items()}
     entries = {k: {"kinds": "".join("s" if s.isdigit() else "d" for s in k.split("/")[1:])} for k in tensors}
     return _restore("params", tensors, entries, template, path)
@@ -471,10 +555,13 @@ def checkpoint_path(run_dir, step: int) -> Path:
 
 
 def list_checkpoints(run_dir) -> list[tuple[int, Path]]:
-    """Complete checkpoints in ``run_dir`` (those with metadata), oldest first; hidden temps ignored."""
+    """Complete checkpoints in ``run_dir`` (those with metadata), oldest first; hidden temps ignored.
+    Leftovers of crashed saves are repaired first (:func:`facejax.atomic.recover`)."""
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         return []
+    for name in {m.group(1) for p in run_dir.iterdir() if (m := _LEFTOVER_STEP.match(p.name))}:
+        _recover_quietly(run_dir / name)
     found = []
     for p in run_dir.iterdir():
         m = _STEP_DIR.match(p.name)
@@ -509,8 +596,9 @@ def save_step(run_dir, step: int, *, params, opt_state=None, config=None, key=No
         for _, old in list_checkpoints(run_dir)[:-keep]:
             if old == path:
                 continue
-            # Hide first, so a crash mid-delete never leaves a half-removed checkpoint visible.
-            trash = old.parent / f".{old.name}.del-{uuid.uuid4().hex[:8]}"
+            # Hide first, so a crash mid-delete never leaves a half-removed checkpoint visible;
+            # the hidden name is a leftover that the next listing deletes.
+            trash = atomic.temp_sibling(old)
             os.replace(old, trash)
             shutil.rmtree(trash, ignore_errors=True)
     return path

@@ -40,7 +40,7 @@ from tqdm.auto import tqdm
 
 from facejax import io
 
-__all__ = ["TrainConfig", "TrainState", "TrainResult", "NonFiniteLossError", "make_schedule",
+__all__ = ["TrainConfig", "TrainState", "TrainResult", "NonFiniteLossError", "make_schedule", "check_schedule",
            "make_optimizer", "make_step", "init_state", "shard_batch", "train"]
 
 _SCHEDULES = ("constant", "cosine", "warmup_cosine", "exponential")
@@ -48,6 +48,13 @@ _OPTIMIZERS = ("adam", "adamw", "sgd")
 # Config fields that change only bookkeeping; a resumed run may change them freely.
 _BOOKKEEPING = ("log_every", "eval_every", "ckpt_every")
 METRICS_FILE = "metrics.jsonl"
+_NUMBER = (int, float)
+# (field, accepted types, None allowed): checked before anything else, so a bad value fails at once.
+_FIELD_TYPES = (("steps", (int,), False), ("batch_size", (int,), True), ("lr", _NUMBER, False),
+                ("schedule", (str,), False), ("warmup_steps", (int,), False), ("final_lr_frac", _NUMBER, False),
+                ("clip_norm", _NUMBER, True), ("ema_decay", _NUMBER, True), ("log_every", (int,), False),
+                ("eval_every", (int,), False), ("ckpt_every", (int,), False), ("seed", (int,), False),
+                ("optimizer", (str,), False), ("weight_decay", _NUMBER, False))
 
 
 @dataclass(frozen=True)
@@ -81,6 +88,18 @@ class TrainConfig:
     weight_decay: float = 0.0
 
     def __post_init__(self):
+        for name, kinds, optional in _FIELD_TYPES:
+            v = getattr(self, name)
+            if (v is None and optional) or (isinstance(v, kinds) and not isinstance(v, bool)):
+                continue
+            want = " or ".join(k.__name__ for k in kinds) + (" or None" if optional else "")
+            raise ValueError(f"TrainConfig.{name} must be {want}, got {v!r}")
+        for name in ("lr", "final_lr_frac", "weight_decay", "clip_norm", "ema_decay"):
+            v = getattr(self, name)
+            if v is not None and not math.isfinite(v):
+                raise ValueError(f"TrainConfig.{name} must be finite, got {v!r}")
+        if self.lr < 0:
+            raise ValueError(f"lr must be >= 0, got {self.lr}")
         if self.steps < 0:
             raise ValueError(f"steps must be >= 0, got {self.steps}")
         if self.schedule not in _SCHEDULES:
@@ -126,14 +145,17 @@ class TrainResult(NamedTuple):
 
 
 class NonFiniteLossError(RuntimeError):
-    """A step produced a non-finite loss or gradient; nothing of that state was saved."""
+    """A step produced a non-finite loss, gradient or params; nothing of that state was saved."""
 
-    def __init__(self, step: int, loss: float, grad_norm: float, checkpoint: Path | None):
+    def __init__(self, step: int, loss: float, grad_norm: float, checkpoint: Path | None,
+                 params_finite: bool = True):
         self.step, self.loss, self.grad_norm, self.checkpoint = step, loss, grad_norm, checkpoint
+        self.params_finite = params_finite
         kept = (f"the last good checkpoint at {checkpoint} was kept" if checkpoint is not None
                 else "no checkpoint had been written")
-        super().__init__(f"non-finite loss or gradient at step {step} (loss={loss}, grad_norm={grad_norm}); "
-                         f"stopped without saving this state; {kept}")
+        what = "" if params_finite else ", and the updated params are not finite (check the lr)"
+        super().__init__(f"non-finite loss, gradient or params at step {step} (loss={loss}, "
+                         f"grad_norm={grad_norm}{what}); stopped without saving this state; {kept}")
 
 
 def make_schedule(cfg: TrainConfig) -> optax.Schedule:
@@ -145,9 +167,20 @@ def make_schedule(cfg: TrainConfig) -> optax.Schedule:
         main = optax.cosine_decay_schedule(cfg.lr, rest, alpha=cfg.final_lr_frac)
     else:
         main = optax.exponential_decay(cfg.lr, transition_steps=rest, decay_rate=cfg.final_lr_frac)
-    if warm == 0:
-        return main
-    return optax.join_schedules([optax.linear_schedule(0.0, cfg.lr, warm), main], [warm])
+    sched = main if warm == 0 else optax.join_schedules([optax.linear_schedule(0.0, cfg.lr, warm), main], [warm])
+    check_schedule(sched, cfg.steps)
+    return sched
+
+
+def check_schedule(schedule: optax.Schedule, steps: int) -> None:
+    """Raise ValueError unless ``schedule`` gives a finite, non-negative lr at every update
+    ``0 .. steps - 1`` (evaluated on the host, vectorised)."""
+    counts = jnp.arange(max(int(steps), 1))
+    lrs = np.asarray(jax.vmap(schedule)(counts) if callable(schedule) else schedule)
+    bad = ~np.isfinite(lrs) | (lrs < 0)
+    if bad.any():
+        s = int(np.argmax(bad))
+        raise ValueError(f"the lr schedule must be finite and >= 0 at every step; at step {s} it is {lrs[s]}")
 
 
 def make_optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
@@ -176,8 +209,9 @@ def make_step(loss_fn: Callable, optimizer: optax.GradientTransformation, *, ema
     """Jitted ``step(state, batch, key) -> (state, metrics)`` for ``loss_fn(params, batch, key) -> (loss, aux)``.
 
     loss: ``Float[Array, ""]``; aux: dict of scalars; batch: any pytree (leading dim = examples).
-    metrics: ``loss``, ``grad_norm`` (global norm of the raw gradient, before clipping), ``finite``
-    (loss and gradient finite), ``aux``, and ``lr`` when ``lr_schedule`` is given. EMA update:
+    metrics: ``loss``, ``grad_norm`` (global norm of the raw gradient, before clipping),
+    ``params_finite`` (every updated param finite), ``finite`` (loss, gradient and updated params
+    finite), ``aux``, and ``lr`` when ``lr_schedule`` is given. EMA update:
     ``ema <- d * ema + (1 - d) * params_new``.
     """
     def step(state: TrainState, batch, key):
@@ -189,8 +223,11 @@ def make_step(loss_fn: Callable, optimizer: optax.GradientTransformation, *, ema
         ema = state.ema_params
         if ema_decay is not None:
             ema = jax.tree.map(lambda e, p: ema_decay * e + (1.0 - ema_decay) * p, ema, params)
-        metrics = {"loss": loss, "grad_norm": grad_norm, "aux": aux,
-                   "finite": jnp.isfinite(loss) & jnp.isfinite(grad_norm)}
+        # the new params too: a bad lr turns finite gradients into NaN params
+        params_finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(p)) for p in jax.tree.leaves(params)
+                                           if jnp.issubdtype(p.dtype, jnp.inexact)] or [jnp.bool_(True)]))
+        metrics = {"loss": loss, "grad_norm": grad_norm, "aux": aux, "params_finite": params_finite,
+                   "finite": jnp.isfinite(loss) & jnp.isfinite(grad_norm) & params_finite}
         if lr_schedule is not None:
             metrics["lr"] = lr_schedule(state.step)
         return TrainState(params, opt_state, state.step + 1, ema, state.key), metrics
@@ -257,11 +294,28 @@ def _json_safe(x):
 
 
 def _rewind_log(log: Path, step: int) -> None:
-    """Drop records past ``step`` (written by a run that died after its last checkpoint)."""
+    """Drop records past ``step`` (written by a run that died after its last checkpoint), and a last
+    line cut short by a crash; any other unreadable line raises, naming the file and line."""
     if not log.exists():
         return
-    kept = [ln for ln in log.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= step]
-    log.write_text("".join(ln + "\n" for ln in kept))
+    lines = log.read_text(errors="replace").splitlines()
+    kept = []
+    for k, ln in enumerate(lines, 1):
+        if not ln.strip():
+            continue
+        try:
+            rec = json.loads(ln)
+            rec_step = rec["step"] if isinstance(rec, dict) else None
+        except json.JSONDecodeError:
+            rec_step = None
+        if not isinstance(rec_step, int):
+            if k == len(lines):
+                break                             # the crash cut the last record short
+            raise ValueError(f"{log}: line {k} is not a metrics record with an integer 'step': {ln[:80]!r}; "
+                             "repair or remove the file to resume")
+        if rec_step <= step:
+            kept.append(ln)
+    io.atomic.write_file(log, "".join(ln + "\n" for ln in kept).encode())
 
 
 def _resume(path: Path, state: TrainState, cfg: TrainConfig) -> TrainState:
@@ -296,6 +350,14 @@ def train(loss_fn: Callable, params, data, cfg: TrainConfig, *, run_dir=None, ev
     """
     if not isinstance(cfg, TrainConfig):
         raise ValueError(f"cfg must be a TrainConfig, got {type(cfg).__name__}")
+    if keep is not None and (not isinstance(keep, int) or isinstance(keep, bool) or keep < 1):
+        raise ValueError(f"keep must be an integer >= 1 or None, got {keep!r}")
+    if not (callable(data) or hasattr(data, "__iter__")):
+        raise ValueError(f"data must be a function data(step, key) or an iterable of batches, got {type(data).__name__}")
+    if eval_fn is not None and not callable(eval_fn):
+        raise ValueError(f"eval_fn must be callable as eval_fn(params, step), got {type(eval_fn).__name__}")
+    if cfg.eval_every and eval_fn is None:
+        raise ValueError(f"cfg.eval_every={cfg.eval_every} needs an eval_fn")
     devices = list(jax.devices() if devices is None else devices)
     if not devices:
         raise ValueError("devices is empty")
@@ -336,8 +398,10 @@ def train(loss_fn: Callable, params, data, cfg: TrainConfig, *, run_dir=None, ev
             m = jax.device_get(m)
             n = s + 1
             if not bool(m["finite"]):
-                write({"step": n, "loss": float(m["loss"]), "grad_norm": float(m["grad_norm"]), "non_finite": True})
-                raise NonFiniteLossError(n, float(m["loss"]), float(m["grad_norm"]), last_ckpt)
+                write({"step": n, "loss": float(m["loss"]), "grad_norm": float(m["grad_norm"]), "non_finite": True,
+                       "params_finite": bool(m["params_finite"])})
+                raise NonFiniteLossError(n, float(m["loss"]), float(m["grad_norm"]), last_ckpt,
+                                         bool(m["params_finite"]))
             state = new_state
             last = n == cfg.steps
             if last or (cfg.log_every and n % cfg.log_every == 0):

@@ -12,7 +12,7 @@ import optax
 import pytest
 import safetensors.numpy
 
-from facejax import io
+from facejax import atomic, io
 from facejax.io import CheckpointError
 
 
@@ -163,14 +163,16 @@ def test_partial_temp_dir_of_killed_writer_is_ignored(tmp_path):
 
 
 def _boom(*args, **kwargs):
-    raise OSError("simulated crash in os.replace")
+    raise OSError("simulated crash while publishing")
 
 
 def test_crash_during_save_keeps_previous_and_leaves_no_final(tmp_path, monkeypatch):
     run = tmp_path / "run"
     p1 = io.save_step(run, 1, params=_tiny(1))
     before = sorted(os.listdir(run))
-    monkeypatch.setattr(os, "replace", _boom)
+    for name in ("replace", "rename"):          # every way a save publishes its folder fails
+        monkeypatch.setattr(os, name, _boom)
+    monkeypatch.setattr(atomic, "_exchange", _boom)
     with pytest.raises(OSError, match="simulated crash"):
         io.save_step(run, 2, params=_tiny(2))
     # Overwriting an existing checkpoint that crashes must not damage it either.

@@ -219,7 +219,7 @@ def test_nan_stops_and_keeps_last_good_checkpoint(tmp_path):
     assert err.value.step == 13 and math.isnan(err.value.loss)
     assert [s for s, _ in io.list_checkpoints(run)] == [5, 10]
     last = json.loads((run / "metrics.jsonl").read_text().splitlines()[-1])  # strict JSON: NaN -> null
-    assert last == {"step": 13, "loss": None, "grad_norm": None, "non_finite": True}
+    assert last == {"step": 13, "loss": None, "grad_norm": None, "non_finite": True, "params_finite": False}
     assert io.latest_checkpoint(run) == io.checkpoint_path(run, 10)
     ck = io.load_checkpoint(io.checkpoint_path(run, 10), params_template=zeros_params())
     clean = train(linear_loss, zeros_params(), full_batch, TrainConfig(steps=10, lr=0.05, log_every=1, ckpt_every=5))
@@ -344,3 +344,83 @@ def test_shard_batch_one_device_keeps_values():
     placed = shard_batch({"x": X, "s": np.float32(2.0)}, mesh)
     np.testing.assert_array_equal(placed["x"], X)
     assert placed["s"].shape == ()
+
+
+# ----------------------------------------------------------------------------- bad input and crashes
+
+
+def test_resume_drops_a_metrics_line_cut_by_a_crash(tmp_path):
+    cfg = TrainConfig(steps=10, lr=0.05, log_every=1, ckpt_every=5)
+    whole = train(linear_loss, zeros_params(), full_batch, cfg, run_dir=tmp_path / "whole")
+    run = tmp_path / "run"
+    train(linear_loss, zeros_params(), full_batch, TrainConfig(steps=5, lr=0.05, log_every=1, ckpt_every=5),
+          run_dir=run)
+    log = run / "metrics.jsonl"
+    log.write_text(log.read_text() + '{"step": 6, "loss": 0.1')           # the crash cut this record short
+    r = train(linear_loss, zeros_params(), full_batch, cfg, run_dir=run)
+    lines = [json.loads(ln) for ln in log.read_text().splitlines()]
+    ref = [json.loads(ln) for ln in (tmp_path / "whole" / "metrics.jsonl").read_text().splitlines()]
+    assert _strip_time(lines) == _strip_time(ref)
+    for a, b in zip(jax.tree.leaves(r.state.params), jax.tree.leaves(whole.state.params)):
+        np.testing.assert_array_equal(a, b)                             # resume is exact
+
+
+def test_resume_names_a_corrupt_metrics_line(tmp_path):
+    cfg = TrainConfig(steps=4, lr=0.05, log_every=1, ckpt_every=2)
+    run = tmp_path / "run"
+    train(linear_loss, zeros_params(), full_batch, TrainConfig(steps=2, lr=0.05, log_every=1, ckpt_every=2),
+          run_dir=run)
+    log = run / "metrics.jsonl"
+    lines = log.read_text().splitlines()
+    log.write_text("\n".join([lines[0], "garbage", *lines[1:]]) + "\n")
+    with pytest.raises(ValueError, match=r"metrics.jsonl: line 2 is not a metrics record"):
+        train(linear_loss, zeros_params(), full_batch, cfg, run_dir=run)
+
+
+@pytest.mark.parametrize("field, value", [("lr", float("nan")), ("lr", float("inf")), ("lr", -1e-3),
+                                          ("weight_decay", float("nan")), ("steps", "10"), ("steps", 2.5),
+                                          ("seed", None), ("clip_norm", float("nan")), ("log_every", True)])
+def test_config_rejects_bad_fields_at_construction(field, value):
+    kwargs = {"optimizer": "adamw"} if field == "weight_decay" else {}
+    with pytest.raises(ValueError, match=rf"{field}"):
+        TrainConfig(**{field: value}, **kwargs)
+
+
+def test_check_schedule_rejects_non_finite_and_negative_rates():
+    from facejax.train import check_schedule
+    check_schedule(lambda t: 1e-3 * (1.0 - t / 10), 10)                 # 1e-4 at the last step: fine
+    with pytest.raises(ValueError, match="at step 5"):
+        check_schedule(lambda t: jnp.where(t >= 5, jnp.nan, 1e-3), 10)
+    with pytest.raises(ValueError, match="at step 9"):
+        check_schedule(lambda t: 1e-3 * (0.85 - t / 10), 10)             # negative from step 9
+
+
+def test_params_that_overflow_are_never_checkpointed_as_good(tmp_path):
+    # An lr of 3e38 (finite in float32) keeps the loss and gradient of step 1 finite but
+    # overflows the params to inf: the gradient at zero params, -2 X^T Y / n, exceeds 3.4e38 / 3e38.
+    grad = 2 * X.T @ (-Y) / len(X)
+    assert np.abs(grad).max() * 3e38 > np.finfo(np.float32).max
+    cfg = TrainConfig(steps=3, lr=3e38, optimizer="sgd", log_every=1, ckpt_every=1)
+    run = tmp_path / "run"
+    with pytest.raises(NonFiniteLossError, match="params are not finite") as err:
+        train(linear_loss, zeros_params(), full_batch, cfg, run_dir=run)
+    assert err.value.step == 1 and not err.value.params_finite and err.value.checkpoint is None
+    assert io.list_checkpoints(run) == []
+
+
+def test_bad_train_arguments_fail_before_step_0(tmp_path):
+    calls = []
+
+    def data(step, key):
+        calls.append(step)
+        return full_batch(step, key)
+
+    for kwargs, msg in (({"keep": 0}, "keep must be"), ({"keep": -1}, "keep must be"),
+                        ({"eval_fn": 3}, "eval_fn must be callable")):
+        with pytest.raises(ValueError, match=msg):
+            train(linear_loss, zeros_params(), data, TrainConfig(steps=5), run_dir=tmp_path / "r", **kwargs)
+    with pytest.raises(ValueError, match="needs an eval_fn"):
+        train(linear_loss, zeros_params(), data, TrainConfig(steps=5, eval_every=2))
+    with pytest.raises(ValueError, match="data must be"):
+        train(linear_loss, zeros_params(), 5, TrainConfig(steps=5))
+    assert calls == []

@@ -12,6 +12,7 @@ Every malformed input raises ``ValueError`` whose message names the offending pa
 
 from __future__ import annotations
 
+import io
 import re
 import warnings
 from pathlib import Path
@@ -56,9 +57,11 @@ def read_mesh(path, *, triangulate: bool = False) -> Mesh:
     three corners raise unless ``triangulate=True``, which splits each into a fan
     (p0, pk, pk+1) in file order for OBJ, as trimesh orders them for PLY; vertices are untouched
     either way. Raises ValueError naming ``path`` on NaN/inf coordinates, face
-    indices outside [0, V), a file with no faces, or an OBJ whose order trimesh cannot keep
-    (faces with ``vt``/``vn`` indices that leave the last vertices unreferenced, which trimesh
-    drops).
+    indices outside [0, V), a file with no faces, an OBJ ``v`` line without 3 to 7 numbers
+    (x y z, then an optional w or r g b), a PLY whose data is shorter than its header declares
+    (or, for ASCII, has a different number of data lines), or an OBJ whose order trimesh cannot
+    keep (faces with ``vt``/``vn`` indices that leave the last vertices unreferenced, which
+    trimesh drops). Bytes that are not UTF-8 (a Latin-1 comment) are read as U+FFFD.
     """
     path = Path(path)
     if not path.is_file():
@@ -114,9 +117,9 @@ def _check_mesh(path, verts, faces) -> None:
                          f"{faces[first].tolist()} in face {first}")
 
 
-def _load_trimesh(path, **kwargs) -> trimesh.Trimesh:
+def _load_trimesh(path, file_obj=None, **kwargs) -> trimesh.Trimesh:
     try:
-        mesh = trimesh.load(str(path), process=False, **kwargs)
+        mesh = trimesh.load(str(path) if file_obj is None else file_obj, process=False, **kwargs)
     except Exception as err:  # trimesh raises many types; the caller wants the path
         raise ValueError(f"{path}: could not parse the mesh ({type(err).__name__}: {err})") from err
     if isinstance(mesh, trimesh.Scene):
@@ -134,6 +137,7 @@ def _scan_obj(path, text: str):
     n_v, polys, texs, first_polygon = 0, [], [], None
     for lineno, line in enumerate(text.splitlines(), 1):
         if line.startswith(("v ", "v\t")):
+            _check_obj_vertex(path, lineno, line)
             n_v += 1
         elif line.startswith(("f ", "f\t")):
             corners = line.split()[1:]
@@ -152,6 +156,21 @@ def _scan_obj(path, text: str):
     return n_v, polys, texs, first_polygon
 
 
+def _check_obj_vertex(path, lineno: int, line: str) -> None:
+    # x y z, then an optional w (4) or r g b (6), or both (7); trimesh would return (V, 2) verts
+    # for `v 0 0` and fail without a line number on non-numbers
+    words = line.split()[1:]
+    if not 3 <= len(words) <= 7:
+        raise ValueError(f"{path}: line {lineno}: expected 3 coordinates on a `v` line (then "
+                         f"optionally w and/or r g b: 3 to 7 numbers), found {len(words)}: "
+                         f"{line.strip()!r}")
+    try:
+        [float(w) for w in words]
+    except ValueError:
+        raise ValueError(f"{path}: line {lineno}: expected numbers on a `v` line, found "
+                         f"{line.strip()!r}") from None
+
+
 def _read_obj(path: Path, triangulate: bool) -> Mesh:
     text = path.read_text(errors="replace").replace("\\\n", "")
     n_v, polys, texs, first_polygon = _scan_obj(path, text)
@@ -163,8 +182,10 @@ def _read_obj(path: Path, triangulate: bool) -> Mesh:
         bad = int(corners[(corners < 0) | (corners >= n_v)][0])
         raise ValueError(f"{path}: expected face indices in [0, {n_v}), found {bad} "
                          "(0-based) in a face")
-    mesh = _load_trimesh(path, file_type="obj", maintain_order=True, group_material=False,
-                         skip_materials=True)
+    # trimesh gets the text decoded here: its own fallback for non-UTF-8 bytes needs
+    # charset_normalizer, which is not a dependency
+    mesh = _load_trimesh(path, io.BytesIO(text.encode()), file_type="obj", maintain_order=True,
+                         group_material=False, skip_materials=True)
     verts = np.asarray(mesh.vertices, np.float32)
     if len(verts) != n_v:
         raise ValueError(f"{path}: expected {n_v} vertices (one per `v` line), trimesh returned "
@@ -181,25 +202,74 @@ def _read_obj(path: Path, triangulate: bool) -> Mesh:
     return Mesh(verts, faces, _uv(uv, len(verts)), _colors(mesh))
 
 
-def _ply_header(path: Path):
+_PLY_SIZES = {"char": 1, "int8": 1, "uchar": 1, "uint8": 1, "short": 2, "int16": 2, "ushort": 2,
+              "uint16": 2, "int": 4, "int32": 4, "uint": 4, "uint32": 4, "float": 4,
+              "float32": 4, "double": 8, "float64": 8}
+
+
+class _PlyHeader(NamedTuple):
+    fmt: str                          # "ascii", "binary_little_endian" or "binary_big_endian"
+    counts: dict                      # element name -> declared count, in file order
+    row_bytes: dict                   # element name -> minimum bytes per binary row
+    vertex_props: list                # names of the vertex element's properties
+    data_start: int                   # byte offset just past end_header
+
+
+def _ply_header(path: Path) -> _PlyHeader:
     with path.open("rb") as f:
         if f.readline().strip() != b"ply":
             raise ValueError(f"{path}: expected a PLY file starting with 'ply', found otherwise")
-        counts, vertex_props, element = {}, [], None
-        for raw in f:
+        fmt, counts, row_bytes, vertex_props, element = None, {}, {}, [], None
+        for raw in iter(f.readline, b""):
             words = raw.decode("ascii", "replace").split()
             if words[:1] == ["end_header"]:
-                return counts, vertex_props
-            if words[:1] == ["element"] and len(words) == 3 and words[2].isdigit():
+                return _PlyHeader(fmt, counts, row_bytes, vertex_props, f.tell())
+            if words[:1] == ["format"] and len(words) > 1:
+                fmt = words[1]
+            elif words[:1] == ["element"] and len(words) == 3 and words[2].isdigit():
                 element = words[1]
-                counts[element] = int(words[2])
-            elif words[:1] == ["property"] and element == "vertex":
-                vertex_props.append(words[-1])
+                counts[element], row_bytes[element] = int(words[2]), 0
+            elif words[:1] == ["property"] and element is not None:
+                if element == "vertex":
+                    vertex_props.append(words[-1])
+                # a list holds its count, then (at least) 3 corners for a face's indices
+                # and, as far as the header tells, nothing for any other list
+                sizes = [_PLY_SIZES.get(w, 0) for w in words[1:-1]]
+                if words[1:2] == ["list"] and len(sizes) == 3:
+                    corners = 3 if words[-1] in ("vertex_indices", "vertex_index") else 0
+                    sizes = [sizes[1], corners * sizes[2]]
+                row_bytes[element] += sum(sizes)
     raise ValueError(f"{path}: expected a PLY header ending in 'end_header', found none")
 
 
+def _check_ply_length(path: Path, header: _PlyHeader) -> None:
+    """Raise on data shorter than the header declares (trimesh would drop the missing faces or
+    fail with no path): binary by bytes, a lower bound; ASCII by lines, one per element."""
+    plural = {"vertex": "vertices"}
+    declared = " and ".join(f"{n} {plural.get(name, name + 's')}"
+                            for name, n in header.counts.items())
+    if header.fmt == "ascii":
+        with path.open("rb") as f:
+            f.seek(header.data_start)
+            found = sum(1 for line in f if line.strip())
+        need = sum(header.counts.values())
+        if found != need:
+            problem = ("truncated, or the header is wrong" if found < need else
+                       "the header is wrong, or the file has trailing data")
+            raise ValueError(f"{path}: header declares {declared}, which need {need} data lines; "
+                             f"the file has {found}: {problem}")
+        return
+    need = sum(header.counts[name] * header.row_bytes[name] for name in header.counts)
+    found = path.stat().st_size - header.data_start
+    if found < need:
+        raise ValueError(f"{path}: header declares {declared}, which need at least {need} bytes "
+                         f"of data; the file has {found}: truncated, or the header is wrong")
+
+
 def _read_ply(path: Path, triangulate: bool) -> Mesh:
-    counts, vertex_props = _ply_header(path)
+    header = _ply_header(path)
+    counts = header.counts
+    _check_ply_length(path, header)
     # fix_texture=False: trimesh would otherwise split vertices along UV seams
     mesh = _load_trimesh(path, file_type="ply", fix_texture=False)
     verts = np.asarray(mesh.vertices, np.float32)
@@ -212,7 +282,7 @@ def _read_ply(path: Path, triangulate: bool) -> Mesh:
                          f"declares {counts.get('face')} faces, they split into {len(faces)} "
                          "triangles")
     _check_mesh(path, verts, faces)
-    return Mesh(verts, faces, _ply_uv(mesh, vertex_props, len(verts)), _colors(mesh))
+    return Mesh(verts, faces, _ply_uv(mesh, header.vertex_props, len(verts)), _colors(mesh))
 
 
 def _ply_uv(mesh, vertex_props, n_verts):

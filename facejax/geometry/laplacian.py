@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
@@ -172,16 +173,29 @@ def _matmul(mat: sp.csr_matrix, x):
     return _mesh.laplacian_apply(mat, x)
 
 
+def _check_finite(name, x) -> None:
+    """One NaN/inf target makes every solved vertex NaN: name the first bad row (concrete arrays
+    only; a traced value under jit or grad cannot be inspected)."""
+    if isinstance(x, jax.core.Tracer):
+        return
+    x = np.asarray(x)
+    if not np.isfinite(x).all():
+        row = int(np.argwhere(~np.isfinite(x))[0, 0])
+        raise ValueError(f"{name} must be finite, got {x[row].tolist()} in row {row}")
+
+
 def _targets(d: Deformer, reference, handle_targets, hard_targets, contour_targets, shape_targets, xp, dtype):
     """Checked (reference, soft, hard, contour, shape) targets as ``xp`` arrays (jnp or np)."""
     ref = xp.asarray(reference) if dtype is None else xp.asarray(reference, dtype)
     if ref.shape != (d.n_verts, 3):
         raise ValueError(f"reference must be ({d.n_verts}, 3), got {ref.shape}")
+    _check_finite("reference", ref)
 
     def target(name, x, rows):
         x = xp.zeros((rows, 3), ref.dtype) if x is None else xp.asarray(x, ref.dtype)
         if x.shape != (rows, 3):
             raise ValueError(f"{name} must be ({rows}, 3), got {x.shape}")
+        _check_finite(name, x)
         return x
 
     return (ref, target("handle_targets", handle_targets, d.handle_rhs.shape[1]),
@@ -199,7 +213,9 @@ def apply(d: Deformer, reference: Float[Array, "V 3"], *, handle_targets=None, h
           contour_targets=None, shape_targets=None) -> Float[Array, "V 3"]:
     """Solve the prepared system: ``reference`` (V, 3) gives ``X_ref`` of the Laplacian term;
     targets: soft handles (Hs, 3), hard handles (H, 3), contour points (K, 3), shape targets (V, 3)
-    (default: ``reference``). Jit-compatible and differentiable in all arrays."""
+    (default: ``reference``). Jit-compatible and differentiable in all arrays. Raises ValueError naming
+    the argument and row on a NaN/inf in ``reference`` or a target (one would make every vertex NaN);
+    under ``jax.jit`` (or ``grad``) the arrays are traced and this check cannot run."""
     ref, hs, hh, ct, st = _targets(d, reference, handle_targets, hard_targets, contour_targets, shape_targets,
                                    jnp, None)
     x_free = _sparse.solve(d.factor, _rhs(d, _matmul, ref, hs, hh, ct, st))
@@ -210,7 +226,7 @@ def apply(d: Deformer, reference: Float[Array, "V 3"], *, handle_targets=None, h
 def apply_host(d: Deformer, reference, *, handle_targets=None, hard_targets=None, contour_targets=None,
                shape_targets=None) -> np.ndarray:
     """:func:`apply` on the host in float64 numpy (no JAX dispatch, not differentiable): for host loops
-    such as registration."""
+    such as registration. NaN/inf in ``reference`` or a target raise ValueError like :func:`apply`."""
     ref, hs, hh, ct, st = _targets(d, reference, handle_targets, hard_targets, contour_targets, shape_targets,
                                    np, np.float64)
     out = np.zeros((d.n_verts, 3))
@@ -222,7 +238,8 @@ def apply_host(d: Deformer, reference, *, handle_targets=None, hard_targets=None
 def deform(rest_verts, faces, *, handles=None, handle_targets=None, hard_handles=None, hard_targets=None,
            contour_targets=None, shape_targets=None, reference=None, **prepare_kwargs) -> Float[Array, "V 3"]:
     """One-shot Laplacian deformation: :func:`prepare` (with ``prepare_kwargs``) then :func:`apply`, with
-    ``reference`` defaulting to the rest pose (so the surface keeps its rest differential coordinates)."""
+    ``reference`` defaulting to the rest pose (so the surface keeps its rest differential coordinates).
+    NaN/inf in ``reference`` or a target raise ValueError like :func:`apply`."""
     d = prepare(rest_verts, faces, handles=handles, hard_handles=hard_handles, **prepare_kwargs)
     ref = jnp.asarray(rest_verts, jnp.float32) if reference is None else reference
     return apply(d, ref, handle_targets=handle_targets, hard_targets=hard_targets,

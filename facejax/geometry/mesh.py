@@ -274,9 +274,34 @@ def boundary_vertices(faces: Int[np.ndarray, "F 3"]) -> Int[np.ndarray, "B"]:
 
 
 def boundary_loops(faces: Int[np.ndarray, "F 3"]) -> list[Int[np.ndarray, "L"]]:
-    """Ordered boundary loops (libigl ``boundary_loop_all``; manifold meshes only): a list of int32
-    vertex arrays, consecutive entries (and last -> first) joined by a boundary edge; [] if closed."""
-    return _igl.boundary_loops(_faces_np(faces))
+    """Ordered boundary loops (libigl ``boundary_loop_all``): a list of int32 vertex arrays,
+    consecutive entries (and last -> first) joined by a boundary edge; [] if closed.
+
+    libigl walks the boundary along the faces' orientation and silently returns wrong loops where
+    that walk is ambiguous, so this raises ValueError naming the first vertex that lies on more
+    than two boundary edges (boundary loops touching there, as in a "bow-tie" of two fans sharing
+    one vertex) or whose two boundary edges both leave or both enter it (faces oriented against
+    each other beside the boundary). Interior non-manifold edges are not checked."""
+    f = _faces_np(faces)
+    keys, _ = _edge_keys(f)
+    _, inverse, count = np.unique(keys, return_inverse=True, return_counts=True)
+    directed = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])  # same order as keys
+    tail, head = directed[count[inverse] == 1].T
+    n = int(f.max()) + 1
+    leaving, entering = np.bincount(tail, minlength=n), np.bincount(head, minlength=n)
+    crowded = np.flatnonzero(leaving + entering > 2)
+    if crowded.size:
+        v = int(crowded[0])
+        raise ValueError(f"boundary_loops needs a manifold boundary (each boundary vertex on 2 "
+                         f"boundary edges), got vertex {v} on {leaving[v] + entering[v]}: "
+                         "boundary loops touch there")
+    flipped = np.flatnonzero(leaving != entering)
+    if flipped.size:
+        v = int(flipped[0])
+        raise ValueError(f"boundary_loops needs consistently oriented faces along the boundary "
+                         f"(one boundary edge leaving each boundary vertex, one entering), got "
+                         f"vertex {v} with {leaving[v]} leaving and {entering[v]} entering")
+    return _igl.boundary_loops(f)
 
 
 def vertex_adjacency(faces: Int[np.ndarray, "F 3"], n_verts: int) -> sp.csr_matrix:

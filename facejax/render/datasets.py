@@ -10,11 +10,19 @@ calibrated multi-view captures (issue 5, item 6).
   (H, W, 3) RGB or (H, W, 4) RGBA; see :func:`to_uint8`), ``.npz`` a dict of arrays (compressed;
   equal arrays give equal bytes), ``.json`` a JSON document (numpy
   arrays become lists, NaN is refused);
-- skips an item whose files all exist (a build is resumable: rerun the same call after a crash);
+- skips an item only when a manifest record proves it finished: a line in any ``manifest*.jsonl`` of
+  the folder (so other shard layouts count) whose byte size and sha256 of each of the item's files
+  match the file on disk. Any other item is rendered again, which gives the same bytes: one never
+  started or cut off by a crash, one whose files were truncated or corrupted later, one with files but
+  no record (or a record without digests, from an older build). A build is resumable: rerun the same
+  call after a crash, and it repairs damaged items; hashing costs one read of each finished file;
 - with ``shard=(i, n)`` takes items ``i, i + n, i + 2n, ...`` of the list, so ``n`` processes (or
   machines sharing the folder) split a build without coordination;
 - appends a line to the shard's ``manifest.jsonl`` (``manifest-<i>-of-<n>.jsonl`` when ``n > 1``) when
-  an item is finished (name, index, seed, files, seconds);
+  an item is finished: ``name``, ``index``, ``seed``, ``files`` (``{file: {"bytes": size, "sha256": hex}}``
+  of the encoded bytes written) and ``seconds``. An item re-rendered gets a fresh line (the later line
+  wins in :func:`read_manifest`); one found finished under another shard layout is listed in this
+  shard's manifest too (without ``seconds``);
 - seeds ``render_one`` with :func:`item_seed` ``(seed, item.index)``. The dataset builders number
   their items canonically (subject, expression in :data:`~facejax.data.synthfaces.EXPRESSIONS`
   order, view), not by their position in this call's list, so an item renders bit-identically
@@ -218,28 +226,44 @@ def _manifest_path(out: Path, i: int, n: int) -> Path:
     return out / ("manifest.jsonl" if n == 1 else f"manifest-{i}-of-{n}.jsonl")
 
 
-def _manifest_names(path: Path) -> set[str]:
-    names = set()
-    if path.exists():
-        for line in path.read_text().splitlines():
-            try:
-                names.add(json.loads(line)["name"])
-            except (ValueError, KeyError, TypeError):
-                continue                      # a line cut short by a crash: that item is checked on disk
-    return names
+def _manifests(out: Path) -> list[Path]:
+    """The manifests of every shard layout in ``out``, least recently written first."""
+    return sorted(out.glob("manifest*.jsonl"), key=lambda p: (p.stat().st_mtime_ns, p.name))
+
+
+def _manifest_records(path: Path) -> list[dict]:
+    """The records of one manifest in the order written, less lines cut short by a crash."""
+    recs = []
+    for line in path.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(rec, dict) and isinstance(rec.get("name"), str) and isinstance(rec.get("index"), int):
+            recs.append(rec)
+    return recs
+
+
+def _digest(blob: bytes) -> dict:
+    return {"bytes": len(blob), "sha256": hashlib.sha256(blob).hexdigest()}
+
+
+def _digests_on_disk(folder: Path, files: Sequence[str]) -> dict | None:
+    """``{file: digest}`` of an item's files as they are on disk; None if one is missing."""
+    paths = [folder / f for f in files]
+    if not all(p.is_file() for p in paths):
+        return None
+    return {f: _digest(p.read_bytes()) for f, p in zip(files, paths)}
 
 
 def read_manifest(out_dir) -> list[dict]:
-    """Every finished item listed in the manifests of ``out_dir`` (all shards), first entry per name,
-    sorted by index."""
+    """Every finished item listed in the manifests of ``out_dir`` (all shards), sorted by index; of an
+    item listed more than once (re-rendered after damage, or under several shard layouts) the latest
+    record: the last line of the most recently written manifest."""
     seen: dict[str, dict] = {}
-    for path in sorted(Path(out_dir).glob("manifest*.jsonl")):
-        for line in path.read_text().splitlines():
-            try:
-                rec = json.loads(line)
-                seen.setdefault(rec["name"], rec)
-            except (ValueError, KeyError, TypeError):
-                continue
+    for path in _manifests(Path(out_dir)):
+        for rec in _manifest_records(path):
+            seen[rec["name"]] = rec
     return sorted(seen.values(), key=lambda r: r["index"])
 
 
@@ -266,10 +290,12 @@ def build(items: Sequence[Item], render_one: Callable[[Item, int], Mapping[str, 
 
     ``render_one(item, seed)`` returns ``{file: data}`` with exactly ``item.files`` as keys; ``seed`` is
     :func:`item_seed` ``(seed, item.index)``. All of an item's files are encoded before any is
-    written, then each is written atomically; the item is finished (and listed in the manifest) when
-    the last one is in place. ``shared``: root files (same formats) written once; an existing one with
-    other content raises ValueError before anything renders. An exception in ``render_one`` stops the
-    build; finished items stay, and rerunning resumes. Returns a :class:`BuildResult`.
+    written, then each is written atomically; the item is finished (and listed in the manifest with
+    each file's size and sha256) when the last one is in place. On a rerun an item counts as finished
+    only when a manifest record's digests match its files on disk; otherwise it renders again.
+    ``shared``: root files (same formats) written once; an existing one with other content raises
+    ValueError before anything renders. An exception in ``render_one`` stops the build; finished items
+    stay, and rerunning resumes. Returns a :class:`BuildResult`.
     """
     i, n = _check_shard(shard)
     seed = _check_int(seed, "seed")
@@ -283,7 +309,10 @@ def build(items: Sequence[Item], render_one: Callable[[Item, int], Mapping[str, 
             raise ValueError(f"shared file {name!r} must be a plain .png/.npz/.json name, not a manifest")
         _write_shared(out, name, data)
     manifest = _manifest_path(out, i, n)
-    listed = _manifest_names(manifest)
+    records: dict[str, list[tuple[Path, dict]]] = {}      # item name -> (manifest, record) of every layout
+    for path in _manifests(out):
+        for r in _manifest_records(path):
+            records.setdefault(r["name"], []).append((path, r))
     rendered, skipped = [], []
     # A crash mid-line leaves no newline at the end: start a fresh line so the next record stays parseable.
     cut = [False]
@@ -296,17 +325,18 @@ def build(items: Sequence[Item], render_one: Callable[[Item, int], Mapping[str, 
         with open(manifest, "a") as fh:
             fh.write(("\n" if cut[0] else "") + json.dumps(rec) + "\n")
         cut[0] = False
-        listed.add(rec["name"])
 
     bar = tqdm(items[i::n], desc=desc, unit="item", disable=not progress)
     for it in bar:
         folder = out / it.name
         s = item_seed(seed, it.index)
-        rec = {"name": it.name, "index": it.index, "seed": s, "files": list(it.files)}
-        if all((folder / f).exists() for f in it.files):
+        recs = records.get(it.name, [])
+        disk = _digests_on_disk(folder, it.files) if recs else None
+        proofs = [path for path, r in recs if disk is not None and r.get("files") == disk]
+        if proofs:
             skipped.append(it.name)
-            if it.name not in listed:       # finished by another run (or shard layout) or cut off before its line
-                note(rec)
+            if manifest not in proofs:      # finished under another shard layout: list it here too
+                note({"name": it.name, "index": it.index, "seed": s, "files": disk})
             continue
         t0 = time.perf_counter()
         result = render_one(it, s)
@@ -323,7 +353,8 @@ def build(items: Sequence[Item], render_one: Callable[[Item, int], Mapping[str, 
         for f in it.files:
             _write_atomic(folder / f, blobs[f])
         rendered.append(it.name)
-        note({**rec, "seconds": round(time.perf_counter() - t0, 3)})
+        note({"name": it.name, "index": it.index, "seed": s, "files": {f: _digest(blobs[f]) for f in it.files},
+              "seconds": round(time.perf_counter() - t0, 3)})
         bar.set_postfix(rendered=len(rendered), skipped=len(skipped))
     return BuildResult(tuple(rendered), tuple(skipped), manifest)
 

@@ -247,6 +247,102 @@ def test_read_mesh_other_errors(tmp_path):
             F.read_mesh(path)
 
 
+@pytest.mark.parametrize("line,match", [
+    ("v 0 0", r"line 2: expected 3 coordinates on a `v` line.*found 2"),
+    ("v 7", r"line 2: expected 3 coordinates on a `v` line.*found 1"),
+    ("v 0 0 0 1 0 0 0 1", r"line 2: expected 3 coordinates on a `v` line.*found 8"),
+    ("v 0 x 0", r"line 2: expected numbers on a `v` line, found 'v 0 x 0'"),
+])
+def test_read_obj_rejects_malformed_vertex_lines(tmp_path, line, match):
+    # before the fix "v 0 0" lines came back as (V, 2) vertices
+    path = tmp_path / "short.obj"
+    path.write_text(f"v 0 0 0\n{line}\nv 0 1 0\nf 1 2 3\n")
+    with raises_with_path(path, match):
+        F.read_mesh(path)
+
+
+@pytest.mark.parametrize("extra", ["1", "0.2 0.4 0.6", "1 0.2 0.4 0.6"])
+def test_read_obj_accepts_w_and_colors_after_xyz(tmp_path, extra):
+    path = tmp_path / "extra.obj"
+    path.write_text("".join(f"v {x} {y} {z} {extra}\n" for x, y, z in VERTS.tolist())
+                    + "".join(f"f {a} {b} {c}\n" for a, b, c in (FACES + 1).tolist()))
+    mesh = F.read_mesh(path)
+    np.testing.assert_array_equal(mesh.verts, VERTS)
+    np.testing.assert_array_equal(mesh.faces, FACES)
+
+
+def test_read_obj_with_latin1_bytes(tmp_path):
+    # a Latin-1 e-acute (0xE9) is not UTF-8; trimesh's own fallback needs charset_normalizer
+    path = tmp_path / "latin1.obj"
+    body = obj_text(VERTS, FACES).encode()
+    path.write_bytes(b"# caf\xe9 scan\no visage_\xe9\ng groupe_\xe9\n" + body)
+    with pytest.raises(UnicodeDecodeError):
+        path.read_bytes().decode("utf-8")  # premise: the file really is not UTF-8
+    mesh = F.read_mesh(path)
+    np.testing.assert_array_equal(mesh.verts, VERTS)
+    np.testing.assert_array_equal(mesh.faces, FACES)
+
+
+def ply_header_counts(data: bytes, n_verts: int, n_faces: int) -> bytes:
+    """``data`` with the header's vertex and face counts replaced."""
+    head, sep, body = data.partition(b"end_header\n")
+    head = re.sub(rb"element vertex \d+", b"element vertex %d" % n_verts, head)
+    head = re.sub(rb"element face \d+", b"element face %d" % n_faces, head)
+    return head + sep + body
+
+
+@pytest.mark.parametrize("case", ["cut_after_verts", "cut_in_faces", "cut_one_byte",
+                                  "more_verts", "more_faces"])
+def test_read_binary_ply_truncated(tmp_path, case):
+    src = tmp_path / "src.ply"
+    F.write_mesh(src, VERTS, FACES)
+    data = src.read_bytes()
+    start = data.index(b"end_header\n") + len(b"end_header\n")
+    n_v, n_f = len(VERTS), len(FACES)
+    # binary layout (independent of the reader): 3 float32 per vertex, uchar 3 + 3 int32 per face
+    assert len(data) - start == n_v * 12 + n_f * 13  # premise: write_mesh's layout
+    data = {"cut_after_verts": data[:start + n_v * 12],  # was "found no faces"
+            "cut_in_faces": data[:start + n_v * 12 + 20],
+            "cut_one_byte": data[:-1],
+            "more_verts": ply_header_counts(data, n_v + 4, n_f),
+            "more_faces": ply_header_counts(data, n_v, n_f + 1)}[case]
+    if case == "more_verts":
+        n_v += 4
+    if case == "more_faces":
+        n_f += 1
+    path = tmp_path / "cut.ply"
+    path.write_bytes(data)
+    # an edited count can change the header's length
+    need, found = n_v * 12 + n_f * 13, len(data.partition(b"end_header\n")[2])
+    with raises_with_path(path, re.escape(
+            f"header declares {n_v} vertices and {n_f} faces, which need at least {need} bytes "
+            f"of data; the file has {found}: truncated")):
+        F.read_mesh(path)
+
+
+@pytest.mark.parametrize("case", ["cut_after_verts", "cut_in_faces", "more_verts",
+                                  "more_faces", "fewer_faces"])
+def test_read_ascii_ply_truncated(tmp_path, case):
+    n_v, n_f = len(VERTS), len(FACES)
+    lines = ply_ascii(VERTS, FACES).splitlines(keepends=True)
+    start = lines.index("end_header\n") + 1
+    data = "".join(lines).encode()
+    data = {"cut_after_verts": "".join(lines[:start + n_v]).encode(),  # was "found no faces"
+            "cut_in_faces": "".join(lines[:start + n_v + 1]).encode(),
+            "more_verts": ply_header_counts(data, n_v + 1, n_f),
+            "more_faces": ply_header_counts(data, n_v, n_f + 2),
+            "fewer_faces": ply_header_counts(data, n_v, n_f - 1)}[case]  # was silently dropped
+    found = len(data.split(b"end_header\n")[1].splitlines())
+    n_v, n_f = {"more_verts": (n_v + 1, n_f), "more_faces": (n_v, n_f + 2),
+                "fewer_faces": (n_v, n_f - 1)}.get(case, (n_v, n_f))
+    path = tmp_path / "cut.ply"
+    path.write_bytes(data)
+    with raises_with_path(path, re.escape(
+            f"header declares {n_v} vertices and {n_f} faces, which need {n_v + n_f} data lines; "
+            f"the file has {found}: ")):
+        F.read_mesh(path)
+
+
 def test_write_mesh_validates(tmp_path):
     path = tmp_path / "out.obj"
     with raises_with_path(path, "finite"):

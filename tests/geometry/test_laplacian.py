@@ -143,3 +143,36 @@ def test_bad_inputs_raise():
         lp.prepare(bad, TOP.faces, handles=[0])
     with pytest.raises(ValueError, match="distinct"):
         lp.prepare(REST, TOP.faces, hard_handles=[1, 1])
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_non_finite_targets_raise_naming_argument_and_row(bad):
+    # before the check every returned vertex was NaN
+    h = np.array([3, 40, 77])
+    d = lp.prepare(REST, TOP.faces, handles=h, hard_handles=[5])
+    targets = REST[h].copy(); targets[1, 2] = bad
+    match = r"handle_targets must be finite, got .* in row 1"
+    with pytest.raises(ValueError, match=match):
+        lp.apply(d, jnp.asarray(REST), handle_targets=jnp.asarray(targets))
+    with pytest.raises(ValueError, match=match):
+        lp.apply_host(d, REST, handle_targets=targets)
+    with pytest.raises(ValueError, match=match):
+        lp.deform(REST, TOP.faces, handles=h, handle_targets=targets)
+    hard = REST[[5]].copy(); hard[0, 0] = bad
+    with pytest.raises(ValueError, match="hard_targets must be finite, got .* in row 0"):
+        lp.apply_host(d, REST, handle_targets=REST[h], hard_targets=hard)
+    ref = REST.copy(); ref[9, 1] = bad
+    with pytest.raises(ValueError, match="reference must be finite, got .* in row 9"):
+        lp.apply(d, jnp.asarray(ref), handle_targets=jnp.asarray(REST[h]))
+    with pytest.raises(ValueError, match="shape_targets must be finite, got .* in row 9"):
+        lp.apply_host(d, REST, handle_targets=REST[h], shape_targets=ref)
+
+
+def test_finiteness_check_leaves_jit_working():
+    h = np.array([3, 40, 77])
+    d = lp.prepare(REST, TOP.faces, handles=h)
+    with jax.enable_x64(True):
+        f = jax.jit(lambda t, r: lp.apply(d, r, handle_targets=t))
+        x = np.asarray(f(jnp.asarray(REST[h] + 1.0), jnp.asarray(REST)))
+    # same float64 solve as the host path: the bound of the host/JAX comparison above
+    assert np.abs(x - lp.apply_host(d, REST, handle_targets=REST[h] + 1.0)).max() < 1e-9

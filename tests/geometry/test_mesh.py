@@ -329,6 +329,61 @@ def test_boundary_small_meshes():
     assert M.boundary_loops(TET_F) == []
 
 
+def annulus_faces(n_around: int, n_rings: int):
+    """``n_rings`` rings of ``n_around`` vertices (ring r, angle k -> r * n_around + k) joined by
+    consistently oriented triangles: an annulus with boundary rings 0 and n_rings - 1."""
+    faces = []
+    for r in range(n_rings - 1):
+        for k in range(n_around):
+            a, b = r * n_around + k, r * n_around + (k + 1) % n_around
+            faces += [[a, b, b + n_around], [a, b + n_around, a + n_around]]
+    return np.array(faces, np.int32)
+
+
+def naive_boundary_edges(faces):
+    count = {}
+    for e in (tuple(sorted((int(f[a]), int(f[b])))) for f in faces for a, b in ((0, 1), (1, 2), (2, 0))):
+        count[e] = count.get(e, 0) + 1
+    return {e for e, c in count.items() if c == 1}
+
+
+def assert_loops_cover_boundary(loops, faces):
+    bedges = naive_boundary_edges(faces)
+    walked = [tuple(sorted((int(a), int(b)))) for loop in loops for a, b in zip(loop, np.roll(loop, -1))]
+    assert sorted(walked) == sorted(bedges)          # each boundary edge walked exactly once
+
+
+@pytest.mark.parametrize("shape", ["disc", "annulus"])
+def test_boundary_loops_of_disc_and_annulus(shape):
+    n = 7
+    f = annulus_faces(n, 3)
+    rings = {frozenset(range(n)), frozenset(range(2 * n, 3 * n))}
+    if shape == "disc":                              # close ring 0 with a centre vertex 3n
+        f = np.concatenate([f, [[(k + 1) % n, k, 3 * n] for k in range(n)]]).astype(np.int32)
+        rings = {frozenset(range(2 * n, 3 * n))}
+    loops = M.boundary_loops(f)
+    assert len(loops) == len(rings)
+    assert {frozenset(loop.tolist()) for loop in loops} == rings
+    assert_loops_cover_boundary(loops, f)
+
+
+def test_boundary_loops_rejects_a_bow_tie():
+    # two fans of two triangles sharing only vertex 3: libigl returned one "loop" [0, 1, ..., 6]
+    # (6 -> 0 is no edge) instead of two loops through 3
+    f = np.array([[3, 0, 1], [3, 1, 2], [3, 4, 5], [3, 5, 6]], np.int32)
+    assert sum(3 in e for e in naive_boundary_edges(f)) == 4       # premise: vertex 3 on 4 boundary edges
+    with pytest.raises(ValueError, match="vertex 3 on 4"):
+        M.boundary_loops(f)
+
+
+def test_boundary_loops_rejects_faces_oriented_against_each_other():
+    # [1, 2, 3] runs 1 -> 2 like [0, 1, 2]: libigl returned the non-loops [0, 1] and [2, 3]
+    with pytest.raises(ValueError, match="vertex 1 with 0 leaving and 2 entering"):
+        M.boundary_loops(np.array([[0, 1, 2], [1, 2, 3]], np.int32))
+    loops = M.boundary_loops(np.array([[0, 1, 2], [2, 1, 3]], np.int32))   # the same square, oriented
+    assert_loops_cover_boundary(loops, [[0, 1, 2], [2, 1, 3]])
+
+
 # ---------------------------------------------------------------------------------------------
 # Laplacians and mass matrix
 

@@ -1,6 +1,7 @@
 """Dataset builders: the resumable, sharded, deterministic core and the three Mitsuba datasets."""
 
 import functools
+import hashlib
 import json
 from pathlib import Path
 
@@ -134,6 +135,76 @@ def test_core_interrupted_build_resumes(tmp_path):
     datasets.build(toy_items(), toy_render, tmp_path / "ref", progress=False)
     assert files_of(tmp_path / "c") == files_of(tmp_path / "ref")
     assert [r["name"] for r in datasets.read_manifest(tmp_path / "c")] == [f"{i:02d}/x" for i in range(6)]
+
+
+def truncate(path):
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+def flip_one_byte(path):
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    path.write_bytes(bytes(data))
+
+
+def test_core_manifest_records_sizes_and_sha256(tmp_path):
+    datasets.build(toy_items(2), toy_render, tmp_path, progress=False)
+    for rec in datasets.read_manifest(tmp_path):
+        assert list(rec["files"]) == ["a.png", "b.npz", "c.json"]
+        for f, d in rec["files"].items():
+            blob = (tmp_path / rec["name"] / f).read_bytes()
+            assert d == {"bytes": len(blob), "sha256": hashlib.sha256(blob).hexdigest()}
+
+
+@pytest.mark.parametrize("damage", [truncate, flip_one_byte])
+def test_core_damaged_file_renders_that_item_again(tmp_path, damage):
+    datasets.build(toy_items(), toy_render, tmp_path / "ref", progress=False)
+    datasets.build(toy_items(), toy_render, tmp_path / "d", progress=False)
+    damage(tmp_path / "d/02/x/a.png")
+    assert files_of(tmp_path / "d") != files_of(tmp_path / "ref")
+    calls = []
+    res = datasets.build(toy_items(), lambda it, s: calls.append(it.name) or toy_render(it, s), tmp_path / "d",
+                         progress=False)
+    assert res.rendered == ("02/x",) == tuple(calls) and len(res.skipped) == 5
+    assert files_of(tmp_path / "d") == files_of(tmp_path / "ref")              # byte-identical
+    lines = (tmp_path / "d/manifest.jsonl").read_text().splitlines()
+    assert len(lines) == 7 and json.loads(lines[-1])["name"] == "02/x"        # a fresh line for the repair
+    # repaired: the next build skips everything and touches nothing
+    before = {p: p.stat().st_mtime_ns for p in (tmp_path / "d").rglob("*")}
+    res = datasets.build(toy_items(), toy_render, tmp_path / "d", progress=False)
+    assert not res.rendered and len(res.skipped) == 6
+    assert {p: p.stat().st_mtime_ns for p in (tmp_path / "d").rglob("*")} == before
+
+
+def test_core_files_without_a_verifiable_record_render_again(tmp_path):
+    datasets.build(toy_items(4), toy_render, tmp_path / "ref", progress=False)
+    datasets.build(toy_items(4), toy_render, tmp_path / "d", progress=False)
+    man = tmp_path / "d/manifest.jsonl"
+    recs = [json.loads(x) for x in man.read_text().splitlines()]
+    # 00/x: no record at all (a crash between its files and its line); 01/x: a record without digests
+    # (an older build); 02/x: a record whose digest does not match; 03/x: intact
+    old = {**recs[1], "files": list(recs[1]["files"])}
+    bad = {**recs[2], "files": {**recs[2]["files"], "b.npz": {"bytes": 1, "sha256": "0" * 64}}}
+    man.write_text("".join(json.dumps(r) + "\n" for r in (old, bad, recs[3])))
+    res = datasets.build(toy_items(4), toy_render, tmp_path / "d", progress=False)
+    assert res.rendered == ("00/x", "01/x", "02/x") and res.skipped == ("03/x",)
+    assert files_of(tmp_path / "d") == files_of(tmp_path / "ref")
+    # the later record for a name wins: the re-rendered items list their digests
+    got = {r["name"]: r["files"] for r in datasets.read_manifest(tmp_path / "d")}
+    assert got == {r["name"]: r["files"] for r in datasets.read_manifest(tmp_path / "ref")}
+
+
+def test_core_other_shard_layouts_records_count(tmp_path):
+    datasets.build(toy_items(), toy_render, tmp_path, progress=False)
+    damage = tmp_path / "03/x/c.json"
+    flip_one_byte(damage)
+    # the records of manifest.jsonl prove shard 1 of 2's items finished, except the damaged one
+    res = datasets.build(toy_items(), toy_render, tmp_path, shard=(1, 2), progress=False)
+    assert res.rendered == ("03/x",) and res.skipped == ("01/x", "05/x")
+    assert [json.loads(x)["name"] for x in res.manifest.read_text().splitlines()] == ["01/x", "03/x", "05/x"]
+    res = datasets.build(toy_items(), toy_render, tmp_path, progress=False)
+    assert not res.rendered and len(res.skipped) == 6
+    assert json.loads(damage.read_text())["index"] == 3
 
 
 @pytest.mark.parametrize("shard", [(2, 2), (0, 0), (-1, 2), (0.5, 2), "ab", (0, 1, 2)])
