@@ -37,9 +37,10 @@ def params(seed: int) -> dict:
             "blocks": [{"w": rng.standard_normal((32, 32)).astype(np.float32)} for _ in range(3)]}
 
 
-def install_fake_generator() -> None:
-    """Replace the meshes and the seed draws with numpy functions of (seed, identity): the file
-    protocol is what these tests are about, and JAX's compiler would cost seconds per process."""
+def fake_generator() -> dict:
+    """Stand-ins for the database module's ``_inputs``, ``_per_identity`` and ``_sequence_meshes``:
+    numpy functions of (seed, identity). The file protocol is what these tests are about, and JAX's
+    compiler would cost seconds per process."""
     from facejax.data.synthfaces import database as d
     from facejax.data.synthfaces import topology
 
@@ -69,7 +70,7 @@ def install_fake_generator() -> None:
         base = np.concatenate([uv, np.zeros((len(uv), 1))], 1) * ident["scale"] + ident["shift"]
         return (base[None] + weights[:, :1, None] + translation[:, None]).astype(np.float32)
 
-    d._inputs, d._per_identity, d._sequence_meshes = inputs, per_identity, sequence_meshes
+    return {"_inputs": inputs, "_per_identity": per_identity, "_sequence_meshes": sequence_meshes}
 
 
 _COUNTED = [(os, "fsync"), (os, "rename"), (os, "replace"), (os, "unlink"), (os, "rmdir"), (os, "mkdir"),
@@ -111,7 +112,9 @@ def run(cmd: dict) -> None:
 
 def main() -> None:
     if "--fake" in sys.argv:
-        install_fake_generator()
+        from facejax.data.synthfaces import database
+        for name, fn in fake_generator().items():
+            setattr(database, name, fn)
     from facejax import cli  # noqa: F401  (imported before forking, like the database module)
     from facejax.data.synthfaces import database  # noqa: F401
     print(json.dumps({"ready": True}), flush=True)
