@@ -63,6 +63,7 @@ import numpy as np
 from jaxtyping import Float
 from tqdm.auto import tqdm
 
+from facejax import atomic
 from facejax import io as _fio
 from facejax.data import synthfaces as sf
 from facejax.data.synthfaces.landmarks import landmark_uv
@@ -199,17 +200,6 @@ def _encode(fname: str, data) -> bytes:
     return {".png": _png_bytes, ".npz": _npz_bytes, ".json": _json_bytes}[ext](data)
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
 def _write_shared(out: Path, name: str, data) -> None:
     """Write a root file once; an existing one must hold the same bytes (the same build settings)."""
     path = out / name
@@ -219,7 +209,7 @@ def _write_shared(out: Path, name: str, data) -> None:
             raise ValueError(f"{path} exists with different content: {out} holds a build with other settings "
                              "(use another out_dir, or the settings it was built with)")
         return
-    _write_atomic(path, blob)
+    atomic.write_file(path, blob)
 
 
 def _manifest_path(out: Path, i: int, n: int) -> Path:
@@ -351,7 +341,7 @@ def build(items: Sequence[Item], render_one: Callable[[Item, int], Mapping[str, 
                 raise ValueError(f"item {it.name!r}, file {f!r}: {e}") from None
         folder.mkdir(parents=True, exist_ok=True)
         for f in it.files:
-            _write_atomic(folder / f, blobs[f])
+            atomic.write_file(folder / f, blobs[f])
         rendered.append(it.name)
         note({"name": it.name, "index": it.index, "seed": s, "files": {f: _digest(blobs[f]) for f in it.files},
               "seconds": round(time.perf_counter() - t0, 3)})
