@@ -120,6 +120,20 @@ def _train_landmark_mlp(db: sfdb.Database, run_dir: Path, steps: int) -> dict:
             "reload_max_abs_diff": float(jnp.max(jnp.abs(trained - reloaded)))}
 
 
+def _clear_demo_run(run: Path) -> None:
+    """Remove an earlier demo run (its checkpoints and metrics log), refusing a folder that holds
+    anything else: ``--out`` may point at a folder of the user's."""
+    if not run.exists():
+        return
+    ours = {p for _, p in io.list_checkpoints(run)} | {run / train.METRICS_FILE}
+    other = [p.name for p in run.iterdir() if p not in ours]
+    if other:
+        raise ValueError(f"{run} holds files that are not a demo training run (e.g. {other[0]!r}); "
+                         "refusing to delete them: use another --out")
+    for p in ours:
+        shutil.rmtree(p) if p.is_dir() else p.unlink(missing_ok=True)
+
+
 def run(out_dir: str | Path = "out/demo", *, n_identities: int = 8, steps: int = 300) -> dict:
     """Run the demo into ``out_dir``; returns (and writes as ``summary.json``) what it measured."""
     out = Path(out_dir)
@@ -133,7 +147,7 @@ def run(out_dir: str | Path = "out/demo", *, n_identities: int = 8, steps: int =
     sheet = contact_sheet(db, out / "contact_sheet.png", identities=range(min(8, n_identities)))
     strip = performance_strip(db, out / "performance_strip.png")
     renders = render_sheet(db, out / "render_sheet.png", identities=range(min(3, n_identities)))
-    shutil.rmtree(out / "run", ignore_errors=True)      # the demo's own scratch run: rerunning starts afresh
+    _clear_demo_run(out / "run")                          # rerunning the demo trains afresh
     fit = _train_landmark_mlp(db, out / "run", steps)
     summary = {"database": str(db.path), "database_seconds": round(t_db, 2),
                "n_meshes": int(np.prod(db.verts.shape[:2])), "n_vertices": int(db.verts.shape[2]),

@@ -224,3 +224,18 @@ def test_save_params_refuses_to_replace_other_files(tmp_path):
     (tmp_path / "d").mkdir()
     with pytest.raises(CheckpointError):
         io.save_params(tmp_path / "d", crash_child.params(0))
+
+
+def test_demo_clears_only_its_own_training_run(tmp_path):
+    from facejax import demo
+    run = tmp_path / "run"
+    io.save_step(run, 3, params=crash_child.params(0))
+    (run / "metrics.jsonl").write_text('{"step": 3}\n')
+    demo._clear_demo_run(run)
+    assert list(run.iterdir()) == []
+    io.save_step(run, 3, params=crash_child.params(0))
+    (run / "thesis.tex").write_text("mine")
+    with pytest.raises(ValueError) as e:
+        demo._clear_demo_run(run)
+    _assert_clear(e, "thesis.tex", "refusing")
+    assert (run / "thesis.tex").read_text() == "mine" and io.list_checkpoints(run)
