@@ -102,7 +102,11 @@ def publish_dir(tmp: Path, final: Path) -> None:
     else:
         old = temp_sibling(final, "old")
         os.rename(final, old)
-        os.rename(tmp, final)
+        try:
+            os.rename(tmp, final)
+        except BaseException:
+            os.rename(old, final)                           # put the old folder back
+            raise
         fsync_dir(final.parent)
         shutil.rmtree(old)
     fsync_dir(final.parent)

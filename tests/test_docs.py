@@ -30,18 +30,22 @@ print(f"ran {len(blocks)} blocks")
 """
 
 
+def docs_env() -> dict:
+    """The child's environment. The examples are dominated by XLA compiling the generator (the database
+    build alone compiles for ~20 s); a lower backend optimisation level roughly halves that and does
+    not change what the examples check (tests/test_docs_margins.py runs them with the same flags)."""
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+    return env
+
+
 @pytest.mark.parametrize("name", sorted(BLOCKS))
 def test_docs_examples_run(tmp_path, name):
     doc = DOCS / name
     blocks = re.findall(r"```python\n(.*?)```", doc.read_text(), re.S)
     # Guards against a renamed fence silently dropping examples.
     assert len(blocks) == BLOCKS[name]
-    env = dict(os.environ)
-    # The examples are dominated by XLA compiling the generator (the database build alone compiles
-    # for ~20 s); a lower backend optimisation level roughly halves that and does not change what
-    # the examples check.
-    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
-    res = subprocess.run([sys.executable, "-c", _RUNNER, str(doc)], cwd=tmp_path, env=env,
+    res = subprocess.run([sys.executable, "-c", _RUNNER, str(doc)], cwd=tmp_path, env=docs_env(),
                          capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stdout + res.stderr
     assert f"ran {len(blocks)} blocks" in res.stdout

@@ -198,15 +198,76 @@ def test_each_baseline_beats_the_target_neutral_on_held_out_combinations(data, d
         assert np.all(errs[k][:n] < 0.7 * errs["target neutral"][:n]), k
 
 
+U32 = np.finfo(np.float32).eps / 2       # float32 unit roundoff 2^-24 = 6.0e-8: one rounding's relative error
+
+
+def _invariance_tolerances(data, X, Xm):
+    """Error estimates (mm) for |retarget(Xm) - retarget(X)|, Xm a rigid motion of X, each method in
+    float32; both runs carry their own rounding, hence the factors 2.
+
+    Values are rounded at c = max |coordinate| (the moved frame, ~190 mm). A sum of n float32 terms is
+    off by about sqrt(n) u Σ|term| in whatever order a processor adds them (the probabilistic rounding
+    bound, Higham & Mary 2019; the worst case n u is never approached), which is what differs between
+    machines (vector widths, reduction order).
+
+    delta, deformation: each output coordinate passes through ~6 roundings of values <= c (x - t, the
+    3-term product with R, - S0, + T0); deformation transfer ~6 more (d = x - S0, edge differences, the
+    product with V⁻¹, Aᵀc; its solve runs in float64 and reproduces a consistent displacement error
+    unchanged). Both remove the motion with one Kabsch fit over the n_w vertices of rigid_weights:
+    its weighted sums are off by sqrt(n_w) u c per point, which tilts the fit by that over r_min, the
+    weighted vertices' spread about their long axis (sqrt of the two smaller covariance eigenvalues:
+    the temples are two patches across the head), and moves a vertex L from their centroid by
+    L/r_min times as much. Together 2 u c (6 [12] + sqrt(n_w) L / r_min).
+
+    global: α (N-1) is a fixed point of the joint least squares in (α, rotation, translation), so its
+    error is that of the linearised joint solve α = P y, P the α-rows of the ridge pseudo-inverse of
+    [B, rotation fields of S0, translations] (the alternation computes it through sums over the V
+    vertices of products P_b,v · x_c,v, x_c the centred frame): |δα_b| <= 2 sqrt(V) u Σ_v |P_b,v| |x_c,v|
+    (Cauchy-Schwarz per vertex, so any rotation of the frame has the same bound), plus 2 tol for the
+    alternation's stopping rule (it stops once no coefficient moves by tol = 1e-5 in a round; rounds
+    contract by about half, so it stops within ~tol of the fixed point). The output T0 + Σ_b α_b ΔT_b
+    then moves by δα_b |ΔT_b| summed in quadrature over b (independent sums), plus its own rounding
+    2 (2 + sqrt(N-1)) u c.
+    """
+    c = max(np.abs(X).max(), np.abs(Xm).max())
+    S, T = data["S"].astype(np.float64), data["T"].astype(np.float64)
+    nb, V = S.shape[0] - 1, S.shape[1]
+    # Kabsch geometry of the rigid weights on the source neutral
+    w = data["w"].astype(np.float64)
+    mu = w @ S[0] / w.sum()
+    lam = np.linalg.eigvalsh(((S[0] - mu) * w[:, None]).T @ (S[0] - mu) / w.sum())     # ascending
+    r_min, L = np.sqrt(lam[0] + lam[1]), np.linalg.norm(S[0] - mu, axis=1).max()
+    rigid_fit = np.sqrt((w > 0).sum()) * L / r_min
+    # the global fit's joint solve, linearised at the neutral
+    S0c = S[0] - S[0].mean(0)
+    A = np.concatenate([(S[1:] - S[0]).reshape(nb, -1).T,                            # expression basis
+                        np.cross(np.eye(3)[:, None], S0c).reshape(3, -1).T,           # rotations
+                        np.tile(np.eye(3), (V, 1))], 1)                               # translations
+    P = np.linalg.solve(A.T @ A + np.diag([35.0] * nb + [0.0] * 6), A.T)[:nb]        # lam_reg = 35
+    P_v = np.linalg.norm(P.reshape(nb, V, 3), axis=2)                                 # (N-1, V)
+    x_c = np.linalg.norm(X - X.mean(-2, keepdims=True), axis=-1)                      # (frames, V)
+    d_alpha = 2 * np.sqrt(V) * U32 * (x_c @ P_v.T) + 2 * 1e-5                         # (frames, N-1)
+    dT = np.abs(T[1:] - T[0]).reshape(nb, -1)                                         # (N-1, 3V)
+    glob = np.sqrt(d_alpha ** 2 @ dT ** 2).max() + 2 * (2 + np.sqrt(nb)) * U32 * c
+    return {"delta": 2 * U32 * c * (6 + rigid_fit), "deformation": 2 * U32 * c * (12 + rigid_fit),
+            "global": glob}
+
+
 def test_rigid_invariance(data, dt):
     X = data["X"][:2]
     R, t = _rigid(3, angle=0.5, shift=50.0)
-    a, b = _all(data, dt, X), _all(data, dt, X @ R.T + t)
+    Xm = X @ R.T + t
+    a, b = _all(data, dt, X), _all(data, dt, Xm)
+    tol = _invariance_tolerances(data, X, Xm)
+    print("\nrigid invariance: max |moved - unmoved| (mm) against its float32 error estimate")
     for k in a:
-        # float32: rotating 150-mm coordinates rounds at ~1e-5 mm; the solves amplify it a little
-        np.testing.assert_allclose(np.asarray(b[k]), np.asarray(a[k]), atol=2e-3, err_msg=k)
+        err = np.abs(np.asarray(b[k], np.float64) - np.asarray(a[k])).max()
+        print(f"{k:12s} {err:.2e}  estimate {tol[k]:.2e}")
+        # the estimate must stay far below a real invariance bug (0.1 mm, e.g. a rotation left in)
+        assert tol[k] < 0.1 / 2, (k, tol[k])
+        np.testing.assert_allclose(np.asarray(b[k]), np.asarray(a[k]), rtol=0, atol=tol[k], err_msg=k)
     # without rigid removal the moved frame gives a different (wrong) answer
-    moved = rb.delta_transfer(data["S"][0], data["T"][0], X @ R.T + t, rigid=False)
+    moved = rb.delta_transfer(data["S"][0], data["T"][0], Xm, rigid=False)
     assert np.abs(np.asarray(moved) - np.asarray(a["delta"])).max() > 10.0
 
 
