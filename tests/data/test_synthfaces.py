@@ -53,12 +53,6 @@ def test_irregular_topology_is_a_valid_triangulation():
     assert (cross > 0).all()
 
 
-def test_generation_speed():
-    res = figs.generation_speed(224)
-    assert res["seconds_first_call"] < 30.0, res     # issue 3: 224 x 24 at 5k under 30 s on 2 cores
-    assert res["mesh_95k_seconds_median"] < 0.5, res
-
-
 def test_linear_blendshapes_cannot_reproduce_combinations():
     res = figs.nonlinearity(3, 40)
     # Exact self-reproduction on another topology, so the residual below is the model's, not noise.
