@@ -202,32 +202,35 @@ U32 = np.finfo(np.float32).eps / 2       # float32 unit roundoff 2^-24 = 6.0e-8:
 
 
 def _invariance_tolerances(data, X, Xm):
-    """Error estimates (mm) for |retarget(Xm) - retarget(X)|, Xm a rigid motion of X, each method in
-    float32; both runs carry their own rounding, hence the factors 2.
+    """Error estimates (mm) for |retarget(Xm) - retarget(X)|, Xm a rigid motion of X, every method in
+    float32; each of the two runs rounds on its own, hence the factors 2. u = 2^-24 (U32).
 
-    Values are rounded at c = max |coordinate| (the moved frame, ~190 mm). A sum of n float32 terms is
-    off by about sqrt(n) u Σ|term| in whatever order a processor adds them (the probabilistic rounding
-    bound, Higham & Mary 2019; the worst case n u is never approached), which is what differs between
-    machines (vector widths, reduction order).
+    Values are rounded at c = max |coordinate| (the moved frame: 192 mm). A sum of n float32 terms is
+    off by about sqrt(n) u Σ|term|, in whatever order a processor adds them (the probabilistic rounding
+    bound, Higham & Mary 2019; the worst case n u is far beyond what rounding does): the order is what
+    differs between machines (vector widths, reduction order), so the estimates hold for any of them.
 
     delta, deformation: each output coordinate passes through ~6 roundings of values <= c (x - t, the
-    3-term product with R, - S0, + T0); deformation transfer ~6 more (d = x - S0, edge differences, the
-    product with V⁻¹, Aᵀc; its solve runs in float64 and reproduces a consistent displacement error
-    unchanged). Both remove the motion with one Kabsch fit over the n_w vertices of rigid_weights:
-    its weighted sums are off by sqrt(n_w) u c per point, which tilts the fit by that over r_min, the
-    weighted vertices' spread about their long axis (sqrt of the two smaller covariance eigenvalues:
-    the temples are two patches across the head), and moves a vertex L from their centroid by
-    L/r_min times as much. Together 2 u c (6 [12] + sqrt(n_w) L / r_min).
+    3-term product with R, - S0, + T0); deformation transfer through ~6 more (d = x - S0, the edge
+    differences, the product with V⁻¹, Aᵀc; its solve is float64 and returns a consistent displacement
+    error unchanged). Both remove the motion with one Kabsch fit over the n_w = 720 vertices of
+    rigid_weights: its weighted sums are off by sqrt(n_w) u c per point, which tilts the fit by that
+    over r_min = 28 mm, the weighted vertices' spread about their long axis (the root of the two
+    smaller covariance eigenvalues: the temples are two patches on one line across the head; this is
+    the fit's condition), and moves a vertex L = 221 mm from their centroid by L / r_min times as much.
+    Together 2 u c (6 [12] + sqrt(n_w) L / r_min): 5.0e-3 [5.2e-3] mm (measured: 1e-4).
 
     global: α (N-1) is a fixed point of the joint least squares in (α, rotation, translation), so its
     error is that of the linearised joint solve α = P y, P the α-rows of the ridge pseudo-inverse of
-    [B, rotation fields of S0, translations] (the alternation computes it through sums over the V
-    vertices of products P_b,v · x_c,v, x_c the centred frame): |δα_b| <= 2 sqrt(V) u Σ_v |P_b,v| |x_c,v|
-    (Cauchy-Schwarz per vertex, so any rotation of the frame has the same bound), plus 2 tol for the
-    alternation's stopping rule (it stops once no coefficient moves by tol = 1e-5 in a round; rounds
-    contract by about half, so it stops within ~tol of the fixed point). The output T0 + Σ_b α_b ΔT_b
-    then moves by δα_b |ΔT_b| summed in quadrature over b (independent sums), plus its own rounding
-    2 (2 + sqrt(N-1)) u c.
+    [B, rotation fields of S0, translations] (its conditioning is in P). The fit forms it from sums over
+    the V = 5,016 vertices of P_b,v · x_c,v (x_c: the centred frame), so |δα_b| <= 2 sqrt(V) u
+    Σ_v |P_b,v| |x_c,v| (Cauchy-Schwarz per vertex: the same for any rotation of the frame), ~1.2e-3,
+    plus 2 tol for the alternation's stopping rule (it stops once no coefficient moves by tol = 1e-5
+    in a round; rounds contract by about half, 14 rounds from 0.3 to 1e-5, so it stops within ~tol of
+    the fixed point). The output T0 + Σ_b α_b ΔT_b moves by δα_b |ΔT_b| summed in quadrature over b
+    (independent sums), plus its own rounding 2 (2 + sqrt(N-1)) u c: 0.041 mm (measured: 3.2e-3 here
+    and on the machine of the issue; at most 4.0e-3 over 30 random motions). It is the largest because
+    the fit's moments hold whole coordinates (x_c ~ 100 mm) where α needs their small expression part.
     """
     c = max(np.abs(X).max(), np.abs(Xm).max())
     S, T = data["S"].astype(np.float64), data["T"].astype(np.float64)
@@ -263,7 +266,7 @@ def test_rigid_invariance(data, dt):
     for k in a:
         err = np.abs(np.asarray(b[k], np.float64) - np.asarray(a[k])).max()
         print(f"{k:12s} {err:.2e}  estimate {tol[k]:.2e}")
-        # the estimate must stay far below a real invariance bug (0.1 mm, e.g. a rotation left in)
+        # the estimate must stay well below a real invariance bug (0.1 mm, e.g. a leftover rotation)
         assert tol[k] < 0.1 / 2, (k, tol[k])
         np.testing.assert_allclose(np.asarray(b[k]), np.asarray(a[k]), rtol=0, atol=tol[k], err_msg=k)
     # without rigid removal the moved frame gives a different (wrong) answer
