@@ -21,11 +21,13 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(PY) -m facejax demo
 
+# Two worker processes (pytest-xdist), one test file each at a time: most of the suite is
+# single-threaded XLA compilation, so the two cores halve the wall time that one process takes.
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2 --dist loadfile
 
 test-slow: $(STAMP)
-	$(PY) -m pytest -q -m slow
+	$(PY) -m pytest -q -n 2 --dist loadfile -m slow
 
 bench: $(STAMP)
 	$(PY) -m benchmarks all
