@@ -93,6 +93,7 @@ def test_checkpoint_save_killed_at_every_operation(child, tmp_path, exchange):
     n_ops = child.trial(op="ckpt", path=str(path), seed=2, step=2, env=env)["ops"]
     assert _same(_flat(io.load_checkpoint(path).params), _flat(new))
     assert n_ops >= 8                                   # mkdir, 2 file fsyncs, dir fsyncs, the rename(s)
+    print(f"\n{n_ops} kill points ({'rename-exchange' if exchange else 'two renames'})")
     saw_missing = 0
     for k in range(n_ops):
         io.save_checkpoint(path, params=old, step=1)        # "the next save": it must clean up after the kill

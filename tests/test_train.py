@@ -399,7 +399,7 @@ def test_params_that_overflow_are_never_checkpointed_as_good(tmp_path):
     # An lr of 3e38 (finite in float32) keeps the loss and gradient of step 1 finite but
     # overflows the params to inf: the gradient at zero params, -2 X^T Y / n, exceeds 3.4e38 / 3e38.
     grad = 2 * X.T @ (-Y) / len(X)
-    assert np.abs(grad).max() * 3e38 > np.finfo(np.float32).max
+    assert float(np.abs(grad).max()) * 3e38 > float(np.finfo(np.float32).max)     # in float64
     cfg = TrainConfig(steps=3, lr=3e38, optimizer="sgd", log_every=1, ckpt_every=1)
     run = tmp_path / "run"
     with pytest.raises(NonFiniteLossError, match="params are not finite") as err:
