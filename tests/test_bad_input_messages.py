@@ -239,3 +239,17 @@ def test_demo_clears_only_its_own_training_run(tmp_path):
         demo._clear_demo_run(run)
     _assert_clear(e, "thesis.tex", "refusing")
     assert (run / "thesis.tex").read_text() == "mine" and io.list_checkpoints(run)
+
+
+def test_a_second_build_into_the_same_folder_at_once_is_refused(fake_generator, tmp_path):
+    partial = tmp_path / ".db.partial"
+    partial.mkdir()
+    fd = sfdb._lock(partial)                     # what a running build holds (flock: one per open file)
+    try:
+        with pytest.raises(ValueError) as e:
+            sfdb.build_database(CFG, tmp_path / "db", progress=False)
+        _assert_clear(e, "another process is building")
+    finally:
+        os.close(fd)
+    sfdb.build_database(CFG, tmp_path / "db", progress=False)                # free again: builds
+    sfdb.load_database(tmp_path / "db", verify=True)
