@@ -4,7 +4,6 @@ the Loop/midpoint stencils and invariants of rigid motions."""
 
 from __future__ import annotations
 
-import time
 
 import jax
 import jax.numpy as jnp
@@ -108,19 +107,16 @@ def test_dart_throw_edge_cases():
         R.dart_throw(p[:, :2], 5)
 
 
-def test_dart_throw_500k_to_20k_is_fast():
+def test_dart_throw_500k_to_20k():
     # A wavy 200 x 150 mm sheet with 500k random points, the size of the high-quality model (§2.7).
     rng = np.random.default_rng(0)
     xy = rng.uniform(size=(500_000, 2)) * [200.0, 150.0]
     p = np.c_[xy, 10 * np.sin(xy[:, 0] / 30) * np.cos(xy[:, 1] / 40)]
-    t = time.perf_counter()
-    idx, r = R.dart_throw(p, 20_000, seed=0, return_radius=True)
-    elapsed = time.perf_counter() - t
+    idx, r = R.dart_throw(p, 20_000, seed=0, return_radius=True)   # its speed is a benchmark's job
     assert 19_800 <= len(idx) <= 20_200
     sel = p[idx]
     from scipy.spatial import cKDTree
     assert cKDTree(sel).query(sel, k=2)[0][:, 1].min() > r
-    assert elapsed < 20.0        # ~1 s here; generous bound for a loaded 2-core machine
 
 
 # ---------------------------------------------------------------------------------------------
