@@ -34,6 +34,7 @@ from benchmarks import _harness
 from facejax.data import synthfaces as sf
 from facejax.data.synthfaces import performance as perf
 from facejax.retarget import evaluation, pipeline
+from facejax.synth.regions import skull_mesh
 
 NAME = "retargeting"
 TARGET_SECONDS_PER_FRAME = 1.0
@@ -52,7 +53,7 @@ def problem(resolution: str, frames: int, seed: int = 0):
                                             max_translation_mm=5.0)
     src = np.asarray(perf.apply_rigid(jnp.asarray(both[0]), rot, trans))
     src = src + np.random.default_rng(seed).normal(0.0, 0.1, src.shape).astype(np.float32)
-    skull = pipeline.synthfaces_skull(jax.tree.map(lambda a: a[1], ids), top)
+    skull = skull_mesh(jax.tree.map(lambda a: a[1], ids), top)
     return rigs[0], rigs[1], top, skull, src, both[1]
 
 

@@ -34,7 +34,6 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from experiments.synthfaces_figures import face_region
 from facejax.data import synthfaces as sf
 from facejax.data.synthfaces import scan as scan_mod
 from facejax.data.synthfaces.landmarks import landmark_uv
@@ -97,7 +96,7 @@ def make_setup(template_vertices: int, identities: int, basis_identities: int, s
     fx, fy = sf.layout.uv_to_face(uv)
     template_valid = (np.abs(fx) < 75) & (fy > -95) & (fy < 85)
     landmark_index = np.argmin(((uv[None] - np.asarray(landmark_uv("ibug68"))[:, None]) ** 2).sum(-1), axis=1)
-    return Setup(np.asarray(top.faces), uv, face_region(uv), template_valid, landmark_index,
+    return Setup(np.asarray(top.faces), uv, sf.layout.face_region(uv), template_valid, landmark_index,
                  shapes[:identities], basis, jax.tree.map(lambda x: x[:identities], ids))
 
 

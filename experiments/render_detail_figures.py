@@ -20,7 +20,8 @@ from PIL import Image
 
 from facejax.data import synthfaces as sf
 from facejax.geometry import mesh
-from facejax.render import camera, detail, head, lighting, skin
+from facejax.render import camera, detail, lighting, skin
+from facejax.synth import head
 
 
 def _png(rows, path: Path) -> None:

@@ -33,7 +33,7 @@ onto the frame with temples-only weights (``stable_weights(uv, forehead=0, nose_
 cheekbones=0)``, see :mod:`facejax.retarget.baselines`); ours and the global rig then refine it in
 their fits, deformation and delta transfer use it as is (``rigid=True``); deformation transfer's
 translation anchor uses the same weights. Errors are per-vertex Euclidean distances (mm) over the face
-region (``experiments.synthfaces_figures.face_region``), pooled over frames; per-region means use
+region (``facejax.data.synthfaces.layout.face_region``), pooled over frames; per-region means use
 ``sf.layout.regions`` (skin, brows, eyes, inner mouth).
 
 Ablations (protocol A on the first ``ablation_sources`` x ``ablation_targets`` pairs): patch count,
@@ -65,7 +65,6 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from experiments.synthfaces_figures import face_region
 from facejax.data import synthfaces as sf
 from facejax.data.synthfaces import performance as perf
 from facejax.geometry import stabilization
@@ -75,6 +74,7 @@ from facejax.retarget import evaluation as ev
 from facejax.retarget import patch_fit as pf
 from facejax.retarget import patches as _patches
 from facejax.retarget import pipeline
+from facejax.synth import regions as synth_regions
 
 RIG = 20                                       # shapes per character: the first 20 of sf.EXPRESSIONS
 METHODS = ("ours", "ours_local", "global", "deformation", "delta")
@@ -183,8 +183,8 @@ def make_data(cfg: Config) -> Data:
     uv = np.asarray(top.uv)
     ids = sf.sample_identities(jax.random.PRNGKey(cfg.seed), cfg.sources + cfg.targets)
     shapes = np.asarray(sf.faces_for(ids, uv, np.eye(sf.N_EXPRESSIONS, dtype=np.float32)[:RIG]), np.float32)
-    w = np.asarray(stabilization.stable_weights(uv, forehead=0.0, nose_bridge=0.0, cheekbones=0.0), np.float32)
-    return Data(top, uv, np.asarray(top.faces), face_region(uv), np.asarray(sf.layout.regions(uv)), w,
+    w = np.asarray(sf.layout.stable_weights(uv, forehead=0.0, nose_bridge=0.0, cheekbones=0.0), np.float32)
+    return Data(top, uv, np.asarray(top.faces), sf.layout.face_region(uv), np.asarray(sf.layout.regions(uv)), w,
                 shapes[:cfg.sources], shapes[cfg.sources:], ids)
 
 
@@ -195,7 +195,7 @@ def _ident(data: Data, i: int) -> dict:
 def skull(data: Data, who: str, i: int):
     """The cranium mesh of source or target ``i`` (``who`` ``"source"`` / ``"target"``)."""
     k = i if who == "source" else data.S.shape[0] + i
-    return pipeline.synthfaces_skull(_ident(data, k), data.topology)
+    return synth_regions.skull_mesh(_ident(data, k), data.topology)
 
 
 def _noise(cfg: Config, shape, *tag) -> np.ndarray:

@@ -31,7 +31,7 @@ Sections (each a table in ``results.md``):
 * (g) the FaceWarehouse protocol (only with ``--dataset facewarehouse``).
 
 Errors are mean per-vertex Euclidean distances (mm) over all vertices unless a column says "face"
-(:func:`experiments.synthfaces_figures.face_region`). Writes ``results.json``, ``results.md`` and the
+(:func:`facejax.data.synthfaces.layout.face_region`). Writes ``results.json``, ``results.md`` and the
 figures (``identities.png``, ``expression_strip.png``, ``retarget_strip.png``, ``pca.png``,
 ``extrapolation.png``, ``albedo_sr.png``) into ``--out``.
 """
@@ -50,9 +50,9 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from experiments.synthfaces_figures import face_region
 from facejax import io
 from facejax import train as _train
+from facejax.data import formats
 from facejax.data import synthfaces as sf
 from facejax.data.synthfaces import database as sdb
 from facejax.data.synthfaces import layout as L
@@ -60,6 +60,7 @@ from facejax.data.synthfaces.landmarks import landmark_uv
 from facejax.models import facewarehouse as _fw
 from facejax.models import pca as _pca
 from facejax.models import sdfm, sdfm_fit
+from facejax.synth import training_data
 
 ISSUE = {"pca_gain": 0.15, "pca_dims": (8, 16), "dynamic_gain": 0.30}
 
@@ -151,7 +152,7 @@ def load_data(cfg: Config, progress: bool = True) -> Data:
     albedo = np.asarray(db.albedo[train], np.float32)
     ds = sdfm.build_dataset(static, albedo, np.concatenate(frames) if frames else None,
                             np.concatenate(subjects) if subjects else None)
-    return Data(db, train, val, ds, heldout, face_region(db.uv))
+    return Data(db, train, val, ds, heldout, sf.layout.face_region(db.uv))
 
 
 def geometry_only(data: Data) -> Data:
@@ -569,8 +570,8 @@ def section_albedo_sr(cfg: Config, out: Path, progress: bool) -> dict:
         raise ValueError(f"sr_identities must be >= 2 (training and held-out), got {cfg.sr_identities}")
     n_tr = cfg.sr_identities - max(cfg.sr_identities // 3, 1)
     t0 = time.perf_counter()
-    tr_up, tr_gt, mask = sr.synthfaces_sr_data(jax.random.PRNGKey(cfg.seed + 100), n_tr, res, fac, top.uv, top.faces)
-    te_up, te_gt, _ = sr.synthfaces_sr_data(jax.random.PRNGKey(cfg.seed + 200), cfg.sr_identities - n_tr, res, fac,
+    tr_up, tr_gt, mask = training_data.sr_data(jax.random.PRNGKey(cfg.seed + 100), n_tr, res, fac, top.uv, top.faces)
+    te_up, te_gt, _ = training_data.sr_data(jax.random.PRNGKey(cfg.seed + 200), cfg.sr_identities - n_tr, res, fac,
                                             top.uv, top.faces)
     scfg = sr.Config.tiny(base=16, n_down=2, n_res=3, n_scales=2, disc_base=16, betas=(0.5, 0.999), n_critic=1,
                           weight_init="he", zero_output=True)
@@ -624,7 +625,7 @@ def section_landmarks(params, mcfg, data: Data, cfg: Config, frames, progress: b
     subjects = sorted({s for _, s in data.heldout})
     idents = jax.tree.map(lambda a: np.asarray(a)[np.asarray(subjects)], db.identities)
     t0 = time.perf_counter()
-    ldata = ln.synthfaces_landmark_data(jax.random.PRNGKey(cfg.seed + 5), idents, jnp.asarray(db.uv), norm, mcfg,
+    ldata = training_data.landmark_data(jax.random.PRNGKey(cfg.seed + 5), idents, jnp.asarray(db.uv), norm, mcfg,
                                         cfg.landmark_samples, n_perf_frames=cfg.landmark_samples // 2)
     lcfg = ln.Config()
     params_l, res = ln.train_landmark_net(jax.random.PRNGKey(cfg.seed + 6), params, mcfg, ldata, lcfg,
@@ -634,7 +635,7 @@ def section_landmarks(params, mcfg, data: Data, cfg: Config, frames, progress: b
     for s, _, w, X, B in frames:
         shapes = np.asarray(db.verts[s], np.float64)
         alb = np.asarray(db.albedo[s, 0], np.float32)
-        lm = ln.frontal_landmarks(_ident(db, s), w)
+        lm = training_data.frontal_landmarks(_ident(db, s), w)
         Y = np.asarray(ln.track_video(params, mcfg, norm, params_l, lcfg, shapes[0], lm, neutral_albedo=alb))
         z = sdfm.identity_code(params, mcfg, norm, shapes[0], alb)
         fitted = np.asarray(sdfm.synthesize(params, mcfg, norm, z, B)[0])
@@ -686,8 +687,8 @@ def run_facewarehouse(root: Path, cfg: Config, out: Path, n_train: int = 140, sc
     The thesis's comparison numbers are not in its text, so this prints ours only."""
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    r = _fw.run_protocol(root, cfg.steps, n_train=n_train, batch_size=cfg.batch, seed=cfg.seed, scale=scale,
-                         progress=None)
+    r = _fw.run_protocol(formats.load_facewarehouse(root), cfg.steps, n_train=n_train, batch_size=cfg.batch,
+                         seed=cfg.seed, scale=scale, progress=None)
     res = {"config": _json(asdict(cfg)), "dataset": str(root), "n_train": n_train,
            "tester_train": r["tester_train"], "tester_test": r["tester_test"],
            "latent": {"n_id": r["config"].n_id, "n_exp": r["config"].n_exp},

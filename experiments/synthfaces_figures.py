@@ -66,12 +66,6 @@ def generation_speed(n_identities: int, resolution: str = "5k") -> dict:
             "seconds_warm": warm, "mesh_95k_vertices": len(big.uv), "mesh_95k_seconds_median": float(np.median(times))}
 
 
-def face_region(uv) -> np.ndarray:
-    """Vertices inside the face (the region a face rig animates): |fx| < 70 mm, -90 < fy < 80 mm."""
-    fx, fy = sf.layout.uv_to_face(np.asarray(uv))
-    return (np.abs(fx) < 70) & (fy > -90) & (fy < 80)
-
-
 def nonlinearity(n_identities: int, n_combos: int, dense: bool = False) -> dict:
     """Per identity: fit a linear blendshape model (its own 23 one-hot deltas) by least squares to
     random combinations and report the residual (mean over all vertices, over the face region, and
@@ -81,7 +75,7 @@ def nonlinearity(n_identities: int, n_combos: int, dense: bool = False) -> dict:
     combos = random_combinations(n_combos, dense=dense)
     basis = np.asarray(sf.faces_for(ids, top.uv, jnp.eye(sf.N_EXPRESSIONS)))
     targets = np.asarray(sf.faces_for(ids, top.uv, jnp.asarray(combos)))
-    face = face_region(top.uv)
+    face = sf.layout.face_region(top.uv)
     rows = []
     for i in tqdm(range(n_identities), desc="nonlinearity", leave=False):
         deltas = (basis[i, 1:] - basis[i, 0]).reshape(sf.N_EXPRESSIONS - 1, -1).T
@@ -124,7 +118,7 @@ def expression_magnitudes(n_identities: int) -> dict:
     ids = sf.sample_identities(jax.random.PRNGKey(1), n_identities)
     shapes = np.asarray(sf.faces_for(ids, top.uv, jnp.eye(sf.N_EXPRESSIONS)))
     d = np.linalg.norm(shapes[:, 1:] - shapes[:, :1], axis=-1)                # (I, 23, V)
-    face = face_region(top.uv)
+    face = sf.layout.face_region(top.uv)
     return {name: {"face_mean_mm": float(d[:, e][:, face].mean()), "max_mm": float(d[:, e].max(-1).mean())}
             for e, name in enumerate(sf.EXPRESSIONS[1:])}
 

@@ -65,12 +65,13 @@ def render_sheet(db: sfdb.Database, path: Path, *, identities=range(3), sequence
                  spp: int = 16, resolution: str = "5k", complete: bool = True, progress: bool = True) -> Path:
     """Mitsuba renders (:func:`facejax.render.skin.render`, studio lighting) of the database's
     ``identities`` through an expression ``sequence`` (columns; each a tuple of (expression, weight)):
-    per identity a skin-only row and, with ``complete``, a full-head row (:mod:`facejax.render.head`:
+    per identity a skin-only row and, with ``complete``, a full-head row (:mod:`facejax.synth.head`:
     eyes, mouth, hair, shoulders, backdrop, with the skin cut open at the eyes and mouth)."""
     from PIL import Image
     from tqdm.auto import tqdm
 
-    from facejax.render import camera, head, lighting, skin
+    from facejax.render import camera, lighting, skin
+    from facejax.synth import head
 
     cam = camera.camera(size, size, eye=(0.0, 0.0, 700.0), target=(0.0, -20.0, 0.0))
     env = lighting.envmap_emitter(lighting.studio())

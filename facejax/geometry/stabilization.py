@@ -8,7 +8,8 @@ what is left are the expression's own deformations. No skin point moves perfectl
 the thesis (citing Beeler & Bradley 2014) stabilises through anatomy rather than through plain
 alignment. The thesis gives no details; what is done here, and why:
 
-1. **Weights toward stable skin** (:func:`stable_weights`). Skin over bone that no expression muscle
+1. **Weights toward stable skin** (a face model's ``stable_weights``, e.g.
+   :func:`facejax.data.synthfaces.layout.stable_weights`). Skin over bone that no expression muscle
    moves: the temples and the side of the cranium above the ear line get full weight; the upper
    forehead (it slides over the skull with the frontalis, Beeler & Bradley's central observation),
    the nose bridge and the upper cheekbones get small weights; mouth, jaw, eyelids and brows get zero.
@@ -79,7 +80,7 @@ from jaxtyping import Array, Float
 from facejax.geometry import rigid
 
 
-__all__ = ["Stabilization", "stable_weights", "stabilize", "stabilize_sequence", "apply_transforms", "ROBUST"]
+__all__ = ["Stabilization", "stabilize", "stabilize_sequence", "apply_transforms", "ROBUST"]
 
 ROBUST = (None, "huber", "geman_mcclure")
 
@@ -105,57 +106,6 @@ def _smoothstep(e0, e1, x):
     """0 at e0, 1 at e1 (either order), C1 in between."""
     u = jnp.clip((x - e0) / (e1 - e0), 0.0, 1.0)
     return u * u * (3.0 - 2.0 * u)
-
-
-def _bump(a, b):
-    """Compactly supported C1 bump: 1 at (0, 0), exactly 0 outside the unit disc."""
-    return jnp.maximum(1.0 - a * a - b * b, 0.0) ** 2
-
-
-def stable_weights(uv: Float[Array, "V 2"] | None = None, *, fx: Float[Array, "V"] | None = None,
-                   fy: Float[Array, "V"] | None = None, temples: float = 1.0, forehead: float = 0.1,
-                   nose_bridge: float = 0.3, cheekbones: float = 0.1) -> Float[Array, "V"]:
-    """Per-vertex weights (V,) >= 0 emphasising anatomically stable skin, for SynthFaceDB-like layouts.
-
-    Give either ``uv`` (V, 2) of the SynthFaceDB layout, or its canonical face coordinates ``fx``, ``fy``
-    (V,) in mm (``fx`` arc length across the face, 0 on the midline; ``fy`` height, 0 at the nose base,
-    eyes at 30, brows ~43, mouth at -35), e.g. from another template mapped to that frame. Regions and
-    their default weights (see the module docstring for the measurements behind them):
-
-    - ``temples``: temples and the side of the cranium above the ear line (|fx| >= 75..95, fy >= 20..35);
-    - ``forehead``: the upper forehead (fy >= 60..70), low because it slides with the frontalis;
-    - ``nose_bridge``: the nasion between the eyes (|fx| < 8, 23 < fy < 35);
-    - ``cheekbones``: the upper zygoma (46 < |fx| < 70, 6 < fy < 22).
-
-    Mouth, jaw, eyelids and brows are exactly zero. Ramps are smooth (C1), so weights are differentiable
-    in the coordinates. Pass the result to :func:`stabilize` as ``weights``.
-    """
-    if uv is not None:
-        if fx is not None or fy is not None:
-            raise ValueError("give either uv or fx/fy, not both")
-        uv = jnp.asarray(uv)
-        if uv.ndim != 2 or uv.shape[1] != 2:
-            raise ValueError(f"uv must be (V, 2), got shape {uv.shape}")
-        from facejax.data.synthfaces.layout import uv_to_face   # geometry must not import data at load time
-        fx, fy = uv_to_face(uv.astype(jnp.float32) if not jnp.issubdtype(uv.dtype, jnp.floating) else uv)
-    elif fx is None or fy is None:
-        raise ValueError("give uv (V, 2) or both fx and fy (V,)")
-    fx, fy = jnp.asarray(fx), jnp.asarray(fy)
-    if fx.ndim != 1 or fx.shape != fy.shape:
-        raise ValueError(f"fx and fy must be (V,) arrays of one shape, got {fx.shape} and {fy.shape}")
-    for name, value in (("temples", temples), ("forehead", forehead), ("nose_bridge", nose_bridge),
-                        ("cheekbones", cheekbones)):
-        if not (isinstance(value, numbers.Real) and np.isfinite(value) and value >= 0):
-            raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
-    if not jnp.issubdtype(fx.dtype, jnp.floating):
-        fx, fy = fx.astype(jnp.float32), fy.astype(jnp.float32)
-    afx = jnp.abs(fx)
-    side = _smoothstep(75.0, 95.0, afx)
-    w = temples * side * _smoothstep(20.0, 35.0, fy)
-    w += forehead * (1.0 - side) * _smoothstep(60.0, 70.0, fy)
-    w += nose_bridge * _bump(fx / 8.0, (fy - 29.0) / 6.0)
-    w += cheekbones * _bump((afx - 58.0) / 12.0, (fy - 14.0) / 8.0)
-    return w
 
 
 # ---------------------------------------------------------------------------------------------- solver
@@ -350,7 +300,7 @@ def _prepare(frames, reference, weights, skull, thickness, robust, scale, skull_
 
 _COMMON = """
     reference: (V, 3) mm, the canonical frame (usually the neutral; stabilising it gives the identity).
-    weights: (V,) >= 0 per-vertex weights, e.g. :func:`stable_weights`; None = uniform (all skin, which
+    weights: (V,) >= 0 per-vertex weights, e.g. a face model's ``stable_weights``; None = uniform (all skin, which
     the robust loss and the consensus passes must then sort out). At least 3 non-collinear weighted points.
     skull: (V, 3) skull points in correspondence with the skin, in the reference frame (None: no skull
     term); thickness: (V,) target skin-to-skull distance in mm (default: the reference's, |y_i - s_i|).

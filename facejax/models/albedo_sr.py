@@ -13,7 +13,7 @@ Params are nested dicts::
 
 Every function taking ``cfg`` is jittable with ``cfg`` static. Training (spec 3.2 [R]): Adam (lr 1e-4,
 betas (0, 0.9), see :func:`optimizers`), ``cfg.n_critic`` steps of :func:`critic_loss` per step of
-:func:`generator_loss`; :func:`train_sr` runs that loop, on pairs from :func:`synthfaces_sr_data`.
+:func:`generator_loss`; :func:`train_sr` runs that loop, on pairs such as :func:`facejax.synth.training_data.sr_data`'s.
 """
 
 from __future__ import annotations
@@ -35,8 +35,7 @@ from facejax.nn import upsample as _upsample
 __all__ = ["Config", "DiscOutput", "reflect_pad", "upsample", "generator_init", "generator_apply",
            "super_resolve", "discriminator_init", "discriminator_apply", "gradient_penalty", "critic_loss",
            "generator_loss", "l1_loss", "perceptual_loss", "vgg19_init", "vgg19_features", "make_features_fn",
-           "default_features_fn", "optimizers", "VGG_LAYERS", "reconstruction_loss", "train_sr",
-           "synthfaces_sr_data"]
+           "default_features_fn", "optimizers", "VGG_LAYERS", "reconstruction_loss", "train_sr"]
 
 
 # ------------------------------------------------------------------------------------------------ config
@@ -582,40 +581,3 @@ def train_sr(key, cfg: Config, a_up: Float[np.ndarray, "n h w 3"], target: Float
         if progress:
             bar.set_postfix(l1=f"{history['l1'][-1]:.4f}")
     return g, d, history
-
-
-def synthfaces_sr_data(key, n_identities: int, res_high: int, factor: int, uv: Float[np.ndarray, "V 2"],
-                       faces: np.ndarray, b: Float[Array, "24"] | None = None
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """SR training pairs from SynthFaceDB (spec 03 3.2 [R]: inputs built from the ground truth).
-
-    For each of ``n_identities`` identities drawn with ``key``: the per-vertex albedo at the mesh's
-    vertex ``uv`` (V, 2) (point samples of the continuous ground truth), rasterised over ``faces``
-    (F, 3) at ``res_high // factor`` and bilinearly upscaled by ``factor``
-    (:func:`facejax.models.uv_texture.low_res_input`) is ``A_up``; the albedo evaluated at the texels of
-    a ``res_high`` texture (:func:`facejax.data.synthfaces.albedo.albedo_texture`) is ``A_GT``.
-    ``b`` (24,): blendweights for every identity (neutral when None).
-
-    Returns ``(a_up, a_gt, mask)``: (N, res_high, res_high, 3) float32 each, and the chart mask
-    (res_high, res_high) float32 (1 where the UV triangles cover a high-resolution texel centre).
-    """
-    # Lazy imports: data is not a dependency of the model code proper, and uv_texture imports this module.
-    from facejax.data import synthfaces as sf
-    from facejax.data.synthfaces.albedo import albedo_texture
-    from facejax.models import uv_texture
-
-    if not isinstance(factor, int) or factor < 1 or not isinstance(res_high, int) or res_high % factor:
-        raise ValueError(f"res_high must be an int multiple of the int factor, got {res_high!r} and {factor!r}")
-    if n_identities < 1:
-        raise ValueError(f"n_identities must be >= 1, got {n_identities}")
-    uv = np.asarray(uv, np.float32)
-    idents = sf.sample_identities(key, n_identities)
-    per_vertex = jax.jit(sf.albedo)
-    a_up, a_gt = [], []
-    for i in range(n_identities):
-        ident = jax.tree.map(lambda a: a[i], idents)
-        a_up.append(uv_texture.low_res_input(np.asarray(per_vertex(ident, jnp.asarray(uv), b)), uv, faces,
-                                             res_high // factor, factor)[0])
-        a_gt.append(albedo_texture(ident, res_high, b))
-    _, mask = uv_texture.rasterise_uv(np.zeros((len(uv), 1), np.float32), uv, faces, res_high)
-    return np.stack(a_up), np.stack(a_gt), mask.astype(np.float32)

@@ -12,14 +12,13 @@ augmentation (:func:`make_augmented_sampler`): half of every batch are synthetic
 expression. :func:`evaluate` predicts every test mesh from its subject's neutral and the expression's
 one-hot, ``D(mu_id(neutral), mu_exp(e_j))``, Kabsch-aligns the prediction to the ground truth on the
 evaluated vertices and reports the mean per-vertex Euclidean error over them, summarised by mean, median
-and max over the meshes. :func:`run_protocol` does it all from a dataset folder.
+and max over the meshes. :func:`run_protocol` does it all from the loaded dataset.
 """
 
 from __future__ import annotations
 
 import functools
 import numbers
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -27,7 +26,6 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from facejax import train as _train
-from facejax.data import formats
 from facejax.geometry import rigid
 from facejax.models import sdfm
 from facejax.models.pca import mean_vertex_error
@@ -35,7 +33,7 @@ from facejax.models.pca import mean_vertex_error
 __all__ = ["N_EXPRESSIONS", "N_TRAIN", "split", "config", "dataset", "make_augmented_sampler", "predict",
            "aligned_errors", "evaluate", "facewarehouse_eval", "run_protocol"]
 
-N_EXPRESSIONS = formats.FW_EXPRESSIONS   # 47, shape_0 = neutral
+N_EXPRESSIONS = 47   # FaceWarehouse's blendshapes per identity (data.formats.FW_EXPRESSIONS), shape_0 = neutral
 N_TRAIN = 140                            # Jiang et al. 2019: identities 1-140 train, 141-150 test
 
 
@@ -212,10 +210,11 @@ def facewarehouse_eval(params: dict, cfg: sdfm.Config, norm: sdfm.Normaliser, da
     return evaluate(params, cfg, norm, split(data, n_train)[1]["verts"], vertex_mask)
 
 
-def run_protocol(root, steps: int, *, n_train: int = N_TRAIN, batch_size: int = 32, seed: int = 0,
+def run_protocol(data: dict, steps: int, *, n_train: int = N_TRAIN, batch_size: int = 32, seed: int = 0,
                  scale: float = 1.0, vertex_mask: Float[Array, "V"] | None = None, log_every: int = 100,
                  progress: bool | None = None, run_dir=None, **config_overrides) -> dict:
-    """Load FaceWarehouse from ``root`` (``Tester_<i>/Blendshape/shape_<j>.obj``), split it, train the
+    """Split FaceWarehouse ``data`` (the dict of ``facejax.data.formats.load_facewarehouse(root)``: ``verts``
+    (I, 47, V, 3), ``faces``, ``tester`` (I,); the model layer loads no files), train the
     protocol's SDFM for ``steps`` Adam updates at ``cfg.lr`` (5e-4) on augmented batches of ``batch_size``,
     and evaluate it on the test identities.
 
@@ -227,7 +226,9 @@ def run_protocol(root, steps: int, *, n_train: int = N_TRAIN, batch_size: int = 
     steps = _check_int(steps, "steps", 1)
     if not (isinstance(scale, numbers.Real) and np.isfinite(scale) and scale > 0):
         raise ValueError(f"scale must be a finite number > 0, got {scale!r}")
-    data = formats.load_facewarehouse(Path(root))
+    if not (isinstance(data, dict) and {"verts", "tester"} <= data.keys()):
+        raise ValueError("data must be the dict of facejax.data.formats.load_facewarehouse(root) (verts, faces, "
+                         f"tester), got {type(data).__name__}")
     data = dict(data, verts=data["verts"].astype(np.float64) * float(scale))
     tr, te = split(data, n_train)
     V = tr["verts"].shape[2]

@@ -1,5 +1,6 @@
 """2-D landmarks -> SDFM expression code (spec 03 sections 2.8 and 5): normalisation, the network, its
-loss through the frozen SDFM, a SynthFaceDB training set, and landmark-driven tracking / retargeting.
+loss through the frozen SDFM, and landmark-driven tracking / retargeting (training sets from a face model:
+:func:`facejax.synth.training_data.landmark_data`).
 
 Pipeline (thesis Fig. 3.9). 68 image landmarks (iBUG-68 order, pixels) -> :func:`normalize_landmarks`
 (centroid and inter-ocular scale factored out, 136 numbers) -> :func:`apply` (an MLP of residual FC
@@ -12,7 +13,7 @@ network receives gradients (the SDFM params pass through ``jax.lax.stop_gradient
 
 Normalisation removes image translation and uniform scale only; in-plane rotation, out-of-plane head
 rotation and perspective are *not* factored out (the thesis factors out translation and scale), so the
-training set :func:`synthfaces_landmark_data` jitters the head pose to teach the network to tolerate
+training set (:func:`facejax.synth.training_data.landmark_data`) jitters the head pose to teach the network to tolerate
 them. Per-actor (one identity, the thesis's setting) and pooled (several identities) training sets are
 both supported.
 
@@ -30,15 +31,13 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.spatial.transform
 from jaxtyping import Array, Float
 
 from facejax.models import sdfm
 from facejax.nn import activations, dense, resmlp
 
-__all__ = ["frontal_landmarks",
-           "Config", "LandmarkData", "N_LANDMARKS", "EYE_CORNERS", "normalize_landmarks", "init", "n_codes",
-           "apply", "loss", "make_loss_fn", "synthfaces_landmark_data", "batch", "make_sampler", "train_landmark_net",
+__all__ = ["Config", "LandmarkData", "N_LANDMARKS", "EYE_CORNERS", "normalize_landmarks", "init", "n_codes",
+           "apply", "loss", "make_loss_fn", "batch", "make_sampler", "train_landmark_net",
            "landmarks_to_expression", "track_video"]
 
 N_LANDMARKS = 68
@@ -47,7 +46,6 @@ _IN = 2 * N_LANDMARKS
 # Eye corners closer than this fraction of the landmarks' RMS spread count as coincident: the scale
 # 1 / d would blow the normalised vector up by more than a million.
 _MIN_EYE_FRACTION = 1e-6
-_DISTANCE_MM = 700.0        # the frontal camera's distance to the face centre (facejax.render.camera's default)
 
 
 # ------------------------------------------------------------------------------------------------ config
@@ -247,146 +245,6 @@ class LandmarkData(NamedTuple):
     subject: np.ndarray
     identity_inputs: np.ndarray
     target: np.ndarray
-
-
-def _random_blendweights(rng: np.random.Generator, n: int, n_blend: int, static_fraction: float,
-                         max_active: int) -> np.ndarray:
-    """n affine blendweight vectors: with probability ``static_fraction`` a one-hot static (neutral
-    included), else 1..max_active distinct expressions with weights U[0, 1]; b[0] = 1 - sum of the rest."""
-    b = np.zeros((n, n_blend))
-    static = rng.random(n) < static_fraction
-    b[np.flatnonzero(static), rng.integers(0, n_blend, static.sum())] = 1.0
-    for i in np.flatnonzero(~static):
-        idx = rng.choice(np.arange(1, n_blend), size=rng.integers(1, max_active + 1), replace=False)
-        b[i, idx] = rng.random(idx.size)
-        b[i, 0] = 1.0 - b[i, 1:].sum()
-    return b
-
-
-def _chunked(fn, bs: np.ndarray, chunk: int = 24) -> np.ndarray:
-    """fn(bs) in zero-padded chunks of ``chunk`` rows, so every call reuses one compilation (24 rows,
-    as :func:`facejax.models.sdfm.synthfaces_dataset` uses, so the two share ``faces_for``'s)."""
-    n = bs.shape[0]
-    padded = np.concatenate([bs, np.zeros((-n % chunk, bs.shape[1]))]).astype(np.float32)
-    return np.concatenate([np.asarray(fn(c)) for c in np.split(padded, len(padded) // chunk)])[:n]
-
-
-@functools.cache
-def _landmarks_fn():
-    """Jitted ``(ident, bs (E, 24)) -> (E, 68, 3)`` mm: ``sf.landmarks`` vmapped over blendweights, built once
-    per process so that every data set reuses its compilation."""
-    from facejax.data import synthfaces as sf
-    return jax.jit(jax.vmap(lambda i, b: sf.landmarks(i, b, "ibug68"), in_axes=(None, 0)))
-
-
-@functools.cache
-def _project_fn():
-    """Jitted ``(points (N, 68, 3), cam) -> (pixels, depth, visible)``, each with leading axis N."""
-    from facejax.render import camera as cam_mod
-    return jax.jit(jax.vmap(cam_mod.project, in_axes=(0, None)))
-
-
-def frontal_landmarks(ident: dict, bs: Float[Array, "T 24"], image_size: int = 512) -> np.ndarray:
-    """Exact iBUG-68 landmarks of one identity at blendweights (T, 24) seen by the training sets' frontal
-    camera (700 mm, no head motion, no detector noise): (T, 68, 2) pixels (a noise-free "video")."""
-    from facejax.render import camera as cam_mod
-    ident = jax.tree.map(np.asarray, ident)
-    lm3 = _chunked(lambda c: _landmarks_fn()(ident, c), np.asarray(bs, np.float32).reshape(-1, 24))
-    cam = cam_mod.camera(image_size, image_size, eye=(0.0, 0.0, _DISTANCE_MM))
-    return np.asarray(_project_fn()(jnp.asarray(lm3, jnp.float32), cam)[0])
-
-
-def synthfaces_landmark_data(key, idents: dict, uv: Float[Array, "V 2"], norm: sdfm.Normaliser,
-                             sdfm_cfg: sdfm.Config, n_samples: int, *, static_fraction: float = 0.25,
-                             max_active: int = 4, n_perf_frames: int = 0, perf_kind: str = "dialogue",
-                             max_rotation_deg: float = 5.0, max_translation_mm: float = 15.0,
-                             scale_jitter: float = 0.1, noise_px: float = 0.0, image_size: int = 512
-                             ) -> LandmarkData:
-    """A SynthFaceDB landmark -> code training set for identities ``idents`` (dict, leading axis S).
-
-    Per identity: ``n_samples`` random affine blendweight vectors (see ``static_fraction``,
-    ``max_active``) plus ``n_perf_frames`` frames of a ``perf_kind`` performance
-    (:func:`facejax.data.synthfaces.performance.performance`, made affine). For each, the exact 3-D
-    iBUG-68 landmarks (``sf.landmarks``, mm) are moved by a random head pose -- rotation about the
-    origin (face centre) with each rotation-vector component uniform in +-``max_rotation_deg``,
-    x / y translation uniform in +-``max_translation_mm``, and a depth change that scales the image by a
-    factor uniform in [1 - scale_jitter, 1 + scale_jitter] -- and projected with a frontal 85 mm camera
-    700 mm away (``image_size`` square pixels, :mod:`facejax.render.camera`), plus optional Gaussian
-    detector noise of ``noise_px`` pixels. Targets are the identity's faces at ``uv`` (V, 2) for the same
-    blendweights, as normalised displacements of ``norm`` (geometry only). One identity makes a
-    per-actor set, several a pooled one. Deterministic for ``key``.
-    """
-    from facejax.data import synthfaces as sf        # data is not a dependency of the model code proper
-    from facejax.data.synthfaces import performance as perf
-    from facejax.render import camera as cam_mod
-
-    if sdfm_cfg.n_blend != sf.N_EXPRESSIONS:
-        raise ValueError(f"SynthFaceDB has {sf.N_EXPRESSIONS} blendweights but the SDFM has "
-                         f"n_blend = {sdfm_cfg.n_blend}")
-    if int(n_samples) < 0 or int(n_perf_frames) < 0 or int(n_samples) + int(n_perf_frames) == 0:
-        raise ValueError(f"need n_samples >= 0, n_perf_frames >= 0 and at least one sample, got {n_samples}, "
-                         f"{n_perf_frames}")
-    if not 0 <= static_fraction <= 1:
-        raise ValueError(f"static_fraction must be in [0, 1], got {static_fraction}")
-    if not 1 <= max_active < sf.N_EXPRESSIONS:
-        raise ValueError(f"max_active must be in [1, {sf.N_EXPRESSIONS - 1}], got {max_active}")
-    if not 0 <= scale_jitter < 1:
-        raise ValueError(f"scale_jitter must be in [0, 1), got {scale_jitter}")
-    for name, v in (("max_rotation_deg", max_rotation_deg), ("max_translation_mm", max_translation_mm),
-                    ("noise_px", noise_px)):
-        if not (np.isfinite(v) and v >= 0):
-            raise ValueError(f"{name} must be finite and >= 0, got {v}")
-    S = int(jax.tree.leaves(idents)[0].shape[0])
-    uv = np.asarray(uv, np.float32)
-    V = norm.mean_neutral.shape[0]
-    if uv.ndim != 2 or uv.shape != (V, 2):
-        raise ValueError(f"uv must be ({V}, 2) to match the normaliser, got shape {uv.shape}")
-    if sdfm_cfg.albedo and norm.mean_albedo is None:
-        raise ValueError("the SDFM encodes XYZRGB neutrals but the normaliser is geometry-only")
-
-    rng = np.random.default_rng(np.asarray(jax.random.randint(key, (2,), 0, 2 ** 31 - 1)))
-    k_perf = jax.random.fold_in(key, 1)
-    # Host copies: slicing device arrays eagerly would compile one gather per leaf and shape.
-    idents = jax.tree.map(np.asarray, idents)
-    lm_fn = _landmarks_fn()
-    e0 = np.eye(sf.N_EXPRESSIONS, dtype=np.float32)[:1]
-
-    bs, subject, lm3, geo, x_id = [], [], [], [], []
-    perf_keys = jax.random.split(k_perf, S)
-    for s in range(S):
-        b = _random_blendweights(rng, int(n_samples), sf.N_EXPRESSIONS, static_fraction, max_active)
-        if n_perf_frames:
-            p = np.asarray(perf.performance(perf_keys[s], int(n_perf_frames), perf_kind), np.float64)
-            p[:, 0] = 1.0 - p[:, 1:].sum(1)                    # SynthFaceDB ignores b[0]; the SDFM is affine
-            b = np.concatenate([b, p])
-        ident = jax.tree.map(lambda a: a[s], idents)
-        ident1 = jax.tree.map(lambda a: a[s:s + 1], idents)
-        bs.append(b)
-        subject.append(np.full(len(b), s))
-        lm3.append(_chunked(lambda c: lm_fn(ident, c), b))
-        geo.append(sf.faces_in_chunks(ident1, uv, b)[0])
-        neutral = sf.faces_in_chunks(ident1, uv, e0)[0, 0]
-        albedo = np.asarray(sf.albedo(ident, uv, e0[0])) if sdfm_cfg.albedo else None
-        x_id.append(np.asarray(sdfm.to_displacements(norm, neutral, albedo)))
-    b, subject, lm3 = np.concatenate(bs), np.concatenate(subject), np.concatenate(lm3)
-    N = b.shape[0]
-
-    # Head pose jitter, then one frontal camera: p_world = R p + t, projected.
-    rot = scipy.spatial.transform.Rotation.from_rotvec(
-        rng.uniform(-1.0, 1.0, (N, 3)) * np.deg2rad(max_rotation_deg)).as_matrix()
-    scale = rng.uniform(1.0 - scale_jitter, 1.0 + scale_jitter, N)
-    t = np.concatenate([rng.uniform(-1.0, 1.0, (N, 2)) * max_translation_mm,
-                        (_DISTANCE_MM - _DISTANCE_MM / scale)[:, None]], -1)   # depth d -> d / s scales by s
-    posed = np.einsum("nij,nkj->nki", rot, lm3) + t[:, None, :]
-    cam = cam_mod.camera(image_size, image_size, eye=(0.0, 0.0, _DISTANCE_MM))
-    px, _, visible = _project_fn()(jnp.asarray(posed, jnp.float32), cam)
-    if not bool(jnp.all(visible)):
-        raise ValueError("some landmarks fall outside the image: reduce the pose jitter or enlarge image_size")
-    px = np.asarray(px, np.float64) + noise_px * rng.standard_normal((N, N_LANDMARKS, 2))
-    px = px.astype(np.float32)
-    target = np.asarray(sdfm.to_displacements(norm, np.concatenate(geo)), np.float32)
-    return LandmarkData(np.asarray(normalize_landmarks(px), np.float32), px, b.astype(np.float32),
-                        subject.astype(np.int32), np.stack(x_id).astype(np.float32), target)
 
 
 def batch(data: LandmarkData, idx) -> dict:

@@ -41,7 +41,7 @@ from facejax.nn import activations, dense, resmlp
 __all__ = ["Config", "Output", "Normaliser", "Dataset", "init", "n_vertices", "encode_identity",
            "encode_expression", "reparameterise", "decode", "apply", "kl_divergence", "loss", "make_loss_fn",
            "build_reference", "to_displacements", "from_displacements", "fit_blendweights", "build_dataset",
-           "synthfaces_dataset", "batch", "make_sampler", "identity_code", "synthesize", "sample_identities",
+           "batch", "make_sampler", "identity_code", "synthesize", "sample_identities",
            "interpolate", "affine_blendweights", "expression_sweep", "superimpose", "interpolate_expressions",
            "edit_performance", "retarget_blendweights", "retarget_frames"]
 
@@ -477,37 +477,6 @@ def build_dataset(static: Float[Array, "S nb V 3"], static_albedo: Float[Array, 
     return Dataset(identity_inputs.astype(np.float32), np.concatenate(subject).astype(np.int32),
                    np.concatenate(bs).astype(np.float32), np.concatenate(targets).astype(np.float32),
                    np.concatenate(mask).astype(np.float32), norm)
-
-
-def synthfaces_dataset(key, uv: Float[Array, "V 2"], n_identities: int, *, n_frames: int = 0,
-                       kind: str = "keyframes", albedo: bool = True,
-                       bounds: tuple[float, float] | None = None) -> tuple[Dataset, dict]:
-    """A SynthFaceDB training set: ``n_identities`` sampled identities in all 24 expressions at UV points
-    ``uv`` (V, 2) (per-expression albedo when ``albedo``), plus ``n_frames`` frames per identity of a
-    ``kind`` performance (see :func:`facejax.data.synthfaces.performance.performance`). Returns the
-    :class:`Dataset` and the identities (dict with leading axis n_identities)."""
-    from facejax.data import synthfaces as sf   # data is not a dependency of the model code proper
-    from facejax.data.synthfaces import performance as _perf
-
-    k_id, k_perf = jax.random.split(key)
-    idents = sf.sample_identities(k_id, n_identities)
-    eye = jnp.eye(sf.N_EXPRESSIONS)
-    one = lambda s: jax.tree.map(lambda a: a[s:s + 1], idents)      # noqa: E731
-
-    def meshes(s, bs):
-        return sf.faces_in_chunks(one(s), uv, bs)[0]       # one compilation for statics and performances
-
-    static = np.stack([meshes(s, eye) for s in range(n_identities)])
-    static_albedo = None
-    if albedo:
-        per_expr = jax.vmap(lambda b, i: sf.albedo(i, uv, b), in_axes=(0, None))
-        static_albedo = np.asarray(jax.lax.map(lambda i: per_expr(eye, i), idents))
-    frames, subjects = None, None
-    if n_frames:
-        perf = [_perf.performance(k, n_frames, kind) for k in jax.random.split(k_perf, n_identities)]
-        frames = np.concatenate([meshes(s, p) for s, p in enumerate(perf)])
-        subjects = np.repeat(np.arange(n_identities), n_frames)
-    return build_dataset(static, static_albedo, frames, subjects, bounds=bounds), idents
 
 
 def batch(ds: Dataset, idx) -> dict:

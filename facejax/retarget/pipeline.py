@@ -21,11 +21,12 @@ exact)::
     import jax, jax.numpy as jnp, numpy as np
     from facejax.data import synthfaces as sf
     from facejax.retarget import pipeline
+    from facejax.synth.regions import skull_mesh
 
     top = sf.topology.grid_for("5k")
     ids = sf.sample_identities(jax.random.PRNGKey(0), 2)
     shapes = np.asarray(sf.faces_for(ids, top.uv, jnp.eye(24)))[:, :20]     # (2, 20, V, 3) mm
-    skull = pipeline.synthfaces_skull(jax.tree.map(lambda a: a[1], ids), top)
+    skull = skull_mesh(jax.tree.map(lambda a: a[1], ids), top)
     rt = pipeline.prepare(shapes[0], shapes[1], top.faces, skull=skull, n_patches=60, overlap_rings=3)
     out = pipeline.retarget(rt, shapes[0, 2])                               # smile -> (V, 3)
     err = np.linalg.norm(np.asarray(out) - shapes[1, 2], axis=1)
@@ -47,7 +48,7 @@ from facejax.retarget import patch_fit as _pf
 from facejax.retarget import patches as _patches
 from facejax.retarget.patches import PatchLayout
 
-__all__ = ["Retargeter", "prepare", "retarget", "retarget_frame", "retarget_sequence", "synthfaces_skull"]
+__all__ = ["Retargeter", "prepare", "retarget", "retarget_frame", "retarget_sequence"]
 
 
 class Retargeter(NamedTuple):
@@ -62,20 +63,6 @@ class Retargeter(NamedTuple):
     alm: _alm.ALM | None
 
 
-def synthfaces_skull(ident: dict, topology) -> tuple[np.ndarray, np.ndarray]:
-    """The cranium of a SynthFaceDB identity as a mesh ``(verts (V, 3), faces (G, 3))`` on the given
-    topology: :func:`facejax.data.synthfaces.skull` without the mandible (the faces with a vertex the
-    jaw skinning moves more than half-way), since the thesis constrains the skin to the skull only."""
-    from facejax.data import synthfaces as sf
-    from facejax.data.synthfaces import expressions, layout
-
-    verts = np.asarray(sf.skull(ident, topology.uv))
-    fx, fy = layout.uv_to_face(topology.uv)
-    mandible = np.asarray(expressions.jaw_weight(fx, fy) > 0.5)
-    faces = np.asarray(topology.faces)
-    return verts, faces[~mandible[faces].any(1)]
-
-
 def prepare(source_shapes: Float[Array, "N V 3"], target_shapes: Float[Array, "N V 3"], faces: Int[Array, "F 3"], *,
             skull: tuple | None = None, layout: PatchLayout | None = None, uv: Float[Array, "V 2"] | None = None,
             n_patches: int = 400,
@@ -86,7 +73,7 @@ def prepare(source_shapes: Float[Array, "N V 3"], target_shapes: Float[Array, "N
     ``source_shapes``, ``target_shapes``: (N, V, 3) mm, corresponding expressions (neutral first,
     stabilised, canonical frame); ``faces (F, 3)``; ``skull``: the target's skull mesh ``(verts,
     faces)`` fixed in the canonical frame (None: no ALM, only the local retarget is available; for
-    SynthFaceDB use :func:`synthfaces_skull`); ``layout``: a patch layout to reuse (default: built on
+    a face model use :func:`facejax.synth.regions.skull_mesh`); ``layout``: a patch layout to reuse (default: built on
     the target neutral with ``n_patches``, ``overlap_rings`` and ``layout_seed``, with seeds sampled
     in UV space when the shared ``uv (V, 2)`` is given, as R-2 prefers; on a UV grid that also
     balances the patches' vertex counts, which the padded per-patch arrays reward); ``gamma``:

@@ -69,7 +69,7 @@ def cranium():
 @functools.lru_cache(maxsize=None)
 def default_fit():
     d = data()
-    return stab.stabilize(d["Xm"], d["ref"], weights=stab.stable_weights(UV))
+    return stab.stabilize(d["Xm"], d["ref"], weights=sf.layout.stable_weights(UV))
 
 
 def errors(res, Rmove, truth):
@@ -88,7 +88,7 @@ def test_stable_weights_regions():
            "temple": (100, 50), "side": (-120, 40), "forehead": (0, 80), "nose_bridge": (0, 29),
            "cheekbone": (-58, 14)}
     fx, fy = (np.array([p[k] for p in pts.values()], np.float32) for k in (0, 1))
-    w = dict(zip(pts, np.asarray(stab.stable_weights(fx=fx, fy=fy))))
+    w = dict(zip(pts, np.asarray(sf.layout.stable_weights(fx=fx, fy=fy))))
     for name in ("mouth", "chin", "jaw", "cheek", "upper_lid", "lower_lid", "brow", "inner_brow", "nose_tip"):
         assert w[name] == 0.0, name
     assert w["temple"] == pytest.approx(1.0) and w["side"] == pytest.approx(1.0)
@@ -97,9 +97,9 @@ def test_stable_weights_regions():
 
 
 def test_stable_weights_uv_path_and_linearity():
-    w_uv = np.asarray(stab.stable_weights(UV))
-    np.testing.assert_array_equal(w_uv, np.asarray(stab.stable_weights(fx=FX, fy=FY)))
-    parts = [np.asarray(stab.stable_weights(UV, **{k: float(k == name) for k in
+    w_uv = np.asarray(sf.layout.stable_weights(UV))
+    np.testing.assert_array_equal(w_uv, np.asarray(sf.layout.stable_weights(fx=FX, fy=FY)))
+    parts = [np.asarray(sf.layout.stable_weights(UV, **{k: float(k == name) for k in
                                                    ("temples", "forehead", "nose_bridge", "cheekbones")}))
              for name in ("temples", "forehead", "nose_bridge", "cheekbones")]
     np.testing.assert_allclose(w_uv, parts[0] + 0.1 * parts[1] + 0.3 * parts[2] + 0.1 * parts[3], rtol=1e-6)
@@ -138,7 +138,7 @@ def test_plain_kabsch_is_biased_by_the_lower_face():
 
 def test_stabilize_sequence_recovers_head_motion_of_a_performance():
     d = data()
-    W = stab.stable_weights(UV)
+    W = sf.layout.stable_weights(UV)
     res = stab.stabilize_sequence(d["Pm"], d["ref"], weights=W, batch_size=10)
     rot, mesh = errors(res, d["Rp"], d["P"])
     assert rot.max() < 0.1 and mesh.max() < 0.1, (rot.max(), mesh.max())
@@ -151,12 +151,12 @@ def test_robust_to_five_percent_outlier_vertices():
     off = rng.standard_normal(d["Xm"].shape)
     off *= rng.uniform(5.0, 30.0, bad.shape + (1,)) / np.linalg.norm(off, axis=-1, keepdims=True)
     Xo = np.where(bad[..., None], d["Xm"] + off, d["Xm"]).astype(np.float32)
-    res = stab.stabilize(Xo, d["ref"], weights=stab.stable_weights(UV))
+    res = stab.stabilize(Xo, d["ref"], weights=sf.layout.stable_weights(UV))
     rot = angle_deg(np.asarray(res.R, np.float64) @ d["Rm"])
     mesh = np.linalg.norm(np.asarray(stab.apply_transforms(res.R, res.t, d["Xm"])) - d["X"], axis=-1)
     assert rot.max() < 0.1 and mesh[:, cranium()].max() < 0.1, (rot.max(), mesh[:, cranium()].max())
     # The outliers inside the weighted region are recognised as such.
-    W = np.asarray(stab.stable_weights(UV))
+    W = np.asarray(sf.layout.stable_weights(UV))
     iw = np.asarray(res.inlier_weights)
     stable = bad & (W > 0.5)[None]
     assert iw[stable].max() < 1e-3 * iw[~bad & (W > 0.5)[None]].mean()
@@ -165,7 +165,7 @@ def test_robust_to_five_percent_outlier_vertices():
 @functools.lru_cache(maxsize=None)
 def no_consensus_fit():
     d = data()
-    return stab.stabilize(d["Xm"], d["ref"], weights=stab.stable_weights(UV), consensus=0)
+    return stab.stabilize(d["Xm"], d["ref"], weights=sf.layout.stable_weights(UV), consensus=0)
 
 
 def test_consensus_pass_reduces_bias_of_sliding_forehead():
@@ -201,7 +201,7 @@ def sliding_forehead():
 def test_skull_term_lets_skin_slide_over_the_bone():
     d = data()
     X, Xm, Rm = sliding_forehead()
-    W = stab.stable_weights(UV, forehead=1.0)     # poor weights: trust the (sliding) forehead fully
+    W = sf.layout.stable_weights(UV, forehead=1.0)     # poor weights: trust the (sliding) forehead fully
     rot_plain = angle_deg(np.asarray(stab.stabilize(Xm, d["ref"], weights=W).R, np.float64) @ Rm)
     res = stab.stabilize(Xm, d["ref"], weights=W, skull=d["skull"], skull_weight=10.0)
     rot_skull = angle_deg(np.asarray(res.R, np.float64) @ Rm)
@@ -285,7 +285,7 @@ def test_geman_mcclure_fit_is_the_minimiser_of_the_robust_energy():
     """consensus=0, jaw_open with the stable weights: the fit minimises the Geman-McClure energy."""
     d = data()
     res = no_consensus_fit()
-    w = np.asarray(stab.stable_weights(UV), np.float64)
+    w = np.asarray(sf.layout.stable_weights(UV), np.float64)
     Rm = d["Rm"][JAW_OPEN].astype(np.float64)
     x = d["Xm"][JAW_OPEN].astype(np.float64)
     t_true = np.mean(d["X"][0][cranium()] - x[cranium()] @ Rm, axis=0)   # true inverse motion as the start
@@ -327,7 +327,7 @@ def test_moving_the_reference_moves_the_result():
     """Stabilising into a moved reference (skin and skull) gives the moved canonical frame:
     R' = G R, t' = G t + g and stabilized' = G stabilized + g."""
     d = data()
-    W = stab.stable_weights(UV)
+    W = sf.layout.stable_weights(UV)
     G = Rotation.from_rotvec([0.1, -0.25, 0.2]).as_matrix()
     g = np.array([12.0, -30.0, 4.0])
     move = lambda p: (p @ G.T + g).astype(np.float32)
@@ -408,12 +408,12 @@ def test_other_entry_points_reject_bad_inputs():
     with pytest.raises(ValueError, match="points must be"):
         stab.apply_transforms(np.eye(3)[None], np.zeros((1, 3)), X)
     with pytest.raises(ValueError, match="either uv or fx/fy"):
-        stab.stable_weights(UV, fx=FX, fy=FY)
+        sf.layout.stable_weights(UV, fx=FX, fy=FY)
     with pytest.raises(ValueError, match="give uv"):
-        stab.stable_weights(fx=FX)
+        sf.layout.stable_weights(fx=FX)
     with pytest.raises(ValueError, match="uv must be"):
-        stab.stable_weights(np.zeros((5, 3)))
+        sf.layout.stable_weights(np.zeros((5, 3)))
     with pytest.raises(ValueError, match="fx and fy"):
-        stab.stable_weights(fx=FX, fy=FY[:-1])
+        sf.layout.stable_weights(fx=FX, fy=FY[:-1])
     with pytest.raises(ValueError, match="forehead"):
-        stab.stable_weights(UV, forehead=-1.0)
+        sf.layout.stable_weights(UV, forehead=-1.0)

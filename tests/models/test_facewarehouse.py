@@ -55,7 +55,7 @@ def fake(tmp_path_factory):
 @pytest.fixture(scope="module")
 def protocol(fake):
     """The end-to-end protocol on the fake data: 150 Adam steps of the 75-d model (~10 s with compiles)."""
-    return fw.run_protocol(fake[0], 150, n_train=N_TRAIN, batch_size=16, progress=False, log_every=50)
+    return fw.run_protocol(fake[2], 150, n_train=N_TRAIN, batch_size=16, progress=False, log_every=50)
 
 
 def scipy_aligned_error(p, g):
@@ -251,4 +251,4 @@ def test_run_protocol_trains_and_beats_mean_shape(fake, protocol):
     print(f"run_protocol: {res['mean']:.3f} mm; per-expression mean {base_expr:.3f}, mean neutral {base_neutral:.3f}")
     assert res["mean"] < base_expr < base_neutral, (res["mean"], base_expr, base_neutral)
     with pytest.raises(ValueError, match="scale"):
-        fw.run_protocol(root, 1, n_train=N_TRAIN, scale=0.0)
+        fw.run_protocol(data, 1, n_train=N_TRAIN, scale=0.0)

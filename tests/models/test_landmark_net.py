@@ -9,6 +9,7 @@ from facejax import train
 from facejax.data import synthfaces as sf
 from facejax.models import landmark_net as ln
 from facejax.models import sdfm
+from facejax.synth import training_data
 
 TOP = sf.topology.grid(8, 6)            # 48 vertices: a very coarse face
 V = TOP.uv.shape[0]
@@ -19,7 +20,7 @@ LCFG = ln.Config(width=64, n_layers=1, lr=3e-3)
 @pytest.fixture(scope="module")
 def world():
     """A tiny geometry-only SDFM trained for a few seconds on 3 SynthFaceDB identities."""
-    ds, idents = sdfm.synthfaces_dataset(jax.random.PRNGKey(0), TOP.uv, 3, albedo=False)
+    ds, idents = training_data.sdfm_dataset(jax.random.PRNGKey(0), TOP.uv, 3, albedo=False)
     p0 = sdfm.init(jax.random.PRNGKey(1), SCFG, V)
     res = train.train(sdfm.make_loss_fn(SCFG), p0, sdfm.make_sampler(ds, 32),
                       train.TrainConfig(steps=150, lr=SCFG.lr, log_every=50), progress=False)
@@ -31,9 +32,9 @@ def world():
 def actor(world):
     """A per-actor landmark net (identity 0): training set, a held-out set, trained params."""
     one = jax.tree.map(lambda a: a[:1], world["idents"])
-    tr = ln.synthfaces_landmark_data(jax.random.PRNGKey(2), one, TOP.uv, world["norm"], SCFG, 1200,
+    tr = training_data.landmark_data(jax.random.PRNGKey(2), one, TOP.uv, world["norm"], SCFG, 1200,
                                      n_perf_frames=60)
-    te = ln.synthfaces_landmark_data(jax.random.PRNGKey(3), one, TOP.uv, world["norm"], SCFG, 200)
+    te = training_data.landmark_data(jax.random.PRNGKey(3), one, TOP.uv, world["norm"], SCFG, 200)
     params, res = ln.train_landmark_net(jax.random.PRNGKey(4), world["sp"], SCFG, tr, LCFG, steps=1000,
                                         progress=False)
     return {"tr": tr, "te": te, "params": params, "res": res}
@@ -200,7 +201,7 @@ def test_training_set_against_independent_reference(world):
     norm, idents = world["norm"], world["idents"]
     two = jax.tree.map(lambda a: a[:2], idents)                     # pooled: two identities
     still = dict(max_rotation_deg=0.0, max_translation_mm=0.0, scale_jitter=0.0)
-    d0 = ln.synthfaces_landmark_data(jax.random.PRNGKey(9), two, TOP.uv, norm, SCFG, 6, n_perf_frames=4, **still)
+    d0 = training_data.landmark_data(jax.random.PRNGKey(9), two, TOP.uv, norm, SCFG, 6, n_perf_frames=4, **still)
     n = 10
     assert d0.landmarks.shape == (2 * n, 136) and d0.pixels.shape == (2 * n, 68, 2)
     assert d0.target.shape == (2 * n, V, 3) and d0.identity_inputs.shape == (2, V, 3)
@@ -218,7 +219,7 @@ def test_training_set_against_independent_reference(world):
         bs = np.zeros((24, 24), np.float32)
         bs[:n], bs[n] = d0.b[rows], np.eye(24)[0]                  # the samples, then the neutral
         ident = jax.tree.map(lambda a: a[s], idents)
-        lm3 = np.asarray(ln._landmarks_fn()(ident, bs), np.float64)   # vmapped sf.landmarks
+        lm3 = np.asarray(training_data.landmarks_fn()(ident, bs), np.float64)   # vmapped sf.landmarks
         verts = np.asarray(sf.faces_for(jax.tree.map(lambda a: a[s:s + 1], idents), TOP.uv, bs))[0]
         np.testing.assert_allclose(d0.pixels[rows], _pinhole(lm3[:n], f), atol=2e-3)
         np.testing.assert_allclose(d0.target[rows], (verts[:n] - norm.mean_neutral) / norm.sigma_geo, atol=2e-5)
@@ -228,7 +229,7 @@ def test_training_set_against_independent_reference(world):
     np.testing.assert_array_equal(bt["x_id"], d0.identity_inputs[[0, 1]])
     # Pose jitter (same key: same blendweights) moves and scales the image landmarks; normalising removes
     # most of it, the rest (rotation, perspective) is what the network must learn to ignore.
-    d1 = ln.synthfaces_landmark_data(jax.random.PRNGKey(9), two, TOP.uv, norm, SCFG, 6, n_perf_frames=4)
+    d1 = training_data.landmark_data(jax.random.PRNGKey(9), two, TOP.uv, norm, SCFG, 6, n_perf_frames=4)
     np.testing.assert_array_equal(d1.b, d0.b)
     iod = lambda px: np.linalg.norm(px[:, 45] - px[:, 36], axis=1)    # noqa: E731
     ratio = iod(d1.pixels) / iod(d0.pixels)
@@ -245,11 +246,11 @@ def test_training_set_albedo_model(world):
                      for s in range(3)])
     norm = sdfm.build_reference(world["neutrals"], albs)
     one = jax.tree.map(lambda a: a[1:2], idents)
-    d = ln.synthfaces_landmark_data(jax.random.PRNGKey(10), one, TOP.uv, norm, cfg, 3)
+    d = training_data.landmark_data(jax.random.PRNGKey(10), one, TOP.uv, norm, cfg, 3)
     assert d.identity_inputs.shape == (1, V, 6) and d.target.shape == (3, V, 3)
     np.testing.assert_allclose(d.identity_inputs[0, :, 3:], (albs[1] - norm.mean_albedo) / norm.sigma_alb, atol=1e-5)
     with pytest.raises(ValueError, match="geometry-only"):
-        ln.synthfaces_landmark_data(jax.random.PRNGKey(10), one, TOP.uv, world["norm"], cfg, 3)
+        training_data.landmark_data(jax.random.PRNGKey(10), one, TOP.uv, world["norm"], cfg, 3)
     # An albedo model needs the neutral's albedo to track.
     p = jax.eval_shape(lambda: sdfm.init(jax.random.PRNGKey(0), cfg, V))   # shapes suffice to fail
     pl = ln.init(jax.random.PRNGKey(0), LCFG, 8)
@@ -322,8 +323,8 @@ def test_bad_inputs_raise(world, actor):
         ln.landmarks_to_expression(p, LCFG, np.zeros((10, 2)))
     one = jax.tree.map(lambda a: a[:1], world["idents"])
     with pytest.raises(ValueError, match="outside the image"):
-        ln.synthfaces_landmark_data(jax.random.PRNGKey(0), one, TOP.uv, norm, SCFG, 4, max_translation_mm=400.0)
+        training_data.landmark_data(jax.random.PRNGKey(0), one, TOP.uv, norm, SCFG, 4, max_translation_mm=400.0)
     with pytest.raises(ValueError, match="scale_jitter"):
-        ln.synthfaces_landmark_data(jax.random.PRNGKey(0), one, TOP.uv, norm, SCFG, 4, scale_jitter=1.5)
+        training_data.landmark_data(jax.random.PRNGKey(0), one, TOP.uv, norm, SCFG, 4, scale_jitter=1.5)
     with pytest.raises(ValueError, match=r"uv must be \(48, 2\)"):
-        ln.synthfaces_landmark_data(jax.random.PRNGKey(0), one, TOP.uv[:10], norm, SCFG, 4)
+        training_data.landmark_data(jax.random.PRNGKey(0), one, TOP.uv[:10], norm, SCFG, 4)

@@ -9,6 +9,7 @@ import scipy.optimize
 from facejax import train
 from facejax.data import synthfaces as sf
 from facejax.models import sdfm
+from facejax.synth import training_data
 
 V = 300
 TINY = sdfm.Config(n_id=4, n_exp=8, lr=1e-3)
@@ -23,7 +24,7 @@ def params():
 def data():
     top = sf.topology.grid(20, 15)            # 300 vertices
     assert top.uv.shape[0] == V
-    ds, _ = sdfm.synthfaces_dataset(jax.random.PRNGKey(0), top.uv, 4, n_frames=5)
+    ds, _ = training_data.sdfm_dataset(jax.random.PRNGKey(0), top.uv, 4, n_frames=5)
     return ds
 
 

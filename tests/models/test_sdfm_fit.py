@@ -9,6 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from facejax.data import synthfaces as sf
 from facejax.models import sdfm, sdfm_fit
+from facejax.synth import training_data
 
 CFG = sdfm.Config(n_id=4, n_exp=8, n_layers=2, albedo=False)
 V = 300
@@ -17,7 +18,7 @@ V = 300
 @pytest.fixture(scope="module")
 def model():
     top = sf.topology.grid(20, 15)
-    ds, _ = sdfm.synthfaces_dataset(jax.random.PRNGKey(0), top.uv, 3, albedo=False)
+    ds, _ = training_data.sdfm_dataset(jax.random.PRNGKey(0), top.uv, 3, albedo=False)
     params = sdfm.init(jax.random.PRNGKey(1), CFG, V)
     # An untrained decoder barely moves the mean; scale its output layer so that codes matter (mm-scale
     # differences), as they do in a trained model.

@@ -14,6 +14,7 @@ from facejax.data.synthfaces.layout import face_to_uv
 from facejax.models import albedo_sr as sr
 from facejax.models import uv_texture as ut
 from facejax.render.skin import sample_texture
+from facejax.synth import training_data
 
 
 def _centres(res):
@@ -187,12 +188,12 @@ def test_albedo_texture_convention_and_renderer_lookup():
         albedo_texture(ident, 8, np.zeros(3))
 
 
-# albedo_sr.synthfaces_sr_data is tested here, beside the rasteriser and textures it combines (and to keep
+# synth.training_data.sr_data is tested here, beside the rasteriser and textures it combines (and to keep
 # test_albedo_sr.py within its time budget).
 def test_synthfaces_sr_data_pairs():
     top = sf.topology.grid_for(500)                                  # ~12 mm vertex spacing
     key = jax.random.PRNGKey(8)
-    a_up, a_gt, mask = sr.synthfaces_sr_data(key, 2, 32, 4, top.uv, top.faces)
+    a_up, a_gt, mask = training_data.sr_data(key, 2, 32, 4, top.uv, top.faces)
     assert a_up.shape == a_gt.shape == (2, 32, 32, 3) and mask.shape == (32, 32) and a_up.dtype == np.float32
     assert mask.all()                                                # a grid covers the whole UV square
     # Ground truth = the albedo at the texel centres (row i <-> v = 1 - (i + .5)/32), identity 1 of the key.
@@ -206,4 +207,4 @@ def test_synthfaces_sr_data_pairs():
     ei, ej = int((1 - eye[1]) * 32), int(eye[0] * 32)
     assert np.abs(a_up[:, ei, ej] - a_gt[:, ei, ej]).max() > 5 * np.abs(a_up - a_gt).mean()
     with pytest.raises(ValueError, match="multiple"):
-        sr.synthfaces_sr_data(key, 1, 30, 4, top.uv, top.faces)
+        training_data.sr_data(key, 1, 30, 4, top.uv, top.faces)

@@ -12,6 +12,7 @@ from facejax.retarget import alm as am
 from facejax.retarget import patch_fit as pf
 from facejax.retarget import patches as pt
 from facejax.retarget import pipeline
+from facejax.synth.regions import skull_mesh
 
 N_RIG = 16
 
@@ -22,7 +23,7 @@ def data():
     ids = sf.sample_identities(jax.random.PRNGKey(3), 1)
     ident = jax.tree.map(lambda a: a[0], ids)
     T = np.asarray(sf.faces_for(ids, top.uv, jnp.eye(24)))[0]
-    skull = pipeline.synthfaces_skull(ident, top)
+    skull = skull_mesh(ident, top)
     lay = pt.build_patch_layout(T[0], top.faces, 40, 3)
     rays = am.skull_rays(T[:N_RIG], top.faces, *skull)
     alm = am.build_alm(T[:N_RIG], lay, top.faces, skull, rays=rays)

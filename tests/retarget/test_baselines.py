@@ -53,7 +53,7 @@ def data():
     bs = np.concatenate([np.eye(sf.N_EXPRESSIONS, dtype=np.float32)[:N_RIG],
                          np.stack([_combo(d) for d in IN_RIG + OUT_OF_RIG])])
     shapes = np.asarray(sf.faces_for(idents, top.uv, bs))
-    w = np.asarray(stabilization.stable_weights(top.uv, forehead=0.0, nose_bridge=0.0, cheekbones=0.0))
+    w = np.asarray(sf.layout.stable_weights(top.uv, forehead=0.0, nose_bridge=0.0, cheekbones=0.0))
     return {"S": shapes[0, :N_RIG], "T": shapes[1, :N_RIG], "X": shapes[0, N_RIG:], "Y": shapes[1, N_RIG:],
             "faces": top.faces, "w": w}
 

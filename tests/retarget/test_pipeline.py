@@ -12,6 +12,7 @@ from facejax.data import synthfaces as sf
 from facejax.retarget import patch_fit as pf
 from facejax.retarget import patches as pt
 from facejax.retarget import pipeline
+from facejax.synth.regions import skull_mesh
 
 N_RIG = 20
 
@@ -21,7 +22,7 @@ def data():
     top = sf.topology.grid_for("5k")
     ids = sf.sample_identities(jax.random.PRNGKey(5), 2)
     shapes = np.asarray(sf.faces_for(ids, top.uv, jnp.eye(24)))
-    skull = pipeline.synthfaces_skull(jax.tree.map(lambda a: a[1], ids), top)
+    skull = skull_mesh(jax.tree.map(lambda a: a[1], ids), top)
     S, T = shapes[0], shapes[1]
     rt = pipeline.prepare(S[:N_RIG], T[:N_RIG], top.faces, skull=skull, n_patches=50, overlap_rings=3)
     exact = pipeline.prepare(S[:N_RIG], T[:N_RIG], top.faces, skull=skull, layout=rt.layout, lam_reg=0.0)

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from facejax.data.face_model import on_texels
 from facejax.data.synthfaces import layout as L
 from facejax.data.synthfaces import surface
 from facejax.data.synthfaces._fields import gauss2, smoothstep
@@ -79,14 +80,4 @@ def albedo_texture(ident: dict, res: int, b: Float[Array, "24"] | None = None) -
         b = jnp.asarray(b, jnp.float32)
         if b.shape != (N_EXPRESSIONS,) or not bool(jnp.all(jnp.isfinite(b))):
             raise ValueError(f"b must be finite ({N_EXPRESSIONS},) blendweights, got shape {b.shape}")
-    res = int(res)
-    c = (np.arange(res) + 0.5) / res
-    u, v = np.meshgrid(c, 1.0 - c)                       # row i -> v = 1 - (i + 0.5) / res
-    uv = np.stack([u.ravel(), v.ravel()], -1).astype(np.float32)
-    n = len(uv)
-    chunk = min(n, _TEXTURE_CHUNK)
-    pad = (-n) % chunk                                   # one chunk shape -> one compilation
-    uv = np.concatenate([uv, np.full((pad, 2), 0.5, np.float32)])
-    out = np.concatenate([np.asarray(_albedo_jit(ident, jnp.asarray(uv[s:s + chunk]), b))
-                          for s in range(0, len(uv), chunk)])
-    return out[:n].reshape(res, res, 3)
+    return on_texels(lambda uv: _albedo_jit(ident, jnp.asarray(uv), b), res, _TEXTURE_CHUNK)

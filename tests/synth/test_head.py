@@ -15,7 +15,8 @@ import trimesh
 from facejax.data import synthfaces as sf
 from facejax.data.synthfaces import expressions as ex
 from facejax.data.synthfaces import layout as L
-from facejax.render import _mitsuba, camera, head, lighting, skin
+from facejax.render import _mitsuba, camera, lighting, skin
+from facejax.synth import head
 
 IDENT = sf.sample_identity(jax.random.PRNGKey(0))
 JAW = sf.one_hot("jaw_open")

@@ -11,7 +11,8 @@ import pytest
 import trimesh
 
 from facejax.data import synthfaces as sf
-from facejax.render import align, camera, datasets, skin
+from facejax.render import align, camera, skin
+from facejax.synth import datasets
 
 TOP = sf.topology.grid_for("5k")
 EXPR = ("neutral", "smile")
@@ -502,8 +503,8 @@ def test_extras_names_record_partial_settings():
     settings (shell vs strand hair) are told apart."""
     import functools
 
-    from facejax.render import datasets, head
-    assert datasets._fn_name(head.scene) == "facejax.render.head.scene"
-    assert datasets._fn_name(functools.partial(head.scene, hair="strands")) == "facejax.render.head.scene(hair='strands')"
+    from facejax.synth import head
+    assert datasets._fn_name(head.scene) == "facejax.synth.head.scene"
+    assert datasets._fn_name(functools.partial(head.scene, hair="strands")) == "facejax.synth.head.scene(hair='strands')"
     assert datasets._fn_name(functools.partial(head.scene, hair="strands")) != datasets._fn_name(
         functools.partial(head.scene, hair="shell"))

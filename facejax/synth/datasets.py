@@ -1,5 +1,5 @@
-"""Dataset builders for Mitsuba renders of SynthFaceDB faces: landmark images, projection pairs and
-calibrated multi-view captures (issue 5, item 6).
+"""Dataset builders for Mitsuba renders of any face model (SynthFaceDB by default): landmark images,
+projection pairs and calibrated multi-view captures.
 
 **The builder core.** A dataset is a list of :class:`Item` s, deterministic named work units
 (``"0003/smile/left_app"``), and a ``render_one(item, seed) -> {file name: data}`` function.
@@ -24,8 +24,7 @@ calibrated multi-view captures (issue 5, item 6).
   wins in :func:`read_manifest`); one found finished under another shard layout is listed in this
   shard's manifest too (without ``seconds``);
 - seeds ``render_one`` with :func:`item_seed` ``(seed, item.index)``. The dataset builders number
-  their items canonically (subject, expression in :data:`~facejax.data.synthfaces.EXPRESSIONS`
-  order, view), not by their position in this call's list, so an item renders bit-identically
+  their items canonically (subject, expression in the face model's ``expressions`` order, view), not by their position in this call's list, so an item renders bit-identically
   whether it is built alone, in a shard or in the full set;
 - writes ``shared`` files (``dataset.json`` with the settings, ``cameras.json``, ...) once at the
   root and refuses (ValueError) to continue a folder whose shared files differ, i.e. a build with
@@ -35,8 +34,14 @@ Rendering is Mitsuba's (:func:`facejax.render.skin.render`); with a fixed seed i
 on a given machine and software stack (Mitsuba's variant and version are recorded in
 ``dataset.json``).
 
-**Subjects** are integers: subject ``s`` is identity ``s`` of a SynthFaceDB database built with the
-same seed (:func:`subject_identity`), so a render can be matched to ``build_database`` ground truth.
+**Face models.** Every builder takes ``face_model=`` (a :class:`facejax.data.face_model.FaceModel`,
+default :data:`facejax.data.synthfaces.model.SYNTHFACES`) and uses only that interface: identities,
+blendweights of named expressions, the surface and albedo at UV points, landmark UV points.
+
+**Subjects** are integers: subject ``s`` is the face model's identity from key
+``split(split(PRNGKey(seed), 3)[0], s + 1)[s]`` (:func:`subject_identity`); for SynthFaceDB that is
+identity ``s`` of a database built with the same seed, so a render can be matched to
+``build_database`` ground truth.
 
 **Pixel convention.** Points in ``landmarks.json`` are :func:`facejax.render.camera.project`
 coordinates (pixel centres at integer + 0.5); the alignment transforms of :func:`projection_pairs`
@@ -65,8 +70,8 @@ from tqdm.auto import tqdm
 
 from facejax import atomic
 from facejax import io as _fio
-from facejax.data import synthfaces as sf
-from facejax.data.synthfaces.landmarks import landmark_uv
+from facejax.data.face_model import FaceModel, check_face_model
+from facejax.data.synthfaces.model import SYNTHFACES
 from facejax.render import _mitsuba
 from facejax.render import align as _align
 from facejax.render import camera as _camera
@@ -351,13 +356,14 @@ def build(items: Sequence[Item], render_one: Callable[[Item, int], Mapping[str, 
 
 # ------------------------------------------------------------------------------------------- subjects
 
-def subject_identity(subject: int, seed: int = 0) -> dict:
-    """SynthFaceDB identity of ``subject``: identity ``subject`` of ``build_database`` with this ``seed``
+def subject_identity(subject: int, seed: int = 0, face_model: FaceModel = SYNTHFACES):
+    """The face model's identity of ``subject`` (SynthFaceDB: identity ``subject`` of ``build_database``
+    with this ``seed``)
     (``split(split(PRNGKey(seed), 3)[0], n)[subject]``; JAX's partitionable threefry makes ``split``
     prefix-consistent, so splitting ``subject + 1`` keys gives the same key as any larger ``n``)."""
     subject, seed = _check_int(subject, "subject"), _check_int(seed, "seed")
     key_id = jax.random.split(jax.random.PRNGKey(seed), 3)[0]
-    return sf.sample_identity(jax.random.split(key_id, subject + 1)[subject])
+    return check_face_model(face_model).sample_identity(jax.random.split(key_id, subject + 1)[subject])
 
 
 def split_subjects(n: int = 47, train: int = 24, seed: int = 0) -> tuple[tuple[int, ...], tuple[int, ...]]:
@@ -382,13 +388,15 @@ def _check_subjects(subjects) -> tuple[int, ...]:
     return s
 
 
-def _check_expressions(expressions) -> tuple[str, ...]:
+def _check_expressions(expressions, fm) -> tuple[str, ...]:
+    if expressions is None:
+        return tuple(fm.expressions)
     if isinstance(expressions, str):
         raise ValueError(f"expressions must be a sequence of names, got the string {expressions!r}")
     e = tuple(expressions)
-    bad = [x for x in e if x not in sf.EXPRESSIONS]
+    bad = [x for x in e if x not in fm.expressions]
     if not e or bad or len(set(e)) != len(e):
-        raise ValueError(f"expressions must be distinct names from synthfaces.EXPRESSIONS; bad or repeated: "
+        raise ValueError(f"expressions must be distinct names from the face model's expressions; bad or repeated: "
                          f"{bad or e}")
     return e
 
@@ -426,16 +434,6 @@ def _views(views, resolution: int | None) -> dict[str, tuple[str, _camera.Camera
     return out
 
 
-def _topology(vertices) -> sf.topology.Topology:
-    if isinstance(vertices, sf.topology.Topology):
-        return vertices
-    if isinstance(vertices, str) or (isinstance(vertices, (int, np.integer)) and not isinstance(vertices, bool)
-                                     and vertices >= 4):
-        return sf.topology.grid_for(vertices)
-    raise ValueError(f"vertices must be a grid name {sorted(sf.topology.RESOLUTIONS)}, a vertex count >= 4 or a "
-                     f"Topology, got {vertices!r}")
-
-
 @functools.lru_cache(maxsize=1)
 def _studio() -> np.ndarray:
     env = _lighting.studio()
@@ -464,9 +462,9 @@ def _camera_doc(cam: _camera.Camera) -> dict:
             "width": int(cam.width), "height": int(cam.height)}
 
 
-def _settings(kind: str, seed: int, top, **kw) -> dict:
+def _settings(kind: str, seed: int, fm, top, **kw) -> dict:
     mi = _mitsuba.mi()
-    return {"dataset": kind, "format_version": 1, "seed": seed, "generator_version": sf.GENERATOR_VERSION,
+    return {"dataset": kind, "format_version": 1, "seed": seed, "face_model": fm.name, "generator_version": fm.version,
             "mitsuba": f"{mi.__version__} {_mitsuba.variant()}", "n_vertices": int(len(top.uv)),
             "n_faces": int(len(top.faces)), "topology_sha256": hashlib.sha256(
                 np.ascontiguousarray(top.uv, np.float32).tobytes()
@@ -505,17 +503,18 @@ class _Faces:
     """Per-process cache of one subject-expression's geometry (items come grouped by subject and
     expression, so consecutive views reuse the mesh and its diffusion factorisation)."""
 
-    def __init__(self, seed: int, top, diffusion: bool, layouts: tuple[str, ...]):
-        self.seed, self.top, self.diffusion, self.layouts = seed, top, diffusion, layouts
+    def __init__(self, fm, seed: int, top, diffusion: bool, layouts: tuple[str, ...]):
+        self.fm, self.seed, self.top, self.diffusion, self.layouts = fm, seed, top, diffusion, layouts
         self.get = functools.lru_cache(maxsize=2)(self._get)
-        self.ident = functools.lru_cache(maxsize=8)(lambda subject: subject_identity(subject, self.seed))
+        self.ident = functools.lru_cache(maxsize=8)(lambda subject: subject_identity(subject, self.seed, fm))
         self.bary = functools.lru_cache(maxsize=2)(
-            lambda layout: _uv_barycentrics(top, np.asarray(landmark_uv(layout), np.float64)))
+            lambda layout: _uv_barycentrics(top, np.asarray(fm.landmark_uv(layout), np.float64)))
 
     def _get(self, subject: int, expression: str) -> dict:
-        ident, b = self.ident(subject), sf.one_hot(expression)
-        v = np.asarray(sf.face(ident, self.top.uv, b), np.float64)
-        lms = {lay: np.asarray(sf.landmarks(ident, b, lay), np.float64) for lay in self.layouts}
+        fm = self.fm
+        ident, b = self.ident(subject), fm.blendweights(expression)
+        v = np.asarray(fm.surface(ident, self.top.uv, b), np.float64)
+        lms = {lay: np.asarray(fm.surface(ident, fm.landmark_uv(lay), b), np.float64) for lay in self.layouts}
         on_mesh = {}
         for lay, p in lms.items():
             # The same UV points on the rendered (piecewise-linear) mesh: the exact landmarks can sit a
@@ -525,7 +524,7 @@ class _Faces:
             corners = v[np.asarray(self.top.faces)[np.maximum(tri, 0)]]          # (n, 3, 3)
             on_mesh[lay] = np.where((tri >= 0)[:, None], np.einsum("nk,nkd->nd", w, corners), p)
         return {"ident": ident, "b": b, "verts": v,
-                "albedo": np.asarray(sf.albedo(ident, self.top.uv, b), np.float64),
+                "albedo": np.asarray(fm.albedo(ident, self.top.uv, b), np.float64),
                 "landmarks": lms, "landmarks_on_mesh": on_mesh,
                 "diffusion": _diffusion.prepare(v, self.top.faces) if self.diffusion else False}
 
@@ -591,13 +590,14 @@ def _landmarks_2d(points3d: np.ndarray, cam: _camera.Camera):
 
 # ---------------------------------------------------------------------------------------- (a) landmarks
 
-def landmark_images(out_dir, *, subjects: Sequence[int], expressions: Sequence[str] = sf.EXPRESSIONS,
+def landmark_images(out_dir, *, subjects: Sequence[int], expressions: Sequence[str] | None = None,
                     views: str | Mapping[str, _camera.Camera] = "thesis", resolution: int | None = 1024,
                     layout: str = "ibug68", spp: int = 64, irradiance_samples: int = 128,
                     vertices="50k", envmap: np.ndarray | None = None, light_yaw_deg: float = 0.0,
                     specular: float = 0.5, exposure: float = 1.0, diffusion: bool = True,
                     extras_fn: Callable[[dict, Any], dict] | None = None, occlusion_tol_mm: float = 1.5,
-                    save_depth: bool = False, seed: int = 0, shard: tuple[int, int] = (0, 1),
+                    save_depth: bool = False, face_model: FaceModel = SYNTHFACES, seed: int = 0,
+                    shard: tuple[int, int] = (0, 1),
                     progress: bool = True) -> BuildResult:
     """Landmark-detection images: every subject x expression x view, with exact 2-D landmarks.
 
@@ -605,7 +605,7 @@ def landmark_images(out_dir, *, subjects: Sequence[int], expressions: Sequence[s
     ``image.png`` (sRGB, resolution^2), ``mask.png`` (8-bit visible-skin coverage), ``landmarks.json``
     and, with ``save_depth``, ``depth.npz`` (``depth`` (H, W) float32 mm along the ray, 0 off the
     surface). ``landmarks.json`` holds ``points`` (N, 2): :func:`facejax.render.camera.project` of the
-    exact 3-D landmarks ``sf.landmarks(ident, one_hot(expression), layout)`` (pixel centres at +0.5),
+    exact 3-D landmarks ``face_model.surface(ident, face_model.landmark_uv(layout), b)`` (pixel centres at +0.5),
     ``points3d`` (N, 3) mm, ``camera_z_mm`` and ``distance_mm`` (N,), ``in_view`` (N,) (inside the image,
     in front of the camera), ``visible`` (N,) (in view and not occluded: :func:`landmark_visibility`
     against the render's depth with ``occlusion_tol_mm``, tested at the landmark's UV point on the
@@ -616,30 +616,33 @@ def landmark_images(out_dir, *, subjects: Sequence[int], expressions: Sequence[s
     8 ``"geometry"`` cameras match the thesis's 8 views per subject) or a dict name -> Camera.
     resolution: one of :data:`LANDMARK_RESOLUTIONS` (square; given cameras are rescaled, which needs
     square cameras) or None to keep the cameras' own sizes (e.g. small test renders). The thesis's
-    train/test subjects: :func:`split_subjects`. vertices: the mesh (a grid name, a vertex count or a
-    ``Topology``). envmap: (H, W, 3) linear lat-long map (default ``lighting.studio()``), turned by a
+    train/test subjects: :func:`split_subjects`. face_model: any :class:`~facejax.data.face_model.FaceModel`
+    (default SynthFaceDB); expressions: names of its expressions (None: all). vertices: the mesh, anything
+    the face model's ``mesh`` takes (SynthFaceDB: a grid name, a vertex count or a ``Topology``). envmap: (H, W, 3) linear lat-long map (default ``lighting.studio()``), turned by a
     per-item random yaw in ``[-light_yaw_deg, light_yaw_deg]``. extras_fn: optional
     ``extras_fn(ident, b) -> dict`` of Mitsuba shapes (hair, eyes, ...) rendered with the skin; they
     occlude landmarks. Other settings go to :func:`facejax.render.skin.render`.
     """
-    if layout not in LAYOUTS:
-        raise ValueError(f"unknown landmark layout {layout!r}; expected one of {LAYOUTS}")
+    if layout not in LAYOUTS or layout not in check_face_model(face_model).landmark_layouts:
+        raise ValueError(f"unknown landmark layout {layout!r}; expected one of "
+                         f"{tuple(x for x in LAYOUTS if x in face_model.landmark_layouts)}")
     if resolution is not None and resolution not in LANDMARK_RESOLUTIONS:
         raise ValueError(f"resolution must be one of {LANDMARK_RESOLUTIONS} (or None for the cameras' own sizes), "
                          f"got {resolution!r}")
     _check_shard(shard)
-    subjects, expressions = _check_subjects(subjects), _check_expressions(expressions)
+    fm = check_face_model(face_model)
+    subjects, expressions = _check_subjects(subjects), _check_expressions(expressions, fm)
     if not (isinstance(occlusion_tol_mm, (int, float)) and math.isfinite(occlusion_tol_mm) and occlusion_tol_mm >= 0):
         raise ValueError(f"occlusion_tol_mm must be >= 0, got {occlusion_tol_mm!r}")
     seed, extras_name = _check_int(seed, "seed"), _fn_name(extras_fn)
     env, st = _render_settings(spp, irradiance_samples, envmap, light_yaw_deg, specular, exposure)
     cams = _views(views, resolution)
-    top = _topology(vertices)
+    top = fm.mesh(vertices)
     files = ("image.png", "mask.png", "landmarks.json") + (("depth.npz",) if save_depth else ())
     stems = list(cams)
-    items = [Item(f"{s:04d}/{e}/{stem}", files, (s * sf.N_EXPRESSIONS + sf.INDEX[e]) * len(stems) + k, (s, e, stem))
+    items = [Item(f"{s:04d}/{e}/{stem}", files, (s * len(fm.expressions) + fm.expressions.index(e)) * len(stems) + k, (s, e, stem))
              for s in subjects for e in expressions for k, stem in enumerate(stems)]
-    faces = _Faces(seed, top, diffusion, (layout,))
+    faces = _Faces(fm, seed, top, diffusion, (layout,))
 
     def render_one(item: Item, item_seed_: int) -> dict:
         s, e, stem = item.params
@@ -661,7 +664,7 @@ def landmark_images(out_dir, *, subjects: Sequence[int], expressions: Sequence[s
         return out
 
     shared = {"dataset.json": _settings(
-        "landmark_images", seed, top, resolution=resolution, layout=layout, **st, diffusion=bool(diffusion),
+        "landmark_images", seed, fm, top, resolution=resolution, layout=layout, **st, diffusion=bool(diffusion),
         extras_fn=extras_name, occlusion_tol_mm=float(occlusion_tol_mm), save_depth=bool(save_depth),
         views={stem: {"name": n, **_camera_doc(c)} for stem, (n, c) in cams.items()})}
     return build(items, render_one, out_dir, seed=seed, shared=shared, shard=shard, progress=progress,
@@ -702,13 +705,13 @@ def aligned_camera(cam: _camera.Camera, transform: Float[np.ndarray, "3 3"], siz
     return _camera.Camera(np.asarray(k2, np.float32), np.asarray(w2c, np.float32), size, size)
 
 
-def projection_pairs(out_dir, *, subjects: Sequence[int], expressions: Sequence[str] = sf.EXPRESSIONS,
+def projection_pairs(out_dir, *, subjects: Sequence[int], expressions: Sequence[str] | None = None,
                      views: str | Mapping[str, _camera.Camera] = "frontal", resolution: int = 256,
                      extras_fn: Callable[[dict, Any], dict] | None = None, spp: int = 64,
                      irradiance_samples: int = 128, vertices="50k", envmap: np.ndarray | None = None,
                      light_yaw_deg: float = 0.0, specular: float = 0.5, exposure: float = 1.0,
-                     diffusion: bool = True, seed: int = 0, shard: tuple[int, int] = (0, 1),
-                     progress: bool = True) -> BuildResult:
+                     diffusion: bool = True, face_model: FaceModel = SYNTHFACES, seed: int = 0,
+                     shard: tuple[int, int] = (0, 1), progress: bool = True) -> BuildResult:
     """FFHQ-aligned render pairs for StyleGAN2 projection (spec 08 Sec. 2.1-2.2): the complete head and
     the skin alone, same head, lighting, camera and seed.
 
@@ -716,7 +719,7 @@ def projection_pairs(out_dir, *, subjects: Sequence[int], expressions: Sequence[
     rig kind, built at ``resolution``, default the frontal camera, or a dict name -> Camera used as
     given); both renders are made directly in :func:`aligned_camera` (no resampling). Items
     ``"<subject:04d>/<expression>/<view>"`` with ``complete.png`` (sRGB; with ``extras_fn(ident, b)`` the
-    extra shapes of a full head, e.g. ``facejax.render.head.scene``; without it the skin-only render),
+    extra shapes of a full head, e.g. ``facejax.synth.head.scene``; without it the skin-only render),
     ``skin.png`` (sRGB, skin only), ``mask.png`` (the aligned skin mask M_k of the skin-only render,
     8-bit coverage), ``complete_mask.png`` (the skin still visible in the complete render) and
     ``alignment.json``: ``transform`` (3, 3) from source-camera to aligned pixels (OpenCV convention, for
@@ -725,7 +728,7 @@ def projection_pairs(out_dir, *, subjects: Sequence[int], expressions: Sequence[
     ``landmarks_source`` / ``landmarks_aligned`` (68, 2) (OpenCV pixels), ``light_yaw_deg`` and the
     subject, expression and view. resolution: a StyleGAN2 size in {64, ..., 1024}.
 
-    For the full heads of :mod:`facejax.render.head` pass ``extras_fn=head.scene`` (strand hair:
+    For the full heads of :mod:`facejax.synth.head` pass ``extras_fn=head.scene`` (strand hair:
     ``functools.partial(head.scene, hair="strands")``) and
     ``vertices=head.open_topology(sf.topology.grid_for("50k"))``: the closed SynthFaceDB sheet covers
     the eyes and the mouth, the open one lets them show, and its skin mask then leaves them out (spec
@@ -734,16 +737,17 @@ def projection_pairs(out_dir, *, subjects: Sequence[int], expressions: Sequence[
     if resolution not in _PROJECTION_SIZES:
         raise ValueError(f"resolution must be one of {_PROJECTION_SIZES}, got {resolution!r}")
     _check_shard(shard)
-    subjects, expressions = _check_subjects(subjects), _check_expressions(expressions)
+    fm = check_face_model(face_model)
+    subjects, expressions = _check_subjects(subjects), _check_expressions(expressions, fm)
     seed, extras_name = _check_int(seed, "seed"), _fn_name(extras_fn)
     env, st = _render_settings(spp, irradiance_samples, envmap, light_yaw_deg, specular, exposure)
     cams = _views(views, resolution if isinstance(views, str) else None)
-    top = _topology(vertices)
+    top = fm.mesh(vertices)
     files = ("complete.png", "skin.png", "mask.png", "complete_mask.png", "alignment.json")
     stems = list(cams)
-    items = [Item(f"{s:04d}/{e}/{stem}", files, (s * sf.N_EXPRESSIONS + sf.INDEX[e]) * len(stems) + k, (s, e, stem))
+    items = [Item(f"{s:04d}/{e}/{stem}", files, (s * len(fm.expressions) + fm.expressions.index(e)) * len(stems) + k, (s, e, stem))
              for s in subjects for e in expressions for k, stem in enumerate(stems)]
-    faces = _Faces(seed, top, diffusion, ("ibug68",))
+    faces = _Faces(fm, seed, top, diffusion, ("ibug68",))
 
     def render_one(item: Item, item_seed_: int) -> dict:
         s, e, stem = item.params
@@ -767,7 +771,7 @@ def projection_pairs(out_dir, *, subjects: Sequence[int], expressions: Sequence[
                                    "landmarks_aligned": _align.warp_points(lm_src, transform)}}
 
     shared = {"dataset.json": _settings(
-        "projection_pairs", seed, top, resolution=resolution, **st, diffusion=bool(diffusion), extras_fn=extras_name,
+        "projection_pairs", seed, fm, top, resolution=resolution, **st, diffusion=bool(diffusion), extras_fn=extras_name,
         views={stem: {"name": n, **_camera_doc(c)} for stem, (n, c) in cams.items()})}
     return build(items, render_one, out_dir, seed=seed, shared=shared, shard=shard, progress=progress,
                  desc="projection pairs")
@@ -775,12 +779,13 @@ def projection_pairs(out_dir, *, subjects: Sequence[int], expressions: Sequence[
 
 # ------------------------------------------------------------------------------------- (c) multi-view
 
-def multiview(out_dir, *, subjects: Sequence[int], expressions: Sequence[str] = sf.EXPRESSIONS,
+def multiview(out_dir, *, subjects: Sequence[int], expressions: Sequence[str] | None = None,
               rig: str | Mapping[str, _camera.Camera] = "thesis", resolution: int | None = 1024, spp: int = 64,
               irradiance_samples: int = 128, vertices="50k", envmap: np.ndarray | None = None,
               specular: float = 0.5, exposure: float = 1.0, diffusion: bool = True,
               extras_fn: Callable[[dict, Any], dict] | None = None, seed: int = 0,
-              shard: tuple[int, int] = (0, 1), progress: bool = True) -> BuildResult:
+              face_model: FaceModel = SYNTHFACES, shard: tuple[int, int] = (0, 1),
+              progress: bool = True) -> BuildResult:
     """Calibrated multi-view captures for registration: one item per subject x expression, every camera.
 
     Root files: ``cameras.json`` (per camera, keyed by file stem: ``name``, ``K`` (3, 3),
@@ -800,15 +805,16 @@ def multiview(out_dir, *, subjects: Sequence[int], expressions: Sequence[str] = 
     if resolution is not None:
         _check_int(resolution, "resolution", 1)
     _check_shard(shard)
-    subjects, expressions = _check_subjects(subjects), _check_expressions(expressions)
+    fm = check_face_model(face_model)
+    subjects, expressions = _check_subjects(subjects), _check_expressions(expressions, fm)
     seed, extras_name = _check_int(seed, "seed"), _fn_name(extras_fn)
     env, st = _render_settings(spp, irradiance_samples, envmap, 0.0, specular, exposure)
     cams = _views(rig, resolution)
-    top = _topology(vertices)
+    top = fm.mesh(vertices)
     files = tuple(f for stem in cams for f in (f"{stem}.png", f"{stem}_mask.png")) + ("depth.npz", "geometry.npz")
-    items = [Item(f"{s:04d}/{e}", files, s * sf.N_EXPRESSIONS + sf.INDEX[e], (s, e))
+    items = [Item(f"{s:04d}/{e}", files, s * len(fm.expressions) + fm.expressions.index(e), (s, e))
              for s in subjects for e in expressions]
-    faces = _Faces(seed, top, diffusion, ("ibug68",))
+    faces = _Faces(fm, seed, top, diffusion, ("ibug68",))
 
     def render_one(item: Item, item_seed_: int) -> dict:
         s, e = item.params
@@ -826,7 +832,7 @@ def multiview(out_dir, *, subjects: Sequence[int], expressions: Sequence[str] = 
 
     shared = {"cameras.json": {stem: {"name": n, **_camera_doc(c)} for stem, (n, c) in cams.items()},
               "topology.npz": {"uv": np.asarray(top.uv, np.float32), "faces": np.asarray(top.faces, np.int32)},
-              "dataset.json": _settings("multiview", seed, top, resolution=resolution, **st,
+              "dataset.json": _settings("multiview", seed, fm, top, resolution=resolution, **st,
                                         diffusion=bool(diffusion), extras_fn=extras_name)}
     return build(items, render_one, out_dir, seed=seed, shared=shared, shard=shard, progress=progress,
                  desc="multiview")

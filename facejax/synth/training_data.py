@@ -1,0 +1,264 @@
+"""Training data for the models, made from a face model (:class:`facejax.data.face_model.FaceModel`,
+SynthFaceDB by default): the SDFM's static and performance meshes (:func:`sdfm_dataset`), the landmark
+network's landmark -> code pairs (:func:`landmark_data`, :func:`frontal_landmarks`) and albedo
+super-resolution pairs (:func:`sr_data`). The models themselves (``facejax.models``) take arrays only.
+
+Performances (``n_frames``, ``n_perf_frames``) are SynthFaceDB's blendweight animations
+(:func:`facejax.data.synthfaces.performance.performance`), defined over its 24 named expressions; with
+another face model they need the same expression names.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.spatial.transform
+from jaxtyping import Array, Float
+
+from facejax.data.face_model import FaceModel, check_face_model, on_texels
+from facejax.data.synthfaces import EXPRESSIONS as _SF_EXPRESSIONS
+from facejax.data.synthfaces import performance as _perf
+from facejax.data.synthfaces.model import SYNTHFACES
+from facejax.models import sdfm, uv_texture
+from facejax.models.landmark_net import N_LANDMARKS, LandmarkData, normalize_landmarks
+from facejax.render import camera as cam_mod
+
+__all__ = ["sdfm_dataset", "landmark_data", "frontal_landmarks", "sr_data", "random_blendweights",
+           "sample_identities", "surfaces", "FRONTAL_DISTANCE_MM"]
+
+FRONTAL_DISTANCE_MM = 700.0   # the landmark sets' frontal camera distance to the face centre (camera's default)
+
+
+def sample_identities(face_model: FaceModel, key, n: int):
+    """``n`` identities of ``face_model`` as one pytree with a leading axis n (its ``sample_identity``
+    vmapped over ``split(key, n)``; for SynthFaceDB equal to ``sf.sample_identities(key, n)``)."""
+    return jax.vmap(face_model.sample_identity)(jax.random.split(key, n))
+
+
+@functools.lru_cache(maxsize=8)
+def _surfaces_fn(fm):
+    return jax.jit(jax.vmap(fm.surface, in_axes=(None, None, 0)))
+
+
+def surfaces(face_model: FaceModel, ident, uv: Float[Array, "V 2"], bs: Float[Array, "T E"], chunk: int = 24
+             ) -> np.ndarray:
+    """One identity's surfaces (T, V, 3) mm at UV points ``uv`` for every blendweight row of ``bs`` (T, E),
+    in zero-padded chunks of ``chunk`` rows so that sequences of every length reuse one compilation."""
+    fn = _surfaces_fn(face_model)
+    uv = jnp.asarray(uv, jnp.float32)
+    return _chunked(lambda c: fn(ident, uv, c), np.asarray(bs, np.float32), chunk)
+
+
+def _needs_synthfaces_expressions(fm, what: str) -> None:
+    if tuple(fm.expressions) != tuple(_SF_EXPRESSIONS):
+        raise ValueError(f"{what} are SynthFaceDB's performances over its 24 expressions; face model "
+                         f"{fm.name!r} has other expressions: pass 0 frames")
+
+
+def random_blendweights(rng: np.random.Generator, n: int, n_blend: int, static_fraction: float,
+                         max_active: int) -> np.ndarray:
+    """n affine blendweight vectors: with probability ``static_fraction`` a one-hot static (neutral
+    included), else 1..max_active distinct expressions with weights U[0, 1]; b[0] = 1 - sum of the rest."""
+    b = np.zeros((n, n_blend))
+    static = rng.random(n) < static_fraction
+    b[np.flatnonzero(static), rng.integers(0, n_blend, static.sum())] = 1.0
+    for i in np.flatnonzero(~static):
+        idx = rng.choice(np.arange(1, n_blend), size=rng.integers(1, max_active + 1), replace=False)
+        b[i, idx] = rng.random(idx.size)
+        b[i, 0] = 1.0 - b[i, 1:].sum()
+    return b
+
+
+def _chunked(fn, bs: np.ndarray, chunk: int = 24) -> np.ndarray:
+    """fn(bs) in zero-padded chunks of ``chunk`` rows, so every call reuses one compilation (24 rows,
+    as :func:`sdfm_dataset` uses, so the two share one compilation of the surface)."""
+    n = bs.shape[0]
+    padded = np.concatenate([bs, np.zeros((-n % chunk, bs.shape[1]))]).astype(np.float32)
+    return np.concatenate([np.asarray(fn(c)) for c in np.split(padded, len(padded) // chunk)])[:n]
+
+
+@functools.lru_cache(maxsize=8)
+def landmarks_fn(face_model: FaceModel = SYNTHFACES):
+    """Jitted ``(ident, bs (E, nb)) -> (E, 68, 3)`` mm: the face model's exact iBUG-68 landmarks vmapped over
+    blendweights, built once per process and model so that every data set reuses its compilation."""
+    uv = jnp.asarray(face_model.landmark_uv("ibug68"), jnp.float32)
+    return jax.jit(jax.vmap(lambda i, b: face_model.surface(i, uv, b), in_axes=(None, 0)))
+
+
+@functools.cache
+def _project_fn():
+    """Jitted ``(points (N, 68, 3), cam) -> (pixels, depth, visible)``, each with leading axis N."""
+    return jax.jit(jax.vmap(cam_mod.project, in_axes=(0, None)))
+
+
+def frontal_landmarks(ident, bs: Float[Array, "T nb"], image_size: int = 512, *,
+                      face_model: FaceModel = SYNTHFACES) -> np.ndarray:
+    """Exact iBUG-68 landmarks of one identity at blendweights (T, nb) seen by the training sets' frontal
+    camera (700 mm, no head motion, no detector noise): (T, 68, 2) pixels (a noise-free "video")."""
+    fm = check_face_model(face_model)
+    ident = jax.tree.map(np.asarray, ident)
+    bs = np.asarray(bs, np.float32).reshape(-1, len(fm.expressions))
+    lm3 = _chunked(lambda c: landmarks_fn(fm)(ident, c), bs)
+    cam = cam_mod.camera(image_size, image_size, eye=(0.0, 0.0, FRONTALFRONTAL_DISTANCE_MM))
+    return np.asarray(_project_fn()(jnp.asarray(lm3, jnp.float32), cam)[0])
+
+
+def landmark_data(key, idents, uv: Float[Array, "V 2"], norm: sdfm.Normaliser, sdfm_cfg: sdfm.Config,
+                  n_samples: int, *, static_fraction: float = 0.25, max_active: int = 4, n_perf_frames: int = 0,
+                  perf_kind: str = "dialogue", max_rotation_deg: float = 5.0, max_translation_mm: float = 15.0,
+                  scale_jitter: float = 0.1, noise_px: float = 0.0, image_size: int = 512,
+                  face_model: FaceModel = SYNTHFACES) -> LandmarkData:
+    """A landmark -> code training set of a face model for identities ``idents`` (dict, leading axis S).
+
+    Per identity: ``n_samples`` random affine blendweight vectors (see ``static_fraction``,
+    ``max_active``) plus ``n_perf_frames`` frames of a ``perf_kind`` performance
+    (:func:`facejax.data.synthfaces.performance.performance`, made affine). For each, the exact 3-D
+    iBUG-68 landmarks (mm, at the face model's landmark UV points) are moved by a random head pose -- rotation about the
+    origin (face centre) with each rotation-vector component uniform in +-``max_rotation_deg``,
+    x / y translation uniform in +-``max_translation_mm``, and a depth change that scales the image by a
+    factor uniform in [1 - scale_jitter, 1 + scale_jitter] -- and projected with a frontal 85 mm camera
+    700 mm away (``image_size`` square pixels, :mod:`facejax.render.camera`), plus optional Gaussian
+    detector noise of ``noise_px`` pixels. Targets are the identity's faces at ``uv`` (V, 2) for the same
+    blendweights, as normalised displacements of ``norm`` (geometry only). One identity makes a
+    per-actor set, several a pooled one. Deterministic for ``key``.
+    """
+    fm = check_face_model(face_model)
+    n_blend = len(fm.expressions)
+    if sdfm_cfg.n_blend != n_blend:
+        raise ValueError(f"face model {fm.name!r} has {n_blend} blendweights but the SDFM has "
+                         f"n_blend = {sdfm_cfg.n_blend}")
+    if n_perf_frames:
+        _needs_synthfaces_expressions(fm, "n_perf_frames")
+    if int(n_samples) < 0 or int(n_perf_frames) < 0 or int(n_samples) + int(n_perf_frames) == 0:
+        raise ValueError(f"need n_samples >= 0, n_perf_frames >= 0 and at least one sample, got {n_samples}, "
+                         f"{n_perf_frames}")
+    if not 0 <= static_fraction <= 1:
+        raise ValueError(f"static_fraction must be in [0, 1], got {static_fraction}")
+    if not 1 <= max_active < n_blend:
+        raise ValueError(f"max_active must be in [1, {n_blend - 1}], got {max_active}")
+    if not 0 <= scale_jitter < 1:
+        raise ValueError(f"scale_jitter must be in [0, 1), got {scale_jitter}")
+    for name, v in (("max_rotation_deg", max_rotation_deg), ("max_translation_mm", max_translation_mm),
+                    ("noise_px", noise_px)):
+        if not (np.isfinite(v) and v >= 0):
+            raise ValueError(f"{name} must be finite and >= 0, got {v}")
+    S = int(jax.tree.leaves(idents)[0].shape[0])
+    uv = np.asarray(uv, np.float32)
+    V = norm.mean_neutral.shape[0]
+    if uv.ndim != 2 or uv.shape != (V, 2):
+        raise ValueError(f"uv must be ({V}, 2) to match the normaliser, got shape {uv.shape}")
+    if sdfm_cfg.albedo and norm.mean_albedo is None:
+        raise ValueError("the SDFM encodes XYZRGB neutrals but the normaliser is geometry-only")
+
+    rng = np.random.default_rng(np.asarray(jax.random.randint(key, (2,), 0, 2 ** 31 - 1)))
+    k_perf = jax.random.fold_in(key, 1)
+    # Host copies: slicing device arrays eagerly would compile one gather per leaf and shape.
+    idents = jax.tree.map(np.asarray, idents)
+    lm_fn = landmarks_fn(fm)
+    e0 = np.eye(n_blend, dtype=np.float32)[:1]
+
+    bs, subject, lm3, geo, x_id = [], [], [], [], []
+    perf_keys = jax.random.split(k_perf, S)
+    for s in range(S):
+        b = random_blendweights(rng, int(n_samples), n_blend, static_fraction, max_active)
+        if n_perf_frames:
+            p = np.asarray(_perf.performance(perf_keys[s], int(n_perf_frames), perf_kind), np.float64)
+            p[:, 0] = 1.0 - p[:, 1:].sum(1)                    # SynthFaceDB ignores b[0]; the SDFM is affine
+            b = np.concatenate([b, p])
+        ident = jax.tree.map(lambda a: a[s], idents)
+        bs.append(b)
+        subject.append(np.full(len(b), s))
+        lm3.append(_chunked(lambda c: lm_fn(ident, c), b))
+        geo.append(surfaces(fm, ident, uv, b))
+        neutral = surfaces(fm, ident, uv, e0)[0]
+        albedo = np.asarray(fm.albedo(ident, uv, e0[0])) if sdfm_cfg.albedo else None
+        x_id.append(np.asarray(sdfm.to_displacements(norm, neutral, albedo)))
+    b, subject, lm3 = np.concatenate(bs), np.concatenate(subject), np.concatenate(lm3)
+    N = b.shape[0]
+
+    # Head pose jitter, then one frontal camera: p_world = R p + t, projected.
+    rot = scipy.spatial.transform.Rotation.from_rotvec(
+        rng.uniform(-1.0, 1.0, (N, 3)) * np.deg2rad(max_rotation_deg)).as_matrix()
+    scale = rng.uniform(1.0 - scale_jitter, 1.0 + scale_jitter, N)
+    t = np.concatenate([rng.uniform(-1.0, 1.0, (N, 2)) * max_translation_mm,
+                        (FRONTAL_DISTANCE_MM - FRONTAL_DISTANCE_MM / scale)[:, None]], -1)   # depth d -> d / s scales by s
+    posed = np.einsum("nij,nkj->nki", rot, lm3) + t[:, None, :]
+    cam = cam_mod.camera(image_size, image_size, eye=(0.0, 0.0, FRONTAL_DISTANCE_MM))
+    px, _, visible = _project_fn()(jnp.asarray(posed, jnp.float32), cam)
+    if not bool(jnp.all(visible)):
+        raise ValueError("some landmarks fall outside the image: reduce the pose jitter or enlarge image_size")
+    px = np.asarray(px, np.float64) + noise_px * rng.standard_normal((N, N_LANDMARKS, 2))
+    px = px.astype(np.float32)
+    target = np.asarray(sdfm.to_displacements(norm, np.concatenate(geo)), np.float32)
+    return LandmarkData(np.asarray(normalize_landmarks(px), np.float32), px, b.astype(np.float32),
+                        subject.astype(np.int32), np.stack(x_id).astype(np.float32), target)
+
+
+def sdfm_dataset(key, uv: Float[Array, "V 2"], n_identities: int, *, n_frames: int = 0,
+                 kind: str = "keyframes", albedo: bool = True, bounds: tuple[float, float] | None = None,
+                 face_model: FaceModel = SYNTHFACES) -> tuple[sdfm.Dataset, dict]:
+    """An SDFM training set: ``n_identities`` sampled identities in all expressions at UV points
+    ``uv`` (V, 2) (per-expression albedo when ``albedo``), plus ``n_frames`` frames per identity of a
+    ``kind`` performance (see :func:`facejax.data.synthfaces.performance.performance`). Returns the
+    :class:`facejax.models.sdfm.Dataset` and the identities (pytree with leading axis n_identities)."""
+    fm = check_face_model(face_model)
+    if n_frames:
+        _needs_synthfaces_expressions(fm, "performance frames")
+    k_id, k_perf = jax.random.split(key)
+    idents = sample_identities(fm, k_id, n_identities)
+    eye = jnp.eye(len(fm.expressions))
+    host = jax.tree.map(np.asarray, idents)
+
+    def meshes(s, bs):                                 # one compilation for statics and performances
+        return surfaces(fm, jax.tree.map(lambda a: a[s], host), uv, bs)
+
+    static = np.stack([meshes(s, eye) for s in range(n_identities)])
+    static_albedo = None
+    if albedo:
+        per_expr = jax.vmap(lambda b, i: fm.albedo(i, uv, b), in_axes=(0, None))
+        static_albedo = np.asarray(jax.lax.map(lambda i: per_expr(eye, i), idents))
+    frames, subjects = None, None
+    if n_frames:
+        perf = [_perf.performance(k, n_frames, kind) for k in jax.random.split(k_perf, n_identities)]
+        frames = np.concatenate([meshes(s, p) for s, p in enumerate(perf)])
+        subjects = np.repeat(np.arange(n_identities), n_frames)
+    return sdfm.build_dataset(static, static_albedo, frames, subjects, bounds=bounds), idents
+
+
+_TEXTURE_CHUNK = 1 << 18     # texels per albedo call: bounds the temporaries
+
+
+def sr_data(key, n_identities: int, res_high: int, factor: int, uv: Float[np.ndarray, "V 2"],
+            faces: np.ndarray, b: Float[Array, "nb"] | None = None, *, face_model: FaceModel = SYNTHFACES
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Albedo super-resolution training pairs from a face model (spec 03 3.2 [R]: inputs built from the ground truth).
+
+    For each of ``n_identities`` identities drawn with ``key``: the per-vertex albedo at the mesh's
+    vertex ``uv`` (V, 2) (point samples of the continuous ground truth), rasterised over ``faces``
+    (F, 3) at ``res_high // factor`` and bilinearly upscaled by ``factor``
+    (:func:`facejax.models.uv_texture.low_res_input`) is ``A_up``; the albedo evaluated at the texels of
+    a ``res_high`` texture (:func:`facejax.data.face_model.on_texels`) is ``A_GT``.
+    ``b`` (24,): blendweights for every identity (neutral when None).
+
+    Returns ``(a_up, a_gt, mask)``: (N, res_high, res_high, 3) float32 each, and the chart mask
+    (res_high, res_high) float32 (1 where the UV triangles cover a high-resolution texel centre).
+    """
+    fm = check_face_model(face_model)
+    if not isinstance(factor, int) or factor < 1 or not isinstance(res_high, int) or res_high % factor:
+        raise ValueError(f"res_high must be an int multiple of the int factor, got {res_high!r} and {factor!r}")
+    if n_identities < 1:
+        raise ValueError(f"n_identities must be >= 1, got {n_identities}")
+    uv = np.asarray(uv, np.float32)
+    idents = sample_identities(fm, key, n_identities)
+    per_vertex = jax.jit(fm.albedo)
+    a_up, a_gt = [], []
+    for i in range(n_identities):
+        ident = jax.tree.map(lambda a: a[i], idents)
+        a_up.append(uv_texture.low_res_input(np.asarray(per_vertex(ident, jnp.asarray(uv), b)), uv, faces,
+                                             res_high // factor, factor)[0])
+        a_gt.append(on_texels(lambda t: per_vertex(ident, jnp.asarray(t), b), res_high, _TEXTURE_CHUNK))
+    _, mask = uv_texture.rasterise_uv(np.zeros((len(uv), 1), np.float32), uv, faces, res_high)
+    return np.stack(a_up), np.stack(a_gt), mask.astype(np.float32)
