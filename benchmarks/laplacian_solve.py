@@ -1,6 +1,6 @@
 """Laplacian deformation solve: facejax.geometry.sparse (CHOLMOD via cholespy) vs SciPy SuperLU.
 
-System (spec 01 §2.1 step 3, bi-Laplacian form): ``A = L M⁻¹ L + w Σ_h e_h e_hᵀ`` with libigl's
+System (neutral registration of thesis Sec. 2.2.2, bi-Laplacian form): ``A = L M⁻¹ L + w Σ_h e_h e_hᵀ`` with libigl's
 cotangent Laplacian ``L`` (sign flipped to be PSD), Voronoi mass ``M``, and ``--handles`` soft
 handle constraints of weight ``w`` on random vertices of a SynthFaceDB face mesh; right-hand side
 ``B`` (V, 3) (x, y, z). Float64 throughout. Rows, each with ``rel_diff`` = ‖x_ours − x_scipy‖/‖x_scipy‖:

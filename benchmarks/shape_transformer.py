@@ -1,4 +1,4 @@
-"""Shape Transformer speed and memory on this machine (spec 04 §2.7; the issue's two figures).
+"""Shape Transformer speed and memory on this machine (thesis Sec. 3.3.1-3.3.2; the issue's two figures).
 
     python -m benchmarks shape_transformer            # M = 10k, 100k, 500k; training steps; ~6 min on 2 cores
     python -m benchmarks shape_transformer --quick    # small sizes and a small model, for the test

@@ -1,7 +1,7 @@
 """XCA (facejax.nn.xca) vs standard multi-head self-attention (facejax.nn.attention): jitted forward.
 
-Width 128, 4 heads, batch 1, N = 1k ... 64k tokens: time and compiled peak memory of both (spec 04
-§4.6: XCA memory grows linearly in N, attention quadratically). Attention sizes whose (B, heads, N, N)
+Width 128, 4 heads, batch 1, N = 1k ... 64k tokens: time and compiled peak memory of both (thesis
+Sec. 3.3.1: XCA memory grows linearly in N, attention quadratically). Attention sizes whose (B, heads, N, N)
 float32 matrix exceeds ``--budget-gib``, or whose compiled peak exceeds 60% of the memory available
 now, are recorded as skipped with the reason. Ratios are XCA / attention (< 1: XCA is cheaper).
 """

@@ -1,4 +1,4 @@
-"""Figure of a retargeting patch layout (spec 05 §2.1): cores coloured so neighbours differ, and the
+"""Figure of a retargeting patch layout (thesis Sec. 4.2.3, Fig. 4.3): cores coloured so neighbours differ, and the
 overlap coverage |P(v)|, on a SynthFaceDB neutral.
 
     python -m experiments.patch_layout --resolution 95k --patches 400 --rings 6 --out docs/images

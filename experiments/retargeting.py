@@ -1,4 +1,4 @@
-"""Performance retargeting on SynthFaceDB (issue 6, spec 05 §4): ours vs global blendshapes, deformation
+"""Performance retargeting on SynthFaceDB (issue 6, thesis Sec. 4.2.4): ours vs global blendshapes, deformation
 transfer and delta transfer, with the thesis's ablations.
 
     python -m experiments.retargeting --out out/experiments/retargeting          # default: 5k, 5 x 6 pairs
@@ -280,7 +280,7 @@ def _stabilise(src: SourceModels, X: np.ndarray, w: np.ndarray) -> tuple[np.ndar
 
 def alm_coefficient_transfer(src: SourceModels, tgt: TargetModels, X: np.ndarray, w: np.ndarray,
                              max_iters: int = 20) -> np.ndarray:
-    """Spec 05 §2.8.4 (thesis Fig. 4.16): fit the source ALM to the stabilised frames, copy each patch's
+    """The ALM-coefficient ablation (thesis Fig. 4.16): fit the source ALM to the stabilised frames, copy each patch's
     rotation and weights to the target ALM and stitch. The rotation is copied about each patch's own
     rest centroid (the source patch's centroid displacement is kept), since the two characters' patches
     sit at different places: a rotation about the world origin would add ``(Q - I)(o_T - o_S)``. (F, V, 3)."""

@@ -1,4 +1,4 @@
-"""The Semantic Deep Face Model's experiments on SynthFaceDB (issue 7, spec 03 section 4).
+"""The Semantic Deep Face Model's experiments on SynthFaceDB (issue 7, thesis Sec. 3.2.3).
 
     python -m experiments.sdfm --out out/experiments/sdfm            # default database, ~45 min on 2 cores
     python -m experiments.sdfm --preset quick                        # a small database, ~3 min
@@ -553,13 +553,13 @@ def _texel_box(res: int, fx=(-70.0, 70.0), fy=(-47.0, 61.0)) -> tuple[slice, sli
 
 
 def section_albedo_sr(cfg: Config, out: Path, progress: bool) -> dict:
-    """(f): albedo super-resolution on held-out SynthFaceDB identities. Inputs follow spec 3.2 [R]: the
+    """(f): albedo super-resolution on held-out SynthFaceDB identities. Inputs (our choice): the
     per-vertex albedo of a ``sr_mesh`` grid mesh rasterised at sr_res / sr_factor and bilinearly upscaled
     (A_up); targets: the generator's albedo at every texel of an sr_res texture. A narrow residual
     generator (base 16, 2 downsamplings, 3 residual blocks, He init, zero last layer so it starts at
     A_up) is trained on random 64-texel crops of the face box for ``sr_steps`` steps, once with L1 +
     perceptual (random-weight VGG stand-in) and once with the WGAN-GP term added (2 critic scales, one
-    critic step per generator step, Adam betas (0.5, 0.999): spec 3.2's Pix2PixHD option). PSNR / SSIM
+    critic step per generator step, Adam betas (0.5, 0.999): Pix2PixHD's setting). PSNR / SSIM
     are over the chart mask, on the whole texture and on the face box."""
     from facejax.models import albedo_sr as sr
     from facejax.models import uv_texture as ut

@@ -1,4 +1,4 @@
-"""Shape Transformer experiments on SynthFaceDB (thesis §3.3, spec 04 §4.4), and the COMA / DFAUST / MANO
+"""Shape Transformer experiments on SynthFaceDB (thesis Sec. 3.3.2), and the COMA / DFAUST / MANO
 protocols on user-supplied data.
 
     python -m experiments.shape_transformer --preset tiny --out out/experiments/st_tiny    # tests, ~2 min
@@ -34,7 +34,7 @@ from facejax.models import shape_transformer as st
 
 @dataclass(frozen=True)
 class Config:
-    """Experiment settings. ``st_*`` configure the Shape Transformer's training (spec §3 [R] settings,
+    """Experiment settings. ``st_*`` configure the Shape Transformer's training (our Adam settings,
     with a larger learning rate and far fewer steps than the thesis's 200 epochs: this runs on 2 CPU cores)."""
     database: sdb.DatabaseConfig | None = None
     width: int = 64
@@ -49,12 +49,12 @@ class Config:
     baseline_steps: int = 3000
     implicit_width: int = 256           # DeepSDF's 512 costs 4x per point on 2 cores
     implicit_fit_points: int = 256      # validation codes fitted on this many random vertices per shape
-    implicit_fit_steps: int = 300       # spec [R]: 800 (each step costs a training step on 2 cores)
+    implicit_fit_steps: int = 300       # full setting: 800 (each step costs a training step on 2 cores)
     section_shapes: int = 8             # validation shapes in the context / completion / sparse sections
     topology_shapes: int = 4
     radius_vertices: int = 100
     projection_shapes: int = 1
-    # global, per-region, per-vertex; spec §4.4 item 9 says 500 / 500 / 1000: 2 CPU cores take ~0.3 s a step
+    # global, per-region, per-vertex; the full setting is 500 / 500 / 1000: 2 CPU cores take ~0.3 s a step
     projection_steps: tuple = (300, 300, 600)
     disentangled_steps: int = 1500
     seed: int = 0
@@ -224,7 +224,7 @@ def test_topologies(cfg: Config) -> dict:
 
 
 def section_topology(params, mcfg, data: Data, cfg: Config, n_shapes: int = 4, chunk: int = 5000) -> dict:
-    """Topology independence (spec §4.4 item 5): the model trained on the 5k grid decodes other
+    """Topology independence (thesis Figs. 3.10, 3.17): the model trained on the 5k grid decodes other
     topologies, embedded through UV on the canonical mesh; errors against the generator's exact surface.
     Beside each: barycentric interpolation of the 5k reconstruction onto the same points (what a
     fixed-topology model could do at best), and the ratio to the training topology's error."""
@@ -255,7 +255,7 @@ def section_topology(params, mcfg, data: Data, cfg: Config, n_shapes: int = 4, c
 
 def section_context(params, mcfg, data: Data, cfg: Config, sizes=(50, 100, 250, 500, 1000, 2500, None),
                     n_shapes: int = 8, draws: int = 3) -> dict:
-    """Decoding context (spec §4.4 item 3): error at M simultaneously decoded random vertices, code from
+    """Decoding context (thesis Fig. 3.18): error at M simultaneously decoded random vertices, code from
     encoding every vertex."""
     idx = _eval_idx(data, cfg)[:n_shapes]
     gt = data.val_shapes[idx]
@@ -278,7 +278,7 @@ def section_context(params, mcfg, data: Data, cfg: Config, sizes=(50, 100, 250, 
 
 def section_radius(params, mcfg, data: Data, cfg: Config, radii=(10, 20, 35, 50, 75, 100, 150, 200),
                    n_vertices: int = 100, n_shapes: int = 2, draws: int = 5) -> dict:
-    """Attention radius (spec §4.4 item 4, mode fixed_count): error at a vertex when only points within r
+    """Attention radius (thesis Fig. 3.19, mode fixed_count): error at a vertex when only points within r
     mm (canonical space) are decoded with it; K = the smallest ball at 10 mm (>= 16) points per decode."""
     from facejax.models import shape_transformer_apps as apps
     idx = _eval_idx(data, cfg)[:n_shapes]
@@ -303,7 +303,7 @@ def section_radius(params, mcfg, data: Data, cfg: Config, radii=(10, 20, 35, 50,
 
 
 def face_regions(canonical: np.ndarray) -> dict:
-    """Vertex masks of the regions removed for completion (spec §4.4 item 6), as boxes / balls in the
+    """Vertex masks of the regions removed for completion (thesis Fig. 3.20), as boxes / balls in the
     canonical frame (x right, y up, z out of the face; mm, around the canonical's own landmarks)."""
     c = canonical - canonical.mean(0)
     x, y, z = c.T
@@ -319,7 +319,7 @@ def face_regions(canonical: np.ndarray) -> dict:
 
 
 def section_completion(params, mcfg, data: Data, cfg: Config, n_shapes: int = 8) -> dict:
-    """Shape completion (spec §4.4 item 6): a region removed from the encoder input, the whole shape
+    """Shape completion (thesis Fig. 3.20): a region removed from the encoder input, the whole shape
     decoded; the error inside the removed region against the full-encoding error there."""
     idx = _eval_idx(data, cfg)[:n_shapes]
     gt = data.val_shapes[idx]
@@ -338,7 +338,7 @@ def section_completion(params, mcfg, data: Data, cfg: Config, n_shapes: int = 8)
 
 def section_sparse(params, mcfg, data: Data, cfg: Config, counts=(4000, 2000, 1000, 500, 250, 100),
                    n_shapes: int = 8) -> dict:
-    """Sparse encoding (spec §4.4 items 7-8): random encoder subsets of decreasing size, the 68 landmark
+    """Sparse encoding (thesis Figs. 3.21-3.22): random encoder subsets of decreasing size, the 68 landmark
     vertices and 160 farthest-point 'markers'; full decoding. The thesis used an actor-specific model for
     landmarks and markers; this is the general model."""
     idx = _eval_idx(data, cfg)[:n_shapes]
@@ -362,7 +362,7 @@ def section_sparse(params, mcfg, data: Data, cfg: Config, counts=(4000, 2000, 10
 
 
 def section_projection(params, mcfg, data: Data, cfg: Config, n_shapes: int = 2) -> dict:
-    """Code optimisation (spec §4.4 item 9): Adam on the decoded-offset L2, network frozen, initialised with
+    """Code optimisation (thesis Fig. 3.23): Adam on the decoded-offset L2, network frozen, initialised with
     the encoder's code; global (500 steps), per-region (4 regions + rest, 500 steps), per-vertex (1000
     steps; ``cfg.projection_steps``). Seconds per shape and mean error."""
     from facejax.models import shape_transformer_apps as apps
@@ -406,7 +406,7 @@ def section_codes(params, mcfg, data: Data, cfg: Config, history: list) -> dict:
 
 
 def section_disentangled(params, mcfg, data: Data, cfg: Config, n_ids: int = 4, n_combos: int = 8) -> dict:
-    """Disentangled retargeting (spec §4.4 item 12): held-out identities' codes from their neutral, driven
+    """Disentangled retargeting (thesis Fig. 3.29): held-out identities' codes from their neutral, driven
     by blendweights (the 24 static expressions and random mixes of 2-3 expressions at weights 0.3-1),
     against the generator's exact surfaces. Beside it: delta transfer of the mean training identity's
     blendshapes (neutral + sum_k b_k (mean expression k - mean neutral))."""
@@ -472,7 +472,7 @@ def _shape_sampler(data: Data, cfg: Config, extra=None):
 
 def baseline_reconstructions(data: Data, cfg: Config, *, progress: bool = True) -> tuple[dict, dict]:
     """Train the comparison models with the same code size and reconstruct the evaluated validation shapes
-    (spec §4.4 item 2 and Table 3.3): PCA, an MLP autoencoder, the implicit offset MLP (auto-decoder;
+    (thesis Table 3.3): PCA, an MLP autoencoder, the implicit offset MLP (auto-decoder;
     validation codes fitted by Adam, lr 5e-3, ``cfg.implicit_fit_steps`` steps on ``implicit_fit_points``
     random vertices), and a SpiralNet++
     mesh-convolution autoencoder. Returns ({name: (S, V, 3) mm}, {name: training seconds})."""

@@ -1,17 +1,17 @@
-"""Shape Transformer on the real-dataset protocols of the thesis: COMA, DFAUST and MANO (spec 04 §4.1-4.3).
+"""Shape Transformer on the real-dataset protocols of the thesis: COMA, DFAUST and MANO (thesis Sec. 3.3.2).
 
     python -m experiments.shape_transformer_protocols --dataset coma --path DIR --out out/st_coma
     python -m experiments.shape_transformer_protocols --dataset dfaust --path DIR --out out/st_dfaust --steps 20000
     python -m experiments.shape_transformer_protocols --dataset mano --path DIR --out out/st_mano --reuse
 
 ``DIR`` holds the dataset in its published layout (:func:`facejax.data.shape_protocols.load_protocol`).
-Per protocol (spec §4.1): the canonical shape is the mean training shape (COMA, MANO) or the mean of the
+Per protocol (thesis Sec. 3.3.2): the canonical shape is the mean training shape (COMA, MANO) or the mean of the
 training rest shapes (DFAUST); C = D = 64 (COMA, MANO) or 128 (DFAUST); every vertex is seen by the encoder
 and the decoder, in training and in evaluation. Training is Adam with a linear warm-up and gradient-norm
-clipping 1.0 (spec §3); the default length is the thesis's epoch count (300 for COMA and MANO, 170 for
+clipping 1.0 (our choice); the default length is the thesis's epoch count (300 for COMA and MANO, 170 for
 DFAUST) converted to steps, which is far beyond 2 CPU cores: pass ``--steps`` there.
 
-Evaluation (spec §4.2): per-vertex Euclidean error in mm of the auto-encoded shapes; ``mean ± std`` and
+Evaluation (our metric): per-vertex Euclidean error in mm of the auto-encoded shapes; ``mean ± std`` and
 ``median`` over all vertices of all meshes of a split (Table 3.1 statistics), for a random subset of the
 training shapes (``--train-shapes``, default 200) and every validation / test shape the protocol defines;
 beside it PCA with as many components as the code has dimensions (fewer when the training set cannot
@@ -43,11 +43,11 @@ from facejax.models import pca
 from facejax.models import shape_transformer as st
 
 DATASETS = ("coma", "dfaust", "mano")
-WIDTH = {"coma": 64, "dfaust": 128, "mano": 64}     # C = D (spec §4.1 [T])
-BATCH = {"coma": 16, "dfaust": 8, "mano": 16}       # spec §3 [R]
+WIDTH = {"coma": 64, "dfaust": 128, "mano": 64}     # C = D (thesis Sec. 3.3.2)
+BATCH = {"coma": 16, "dfaust": 8, "mano": 16}       # our choice
 EPOCHS = {"coma": 300, "dfaust": 170, "mano": 300}  # DFAUST [T]; COMA, MANO [R]
 
-# The thesis's numbers (spec §4.3). THESIS of experiments.shape_transformer carries the means; Table 3.1's
+# The thesis's numbers (Sec. 3.3.2). THESIS of experiments.shape_transformer carries the means; Table 3.1's
 # std and median and Table 3.2's model size are added here.
 THESIS = {
     "coma": {"test": {"mean": _THESIS["coma_mean_mm"], "std": 0.313, "median": 0.323},
@@ -61,7 +61,7 @@ THESIS = {
 @dataclass(frozen=True)
 class Config:
     """Settings of one protocol run. ``None`` fields take the dataset's default (``WIDTH``, ``BATCH``;
-    ``steps``: ``EPOCHS`` epochs of the training set). ``lr`` and ``warmup`` follow spec §3 [R] (Adam 1e-4,
+    ``steps``: ``EPOCHS`` epochs of the training set). ``lr`` and ``warmup`` are our choice (Adam 1e-4,
     1,000-step warm-up, capped at a tenth of the run). ``n_vertices``: required vertex count (default the
     published one). ``n_val``: MANO's validation size. ``train_shapes``: training shapes evaluated;
     ``eval_shapes``: cap on the validation / test shapes evaluated (None: all, as the protocol says)."""
@@ -235,7 +235,7 @@ def _fmt(s: dict | None) -> tuple[str, str]:
 def report(res: dict) -> str:
     """Markdown: errors per split (ours, PCA, thesis), model size and training time."""
     m = res["model"]
-    lines = [f"# Shape Transformer on {res['dataset'].upper()} (spec 04 §4.3)", "",
+    lines = [f"# Shape Transformer on {res['dataset'].upper()} (thesis Sec. 3.3.2)", "",
              f"{res['vertices']} vertices; split sizes {res['split_sizes']}. Model C = D = {m['width']}, "
              f"{m['n_params']:,} parameters; {m['steps']} steps of batch {m['batch']} "
              f"({m['epochs']:.2f} epochs) in {m['train_seconds']:.0f} s with compilation and calibration; "

@@ -122,7 +122,7 @@ def test_tiny_run_against_exact_answers(tiny):
 
 
 def test_training_shape_is_exact_without_regularisers(tiny):
-    """lam_o = 0 and a vanishing ridge: the source patch fit of a training shape is exact (spec 05 §5),
+    """lam_o = 0 and a vanishing ridge: the source patch fit of a training shape is exact (Eq. 4.10 at lam_o = 0),
     whatever its rigid motion, and the retarget lands close to the target's shape (not exactly: where a
     patch barely moves, or shapes nearly coincide on it, the source fit does not pin the coefficients
     the target needs). References: SynthFaceDB's shapes, independent of the run's numbers."""

@@ -1,8 +1,8 @@
-"""Evaluation protocols of the Shape Transformer on COMA, DFAUST and MANO (spec 04 sections 4.1, 4.2).
+"""Evaluation protocols of the Shape Transformer on COMA, DFAUST and MANO (thesis Sec. 3.3.2, "Datasets").
 
 A protocol turns a loaded dataset (``facejax.data.formats.load_coma``, ``load_dfaust``,
 ``load_mano``) into a :class:`ShapeSplit`: train / validation / test meshes in millimetres, their
-names and subjects, and the canonical shape the model is built on (spec 2.1: the mean training
+names and subjects, and the canonical shape the model is built on (thesis Sec. 3.3.2: the mean training
 shape for COMA and MANO, the mean training *rest* shape for DFAUST). The metric is the per-vertex
 Euclidean distance in mm, summarised over all vertices of all meshes (Table 3.1 style).
 
@@ -27,7 +27,7 @@ from facejax.data import formats
 __all__ = ["ShapeSplit", "coma_split", "dfaust_split", "mano_split", "load_protocol",
            "mean_canonical", "vertex_errors", "summary", "PROTOCOL_VERTICES"]
 
-# Vertex counts of the published registrations (spec 4.1), checked by load_protocol by default.
+# Vertex counts of the published registrations (thesis Sec. 3.3.2), checked by load_protocol by default.
 PROTOCOL_VERTICES = {"coma": 5023, "dfaust": formats.DFAUST_VERTICES, "mano": formats.MANO_VERTICES}
 
 
@@ -37,7 +37,7 @@ class ShapeSplit(NamedTuple):
     train (N_tr, V, 3), val (N_va, V, 3), test (N_te, V, 3) (``(0, V, 3)`` where the protocol has
     no such split); faces (F, 3) int32; ``<split>_names`` (N,) str name each mesh;
     ``<split>_subjects`` (N,) str its subject. canonical (V, 3): the protocol's canonical shape
-    (spec 2.1). rest (S, V, 3) with rest_subjects (S,) str: the per-subject rest/neutral shape
+    (thesis Sec. 3.3.2). rest (S, V, 3) with rest_subjects (S,) str: the per-subject rest/neutral shape
     where the protocol defines one (COMA, DFAUST), else None.
     """
 
@@ -103,7 +103,7 @@ def dfaust_split(data: dict, seed: int = 0) -> ShapeSplit:
     proportions with at least one per split (needs S >= 3). Every frame of a sequence goes to its
     split, sequences in name order, frames in time order; frame names are ``<name>.<t:06d>``
     (t 0-based). rest: per subject with a training sequence, the first frame of its first (by
-    name) training sequence; canonical: the mean of those rest shapes (spec 2.1). Subjects with
+    name) training sequence; canonical: the mean of those rest shapes (thesis Sec. 3.3.2). Subjects with
     no training sequence have no rest shape.
     """
     seqs, faces, subjects, seq_names = _take(data, ("verts", "faces", "subject", "name"), "dfaust")

@@ -1,8 +1,8 @@
-"""Linear blendshape model and its rigid + blendweight fit to 3-D landmarks (spec 01, Eq. 2.1).
+"""Linear blendshape model and its rigid + blendweight fit to 3-D landmarks (thesis Sec. 2.2.2, Eq. 2.1).
 
 The model is ``X(w) = neutral + sum_j w_j deltas_j`` in template topology. :func:`fit_to_landmarks`
 solves Eq. 2.1, ``min_{w,R,t} sum_i c_i |p_i - (R X(w)[l(i)] + t)|^2 + reg |w|^2`` with optional box
-bounds on ``w``, starting from the alternation of spec 01 section 2.3:
+bounds on ``w``, starting from an alternation (our choice; the thesis names no solver):
 
 1. fix (R, t): the residual is linear in w. Because R preserves lengths, the landmark term equals
    ``|R^T (p_i - t) - X(w)[l(i)]|^2``, a bounded ridge least-squares problem in w alone;
@@ -17,7 +17,7 @@ quadratically near the solution (noise-free targets: exact in ~5 rounds), and co
 motion of the targets, so the fit is equivariant.
 
 The bounded solve (:func:`_box_lstsq`) is bounded-variable least squares, an active-set method like
-scipy's ``lsq_linear`` that spec 01 names: B is small, so it is cheap, exact, and lands on the bounds
+scipy's ``lsq_linear``: B is small, so it is cheap, exact, and lands on the bounds
 exactly. Projected gradient or ADMM (jaxopt's ProjectedGradient, BoxOSQP) converge only linearly on
 ill-conditioned landmark Jacobians, and normal equations square the condition number, which float32
 cannot afford; every step here is an SVD least-squares solve on the free columns instead.
@@ -184,7 +184,7 @@ def _fit(target, neutral, deltas, idx, c, lo, hi, reg, R0, t0, max_steps, tol, q
         return _box_lstsq(A, b, lo_, hi_, x0, qp_iter)
 
     def alternate(w, R, t):
-        # Block step of spec 01: exact bounded ridge LS in w with (R, t) fixed (lengths are kept by R^T).
+        # Alternation block step: exact bounded ridge LS in w with (R, t) fixed (lengths are kept by R^T).
         q = (target - t) @ R
         return finish(solve(D.transpose(1, 2, 0), q - v, lo, hi, w, jnp.zeros((), dtype)))
 
@@ -245,7 +245,7 @@ def fit_to_landmarks(target: Float[Array, "L 3"], neutral: Float[Array, "V 3"], 
                      bounds=(0.0, 1.0), reg: float = 0.0,
                      init: tuple[Float[Array, "3 3"], Float[Array, "3"]] | None = None,
                      max_steps: int = 50, tol: float = 1e-6) -> FitResult:
-    """Blendweights and rigid transform that best explain 3-D landmarks (spec 01, Eq. 2.1).
+    """Blendweights and rigid transform that best explain 3-D landmarks (thesis Eq. 2.1).
 
     Minimises ``sum_i c_i |target_i - (R X(w)[landmark_index[i]] + t)|^2 + reg |w|^2`` over w (B,) in the
     box ``bounds`` and (R, t) rigid (no scale, as the thesis says), where ``X(w) = neutral + deltas . w``.
@@ -253,11 +253,11 @@ def fit_to_landmarks(target: Float[Array, "L 3"], neutral: Float[Array, "V 3"], 
     target: (L, 3) landmark positions (mm); neutral: (V, 3); deltas: (B, V, 3) basis displacements;
     landmark_index: (L,) int vertex of each landmark; weights: (L,) >= 0 per-landmark c_i (default ones);
     bounds: ``(lo, hi)`` scalars or (B,) arrays (may hold +-inf), or None for unbounded weights;
-    reg: Tikhonov weight on |w|^2 (spec default 1e-2 * L for real data; 0 for exact recovery).
+    reg: Tikhonov weight on |w|^2 (suggested 1e-2 * L for real data; 0 for exact recovery).
     init: (R, t); default weighted Kabsch from the neutral's landmarks to the targets (with w = 0).
     Runs at most ``max_steps`` rounds (Gauss-Newton or alternation, see the module docstring),
-    stopping once the weighted RMS residual changes by less than ``tol`` mm between rounds (spec 01:
-    10 rounds, 1e-4 mm; the defaults are tighter because rounds are cheap and, near the solution,
+    stopping once the weighted RMS residual changes by less than ``tol`` mm between rounds (a common
+    setting: 10 rounds, 1e-4 mm; the defaults are tighter because rounds are cheap and, near the solution,
     quadratically convergent, so tightening costs one or two rounds).
 
     Returns a :class:`FitResult`. Shapes are static, so the fit jit-compiles once per (L, V, B).

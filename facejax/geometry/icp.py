@@ -1,7 +1,7 @@
 """Iterative closest points: correspondences with validity masks, rigid ICP, and one non-rigid step.
 
 Correspondences are found on the host (libigl's AABB tree for meshes, a KD-tree for point clouds) and
-weighted as in spec 01, Sec. 2.6: ``c_i = exp(-d_i^2 / (2 sigma^2)) * max(0, n_i . n_k)`` with
+weighted (thesis Sec. 2.2.2; our form): ``c_i = exp(-d_i^2 / (2 sigma^2)) * max(0, n_i . n_k)`` with
 ``sigma = d_max / 2``; a match is rejected when ``d_i > d_max``, ``n_i . n_k < tau_n``, or either end is
 invalid (source mask; target vertices flagged invalid, e.g. low scan confidence, inner mouth and eyes,
 or on a hole / scan boundary). Units are millimetres.
@@ -195,7 +195,7 @@ def nonrigid_step(X, matches: Matches, laplacian: sp.spmatrix, reference, *, w_i
                   w_shape: float = 0.0, laplacian_gram: sp.spmatrix | None = None,
                   solver: _sparse.WarmSolver | None = None,
                   preconditioner_weights: tuple[float, float] | None = None) -> np.ndarray:
-    """One linear solve of the non-rigid ICP energy (spec 01, Sec. 2.6) for template positions
+    """One linear solve of the non-rigid ICP energy (thesis Sec. 2.2.2, Eq. 2.2-2.3) for template positions
     ``X`` (V, 3): ICP + Laplacian ``||L X - L reference||^2`` + landmarks + shape preservation on
     ``shape_mask``. Returns (V, 3).
 

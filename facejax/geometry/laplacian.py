@@ -1,7 +1,7 @@
 """Laplacian surface deformation (Sorkine et al. 2004/2005) with positional, contour and
 shape-preservation constraints, solved with one cached sparse Cholesky factor.
 
-Energy (spec 01, Sec. 2.2 step 3 and Sec. 2.6), X the (V, 3) unknown positions::
+Energy (thesis Sec. 2.2.2, Eq. 2.2-2.3; weights ours), X the (V, 3) unknown positions::
 
     w_L ||L X - L X_ref||^2 + w_h sum_i ||x_h(i) - p_i||^2 + w_c ||S_c X - q||^2 + sum_i s_i ||x_i - y_i||^2
 
@@ -31,7 +31,7 @@ __all__ = ["row_normalized_laplacian", "selection_matrix", "vertex_path_selectio
 
 
 def row_normalized_laplacian(verts, faces, *, kind: str = "cotangent", min_weight: float = 1e-3) -> sp.csr_matrix:
-    """``(L X)_i = x_i - sum_j (w_ij / sum_k w_ik) x_j`` (V, V) float64 CSR (spec 01, Sec. 2.0).
+    """``(L X)_i = x_i - sum_j (w_ij / sum_k w_ik) x_j`` (V, V) float64 CSR (row normalisation: our choice).
 
     ``kind="cotangent"``: ``w_ij = (cot a_ij + cot b_ij) / 2`` clamped to ``>= min_weight`` so obtuse
     triangles give no negative weights; ``kind="uniform"``: ``w_ij = 1``."""

@@ -1,4 +1,4 @@
-"""The multi-stage scan registration of spec 01 (Sec. 2.2-2.7).
+"""The multi-stage scan registration of the thesis (Sec. 2.2.2, "Expression Registration", Eq. 2.1-2.3).
 
 ``register`` brings a template (a subject's registered neutral, V vertices) onto an expression scan:
 
@@ -7,7 +7,7 @@
 3. twenty point-to-point non-rigid ICP steps;
 4. ten point-to-plane steps,
 
-with the regularisation relaxed over the iterations (the spec's Sec. 2.7 table, geometric
+with the regularisation relaxed over the iterations (our default weights, geometric
 interpolation of weights, linear of ``d_max``). Correspondences are recomputed before every ICP step
 and used only where both ends are valid (template mask; scan confidence, holes, scan border).
 ``register_neutral`` is the neutral's entry point (landmarks and contours + Laplacian deformation,
@@ -58,7 +58,7 @@ class Stage:
 
 @dataclass(frozen=True)
 class Schedule:
-    """Stage 2's landmark and Laplacian weights, then the ICP stages (spec 01, Sec. 2.7 defaults)."""
+    """Stage 2's landmark and Laplacian weights, then the ICP stages (thesis Sec. 2.2.2; our default weights)."""
     landmark_weight: float = 100.0
     laplacian_weight: float = 100.0
     icp: tuple[Stage, ...] = field(default_factory=lambda: (
@@ -251,7 +251,7 @@ def register_neutral(template, faces, scan_verts, scan_faces, landmarks, landmar
     landmark and contour constraints (w = 100 each), then the dense ICP stages.
 
     contours: pairs ``(template_vertex_path (P,), scan_polyline (M, 3))``; both are resampled to one
-    point per ``contour_spacing_mm`` of scan polyline by normalised arc length (spec 01, Sec. 2.2)."""
+    point per ``contour_spacing_mm`` of scan polyline by normalised arc length (our choice)."""
     X0, lm, idx = _check_inputs(template, faces, landmarks, landmark_index, None)
     V = len(X0)
     tv = np.ones(V, bool) if template_valid is None else np.asarray(template_valid, bool)

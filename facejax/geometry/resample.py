@@ -1,4 +1,4 @@
-"""Topology utilities for topology-independent shape models (spec 04 §2.1, §2.7, §4.4 items 5, 8, 11):
+"""Topology utilities for topology-independent shape models (thesis Sec. 3.3.2, Figs. 3.17, 3.22, 3.24, 3.25):
 point subsets (dart throwing, farthest-point sampling), barycentric embeddings of new point sets or
 topologies onto a canonical mesh, subdivision / decimation to make new topologies, and perturbations
 of the canonical shape.
@@ -126,7 +126,7 @@ def poisson_disk(points: Float[np.ndarray, "V 3"], r: float, *, seed: int = 0,
 
 def dart_throw(points: Float[np.ndarray, "V 3"], n: int, seed: int = 0, tol: float = 0.01, *,
                return_radius: bool = False, max_iter: int = 60):
-    """About ``n`` well-spread points by dart throwing (spec 04 §2.7): :func:`poisson_disk` with the
+    """About ``n`` well-spread points by dart throwing (thesis Sec. 3.3.2): :func:`poisson_disk` with the
     radius ``r`` found by bisection (on log r, first guesses from K ∝ r^-2 on a surface) so that the
     count K lies in ``[n(1-tol), n(1+tol)]``. The visiting order is fixed by ``seed`` for all radii.
 
@@ -188,7 +188,7 @@ def dart_throw(points: Float[np.ndarray, "V 3"], n: int, seed: int = 0, tol: flo
 def farthest_point_sample(points: Float[np.ndarray, "V 3"], n: int, seed: int = 0, *,
                           candidates: Int[np.ndarray, "C"] | None = None) -> Int[np.ndarray, "n"]:
     """Greedy farthest-point sampling of ``n`` points (e.g. 160 evenly placed mocap markers,
-    spec 04 §4.4 item 8): start at a random candidate (from ``seed``), then repeatedly add the
+    thesis Fig. 3.22): start at a random candidate (from ``seed``), then repeatedly add the
     candidate whose Euclidean distance to the selected set is largest (first index on ties).
 
     ``candidates``: optional subset of indices (e.g. the face region) to choose from. Returns indices
@@ -219,7 +219,7 @@ def farthest_point_sample(points: Float[np.ndarray, "V 3"], n: int, seed: int = 
 # Embeddings
 
 class Embedding(NamedTuple):
-    """Points on a canonical mesh as triangle ids and barycentric weights (spec 04 §2.1 [R]).
+    """Points on a canonical mesh as triangle ids and barycentric weights (our representation).
 
     ``face_ids (K,)`` int32 into the canonical faces, ``bary (K, 3)`` float64 (rows sum to 1) and
     ``corners (K, 3)`` int32 = ``faces[face_ids]``, the canonical vertices they weight (kept so the
@@ -351,7 +351,7 @@ def _catmull_clark(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray
 
 def subdivide(verts: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"], scheme: str = "midpoint"
               ) -> tuple[np.ndarray, np.ndarray]:
-    """One subdivision step of a triangle mesh (new topologies for spec 04 §4.4 item 5).
+    """One subdivision step of a triangle mesh (new topologies as in thesis Fig. 3.17).
 
     * ``"midpoint"``: libigl ``upsample``; original vertices kept, one new vertex at each edge
       midpoint, 4 triangles per face -> V + E vertices, 4F faces.
@@ -399,7 +399,7 @@ def decimate(verts: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"], tar
 
 
 # ----------------------------------------------------------------------------------------------
-# Canonical-shape perturbations (spec 04 §4.4 item 11)
+# Canonical-shape perturbations (thesis Fig. 3.25)
 
 def perturb_canonical(verts: Float[np.ndarray, "V 3"], kind: str = "scale", amount: float = 0.1,
                       seed: int = 0, *, n_centres: int = 6, width: float = 0.5) -> np.ndarray:

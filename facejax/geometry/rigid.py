@@ -1,4 +1,4 @@
-"""Rigid and similarity alignment of corresponding 3-D point sets (spec 01, section 2.0 "Procrustes").
+"""Rigid and similarity alignment of corresponding 3-D point sets (Procrustes; e.g. the rigid T of thesis Eq. 2.1).
 
 Closed forms: weighted Kabsch (rotation + translation) and Umeyama (adds a uniform scale), both
 reflection-safe (``det R = +1``). A robust fit, :func:`robust_rigid`, minimises a Huber or

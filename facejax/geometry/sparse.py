@@ -1,6 +1,6 @@
 """Sparse symmetric positive definite (SPD) solves, factorised once and reused from JAX.
 
-Laplacian deformation (spec 01 §2.0, §2.1) solves the same normal matrix ``A`` (V×V, e.g.
+Laplacian deformation (thesis Sec. 2.2.2; Sorkine 2005) solves the same normal matrix ``A`` (V×V, e.g.
 ``L M⁻¹ L + w Sᵀ S``) for many right-hand sides. :func:`factorize` computes a sparse Cholesky
 factor of ``A`` on the host (CHOLMOD through ``cholespy``); :func:`solve` applies it from JAX:
 
@@ -22,7 +22,7 @@ Methods (``factorize(..., method=...)``):
   and every solve calls ``jax.experimental.sparse.linalg.spsolve``, which is cuSOLVER's sparse QR
   on CUDA GPUs (refactorising on every call: no factor reuse) and SciPy's ``spsolve`` on CPU. Enable
   float64 (``jax.enable_x64``) for it: float32 QR of a bi-Laplacian loses most digits. Plain CG is
-  not offered: on the 41k-vertex bi-Laplacian it does not converge in 20,000 steps (DESIGN.md).
+  not offered: on the 41k-vertex bi-Laplacian it does not converge in 20,000 steps (float32 lineax CG, 90 s).
   This path is exercised on CPU only; no GPU timing or accuracy is claimed. ``"cholmod"`` also
   works on a GPU backend (the right-hand sides make a host round trip).
 

@@ -1,4 +1,4 @@
-"""Rigid stabilisation of a subject's expressions into a canonical head frame (spec 01 §2.9, after the idea
+"""Rigid stabilisation of a subject's expressions into a canonical head frame (thesis Sec. 2.2.2, after the idea
 of Beeler & Bradley 2014).
 
 Every expression (or performance frame) of one subject is registered in template topology, but the head
@@ -51,7 +51,7 @@ alignment. The thesis gives no details; what is done here, and why:
    tissue) and so treats sliding as motion (measured: slightly worse than the plane on SynthFaceDB).
    ``tau_i`` restricts the term to thin tissue (full weight below ``thin_tissue[0]`` mm, none above
    ``thin_tissue[1]``), where the constant-thickness assumption holds. The positional term keeps full
-   weight (spec 01 §2.9 suggests a weak 1e-2 positional term): with mainly the tissue-depth term,
+   weight (rather than a weak 1e-2 positional term): with mainly the tissue-depth term,
    SynthFaceDB's brows_up (which changes the forehead's tissue depth by up to 4 mm while sliding it
    12 mm) biased the rotation by >1 degree. Measured on
    SynthFaceDB's 24 expressions, the default term changes the worst rotation error by < 10% either way

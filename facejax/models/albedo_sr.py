@@ -1,9 +1,9 @@
-"""Albedo super-resolution of the SDFM (spec 03 sections 2.7 and 3.2): a residual Pix2PixHD generator
+"""Albedo super-resolution of the SDFM (thesis Sec. 3.2.1-3.2.2): a residual Pix2PixHD generator
 ``G_Res`` and multi-scale conditional PatchGAN critics trained with WGAN-GP, L1 and perceptual losses.
 
 Images are NHWC float32 linear RGB. The coarse 256^2 UV albedo is bilinearly upscaled (:func:`upsample`)
 to ``a_up`` (B, H, W, 3); the generator predicts a residual and ``A' = a_up + G_Res(a_up)``
-(:func:`super_resolve`). No normalisation layers anywhere (spec 2.7 [T]).
+(:func:`super_resolve`). No normalisation layers anywhere (as in the thesis).
 
 Params are nested dicts::
 
@@ -11,7 +11,7 @@ Params are nested dicts::
     discriminator:  scales/p/convs/k                                   (p = 0 full resolution, 1 half, ...)
     perceptual:     convs/<name>   (VGG-19 layout conv1_1 ... conv5_1, see :func:`vgg19_init`)
 
-Every function taking ``cfg`` is jittable with ``cfg`` static. Training (spec 3.2 [R]): Adam (lr 1e-4,
+Every function taking ``cfg`` is jittable with ``cfg`` static. Training (thesis Sec. 3.2.2; betas ours): Adam (lr 1e-4,
 betas (0, 0.9), see :func:`optimizers`), ``cfg.n_critic`` steps of :func:`critic_loss` per step of
 :func:`generator_loss`; :func:`train_sr` runs that loop, on pairs from :func:`synthfaces_sr_data`.
 """
@@ -43,7 +43,7 @@ __all__ = ["Config", "DiscOutput", "reflect_pad", "upsample", "generator_init", 
 
 @dataclass(frozen=True)
 class Config:
-    """Albedo-SR settings (spec 03 2.7 / 3.2 and gaps 11-12; [T] thesis, [R] our resolution).
+    """Albedo-SR settings (thesis Sec. 3.2.1-3.2.2; [T] thesis, [R] our resolution).
 
     Generator [R, Pix2PixHD global generator, norms removed]: ``base`` channels after the 7x7 stem (64),
     ``n_down`` stride-2 downsamplings doubling channels (4), ``n_res`` residual blocks at
@@ -132,7 +132,7 @@ def reflect_pad(x: Float[Array, "b h w c"], p: int) -> Float[Array, "b h2 w2 c"]
 
 
 def upsample(texture: Float[Array, "b h w c"], factor: int = 4) -> Float[Array, "b fh fw c"]:
-    """Bilinear upscale of a UV texture by an integer ``factor`` (4: 256^2 -> 1024^2, spec 2.7 item 2).
+    """Bilinear upscale of a UV texture by an integer ``factor`` (4: 256^2 -> 1024^2, thesis Sec. 3.2.1).
 
     Half-pixel-centre sampling (PyTorch ``align_corners=False``), via :func:`facejax.nn.upsample.bilinear`.
     """
@@ -149,7 +149,7 @@ def _check_image(x, name: str, channels: int = 3) -> None:
 # --------------------------------------------------------------------------------------------- generator
 
 def generator_init(key, cfg: Config) -> dict:
-    """Conv weights by ``cfg.weight_init`` (default N(0, 0.02)) and zero biases for ``G_Res`` (spec 2.7 item 3).
+    """Conv weights by ``cfg.weight_init`` (default N(0, 0.02)) and zero biases for ``G_Res`` (Pix2PixHD's init).
 
     inp: 7x7 3->base; down/k: 3x3 base 2^k -> base 2^(k+1); res/k/conv{1,2}: 3x3 at ``cfg.bottleneck``;
     up/k: transposed 3x3 halving channels (kernel (3, 3, in, out)); out: 7x7 base -> 3.
@@ -175,7 +175,7 @@ def generator_init(key, cfg: Config) -> dict:
 def generator_apply(params: dict, cfg: Config, a_up: Float[Array, "b h w 3"]) -> Float[Array, "b h w 3"]:
     """The residual ``A_res = G_Res(a_up)`` (B, H, W, 3); H and W must be multiples of 2**n_down.
 
-    Fully convolutional: any such size works. Layout (spec 2.7 item 3): ReflectionPad3 + Conv7x7 + ReLU;
+    Fully convolutional: any such size works. Layout (Pix2PixHD's, norms removed): ReflectionPad3 + Conv7x7 + ReLU;
     n_down x [Conv3x3 s2 p1 + ReLU]; n_res x [RefPad1-Conv3x3-ReLU-RefPad1-Conv3x3 + identity];
     n_down x [ConvTranspose3x3 s2 p1 output_padding 1 + ReLU]; ReflectionPad3 + Conv7x7 -> 3, linear.
     """
@@ -197,7 +197,7 @@ def generator_apply(params: dict, cfg: Config, a_up: Float[Array, "b h w 3"]) ->
 
 
 def super_resolve(params: dict, cfg: Config, a_up: Float[Array, "b h w 3"]) -> Float[Array, "b h w 3"]:
-    """``A' = a_up + G_Res(a_up)`` (spec 2.7 item 3), (B, H, W, 3) linear RGB."""
+    """``A' = a_up + G_Res(a_up)`` (thesis Sec. 3.2.1), (B, H, W, 3) linear RGB."""
     return a_up + generator_apply(params, cfg, a_up)
 
 
@@ -246,7 +246,7 @@ def _downsample(x):
 
 def discriminator_apply(params: dict, cfg: Config, a_up: Float[Array, "b h w 3"],
                         texture: Float[Array, "b h w 3"]) -> DiscOutput:
-    """Conditional multi-scale critics on ``concat(a_up, texture)`` (B, H, W, 6) (spec 2.7 item 4).
+    """Conditional multi-scale critics on ``concat(a_up, texture)`` (B, H, W, 6) (thesis Sec. 3.2.1).
 
     Scale p sees the input average-pooled p times (3x3, stride 2, padding 1 excluded from the mean).
     Each conv has padding 2, so a map is (B, ~H / 2^(p+3) + 3, ..., 1). No norm, no sigmoid.
@@ -301,7 +301,7 @@ def _check_mask(mask, ref) -> None:
 def critic_loss(disc_params: dict, cfg: Config, a_up: Float[Array, "b h w 3"], fake: Float[Array, "b h w 3"],
                 real: Float[Array, "b h w 3"], key, mask: Float[Array, "b h w 1"] | None = None
                 ) -> tuple[Array, dict]:
-    """``sum_p L_D_p`` (spec 3.2): ``mean D_p(a_up, fake) - mean D_p(a_up, real) + lambda_gp GP_p``.
+    """``sum_p L_D_p`` (WGAN-GP, thesis Sec. 3.2.2): ``mean D_p(a_up, fake) - mean D_p(a_up, real) + lambda_gp GP_p``.
 
     ``fake`` is the generator output A' (gradient stopped here), ``real`` the ground truth A_GT. With a
     chart ``mask`` (1 inside UV charts) both textures are multiplied by it, so texels outside charts
@@ -336,7 +336,7 @@ def l1_loss(pred: Float[Array, "b h w c"], target: Float[Array, "b h w c"],
 
 def perceptual_loss(features_fn: Callable[[Array], Sequence[Array]], pred: Float[Array, "b h w 3"],
                     target: Float[Array, "b h w 3"], weights: Sequence[float]) -> Float[Array, ""]:
-    """``sum_l w_l mean|phi_l(pred) - phi_l(target)|`` with ``features_fn`` the list phi_1..phi_L (spec 3.2).
+    """``sum_l w_l mean|phi_l(pred) - phi_l(target)|`` with ``features_fn`` the list phi_1..phi_L (thesis Sec. 3.2.2).
 
     The target's features are constants (gradient stopped): the feature network is frozen.
     """
@@ -349,7 +349,7 @@ def perceptual_loss(features_fn: Callable[[Array], Sequence[Array]], pred: Float
 def generator_loss(gen_params: dict, cfg: Config, disc_params: dict, a_up: Float[Array, "b h w 3"],
                    real: Float[Array, "b h w 3"], features_fn: Callable[[Array], Sequence[Array]] | None = None,
                    mask: Float[Array, "b h w 1"] | None = None) -> tuple[Array, dict]:
-    """``L_G = lambda_1 L1 + lambda_perc perceptual - lambda_adv sum_p mean D_p(a_up, A')`` (spec 3.2).
+    """``L_G = lambda_1 L1 + lambda_perc perceptual - lambda_adv sum_p mean D_p(a_up, A')`` (thesis Sec. 3.2.2).
 
     ``features_fn``: image (B, H, W, 3) -> list of 5 feature maps (e.g. :func:`make_features_fn` over real
     VGG-19 weights loaded from a local file); ``None`` uses :func:`default_features_fn` (random weights,
@@ -411,7 +411,7 @@ def vgg19_init(key, widths: Sequence[int] = (64, 128, 256, 512, 512)) -> dict:
 
 def vgg19_features(params: dict, image: Float[Array, "b h w 3"]) -> list[Array]:
     """[relu1_1, relu2_1, relu3_1, relu4_1, relu5_1] of ``image`` (B, H, W, 3) in [0, 1]; stage s is at
-    1/2^(s-1) resolution. Input normalised by the ImageNet mean/std (spec 3.2 [R])."""
+    1/2^(s-1) resolution. Input normalised by the ImageNet mean/std (our choice)."""
     _check_image(image, "image")
     x = (image - _IMAGENET_MEAN) / _IMAGENET_STD
     feats = []
@@ -440,7 +440,7 @@ def default_features_fn(cfg: Config) -> Callable[[Array], list[Array]]:
 
 
 def optimizers(cfg: Config) -> tuple[optax.GradientTransformation, optax.GradientTransformation]:
-    """(generator, critic) Adam optimisers, lr ``cfg.lr`` and betas ``cfg.betas`` (spec 3.2)."""
+    """(generator, critic) Adam optimisers, lr ``cfg.lr`` and betas ``cfg.betas`` (thesis Sec. 3.2.2)."""
     b1, b2 = cfg.betas
     return optax.adam(cfg.lr, b1=b1, b2=b2), optax.adam(cfg.lr, b1=b1, b2=b2)
 
@@ -505,7 +505,7 @@ def train_sr(key, cfg: Config, a_up: Float[np.ndarray, "n h w 3"], target: Float
              features_fn: Callable[[Array], Sequence[Array]] | None = None, batch_size: int = 2,
              crop: int | None = None, gen_params: dict | None = None, disc_params: dict | None = None,
              progress: bool = True) -> tuple[dict, dict | None, dict]:
-    """Train ``G_Res`` (and the critics) on pairs ``a_up`` -> ``target`` (N, H, W, 3) (spec 03 3.2).
+    """Train ``G_Res`` (and the critics) on pairs ``a_up`` -> ``target`` (N, H, W, 3) (thesis Sec. 3.2.2).
 
     Each of ``steps`` generator updates (Adam, :func:`optimizers`) minimises :func:`generator_loss` on a
     random batch of ``batch_size`` pairs; with ``adversarial`` it is preceded by ``n_critic`` (default
@@ -587,7 +587,7 @@ def train_sr(key, cfg: Config, a_up: Float[np.ndarray, "n h w 3"], target: Float
 def synthfaces_sr_data(key, n_identities: int, res_high: int, factor: int, uv: Float[np.ndarray, "V 2"],
                        faces: np.ndarray, b: Float[Array, "24"] | None = None
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """SR training pairs from SynthFaceDB (spec 03 3.2 [R]: inputs built from the ground truth).
+    """SR training pairs from SynthFaceDB (our choice: inputs built from the ground truth).
 
     For each of ``n_identities`` identities drawn with ``key``: the per-vertex albedo at the mesh's
     vertex ``uv`` (V, 2) (point samples of the continuous ground truth), rasterised over ``faces``

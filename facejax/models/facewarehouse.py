@@ -1,4 +1,4 @@
-"""The FaceWarehouse protocol of the SDFM (spec 03 section 4.1; thesis Fig. 3.4 left; Jiang et al. 2019).
+"""The FaceWarehouse protocol of the SDFM (thesis Sec. 3.2.3, Fig. 3.4 left; Jiang et al. 2019).
 
 Data: ``facejax.data.formats.load_facewarehouse`` gives ``verts`` (I, 47, V, 3), ``faces`` and ``tester``
 (I,): every identity in the 47 FaceWarehouse expressions, ``shape_0`` neutral. Coordinates are used as
@@ -87,7 +87,7 @@ def split(data: dict, n_train: int = N_TRAIN) -> tuple[dict, dict]:
 
 def config(n_verts: int, **overrides) -> sdfm.Config:
     """The geometry-only SDFM of the protocol: 75-d latent space as n_id = 50 + n_exp = 25 (Jiang et al.'s
-    split, spec 4.1 [R]), n_blend = 47 one-hot expressions, albedo = False; ``overrides`` replace other
+    split, as in their code), n_blend = 47 one-hot expressions, albedo = False; ``overrides`` replace other
     Config fields (e.g. ``kl_weight=1e-5`` as in Jiang et al.'s code). The Config does not depend on V;
     ``n_verts`` (the mesh's vertex count, for ``sdfm.init``) is checked here (>= 3, as Kabsch alignment
     needs) so a wrong count fails early."""
@@ -106,7 +106,7 @@ def dataset(train_verts: Float[Array, "I 47 V 3"]) -> sdfm.Dataset:
 
 
 def make_augmented_sampler(ds: sdfm.Dataset, train_verts: Float[Array, "I 47 V 3"], batch_size: int):
-    """``data(step, key) -> batch`` for :func:`facejax.train.train` with identity augmentation (spec 4.1 [R]).
+    """``data(step, key) -> batch`` for :func:`facejax.train.train` with identity augmentation (after Jiang et al.).
 
     The batch holds exactly the keys ``sdfm.loss`` reads for a geometry-only model: ``x_id`` (B, V, 3),
     ``b`` (B, 47), ``target`` (B, V, 3), normalised with ``ds.normaliser``. The first ``B - B // 2`` rows are
@@ -208,7 +208,7 @@ def evaluate(params: dict, cfg: sdfm.Config, norm: sdfm.Normaliser, test_verts: 
 
 def facewarehouse_eval(params: dict, cfg: sdfm.Config, norm: sdfm.Normaliser, data: dict, n_train: int = N_TRAIN,
                        vertex_mask: Float[Array, "V"] | None = None) -> dict:
-    """Spec 5's ``facewarehouse_eval``: :func:`evaluate` on the test identities of ``split(data, n_train)``."""
+    """``facewarehouse_eval``: :func:`evaluate` on the test identities of ``split(data, n_train)``."""
     return evaluate(params, cfg, norm, split(data, n_train)[1]["verts"], vertex_mask)
 
 

@@ -1,7 +1,7 @@
-"""The "Implicit MLP" baseline of Table 3.3 (spec 04 section 4.4 item 2): a DeepSDF-style auto-decoder that
+"""The "Implicit MLP" baseline of Table 3.3 (thesis Sec. 3.3.2): a DeepSDF-style auto-decoder that
 predicts the offset of each canonical point from (code, point), with no attention between points.
 
-Network (Park et al. 2019, DeepSDF, with the spec's [R] settings): ``depth`` fully connected layers of
+Network (Park et al. 2019, DeepSDF, with its reference settings): ``depth`` fully connected layers of
 ``width`` units, each followed by ReLU (and dropout when training with a key), then a linear layer to the
 3-D offset. The input ``x = concat(z, xyz)`` (D + 3) is re-injected at layer ``skip`` (0-based, DeepSDF's
 ``latent_in = [4]``): that layer's input is ``concat(h, x)``, and, as in DeepSDF, the layer before it
@@ -11,11 +11,11 @@ layer stores ``W = g * v / ||v||`` (Salimans & Kingma 2016, norms per output uni
 
 Auto-decoding. There is no encoder: each training shape i owns a code ``codes[i]`` (a parameter, drawn
 from N(0, 0.01^2) as in DeepSDF) optimised jointly with the network under a ``code_reg * ||z||^2``
-penalty; new shapes get codes by :func:`fit_codes` with the network frozen (spec: Adam, lr 5e-3, 800
+penalty; new shapes get codes by :func:`fit_codes` with the network frozen (our defaults: Adam, lr 5e-3, 800
 steps on the L2 offset loss).
 
 Units. Points are canonical positions and offsets targets, both in the caller's normalised units
-(spec 2.1 [R]: centred canonical / r_c, offsets / sigma_o).
+(our normalisation: centred canonical / r_c, offsets / sigma_o).
 
 Params::
 
@@ -49,7 +49,7 @@ CODE_INIT_STD = 0.01  # DeepSDF (Park et al. 2019, Sec. 5): codes initialised fr
 
 @dataclass(frozen=True)
 class Config:
-    """code: code size D (64, the Shape Transformer's; DeepSDF used 256 and the spec's DeepSDF run 512);
+    """code: code size D (64, the Shape Transformer's; DeepSDF used 256 and the thesis's DeepSDF run 512);
     width / depth: hidden FC layers (512 x 8 [R, DeepSDF]); skip: 0-based index of the layer whose input
     gets ``concat(z, xyz)`` re-injected (4 [R, DeepSDF]; None = no skip); weight_norm: reparameterise
     hidden layers as g v / ||v|| (True [R, DeepSDF]); dropout: drop probability after every hidden ReLU,
@@ -247,7 +247,7 @@ def _loss_for_train(params, batch, key, *, cfg):
 
 def fit_codes(net_params: dict, cfg: Config, points: Float[Array, "B M 3"], offsets: Float[Array, "B M 3"],
               steps: int = 800, lr: float = 5e-3, init: Float[Array, "B D"] | None = None) -> Float[Array, "B D"]:
-    """Codes (B, D) of new shapes, the network frozen (spec 4.4 item 2 [R]: Adam, lr 5e-3, 800 steps).
+    """Codes (B, D) of new shapes, the network frozen (our defaults: Adam, lr 5e-3, 800 steps).
 
     Minimises, independently per shape, the training objective ``MSE_b + code_reg ||z_b||^2`` over
     ``points`` (B, M, 3) with target ``offsets`` (B, M, 3), starting from ``init`` (B, D) (default 0, the

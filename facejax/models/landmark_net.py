@@ -1,4 +1,4 @@
-"""2-D landmarks -> SDFM expression code (spec 03 sections 2.8 and 5): normalisation, the network, its
+"""2-D landmarks -> SDFM expression code (thesis Sec. 3.2.3, Fig. 3.8): normalisation, the network, its
 loss through the frozen SDFM, a SynthFaceDB training set, and landmark-driven tracking / retargeting.
 
 Pipeline (thesis Fig. 3.9). 68 image landmarks (iBUG-68 order, pixels) -> :func:`normalize_landmarks`
@@ -6,7 +6,7 @@ Pipeline (thesis Fig. 3.9). 68 image landmarks (iBUG-68 order, pixels) -> :func:
 layers, like the SDFM's own networks) -> an expression code ``z_exp`` -> the SDFM decoder together with
 the identity code of the subject (tracking) or of another person (retargeting) -> meshes in mm.
 
-Supervision (spec 2.8 [R]): ``L = mean |z_hat - mu_exp(b)| + lambda_g mean |D_geo(mu_id(x_id), z_hat) - X|``
+Supervision (our form): ``L = mean |z_hat - mu_exp(b)| + lambda_g mean |D_geo(mu_id(x_id), z_hat) - X|``
 in the SDFM's normalised units, with the SDFM (``E_exp``, ``E_id``, ``D``) frozen: only the landmark
 network receives gradients (the SDFM params pass through ``jax.lax.stop_gradient``).
 
@@ -42,7 +42,7 @@ __all__ = ["frontal_landmarks",
            "landmarks_to_expression", "track_video"]
 
 N_LANDMARKS = 68
-EYE_CORNERS = (36, 45)      # outer eye corners of the iBUG-68 layout, 0-based (spec 2.8 [R])
+EYE_CORNERS = (36, 45)      # outer eye corners of the iBUG-68 layout, 0-based (our choice)
 _IN = 2 * N_LANDMARKS
 # Eye corners closer than this fraction of the landmarks' RMS spread count as coincident: the scale
 # 1 / d would blow the normalised vector up by more than a million.
@@ -54,7 +54,7 @@ _DISTANCE_MM = 700.0        # the frontal camera's distance to the face centre (
 
 @dataclass(frozen=True)
 class Config:
-    """Landmark network settings (spec 03 section 2.8 [R]).
+    """Landmark network settings (our choices; the thesis gives no layout).
 
     width: hidden width (256); n_layers: residual FC layers (4); slope: leaky-ReLU negative slope (0.01, as
     the SDFM); geometry_weight: lambda_g of the geometry term (1, normalised units); lr: Adam rate (5e-4).
@@ -99,7 +99,7 @@ def _check_landmarks(lm, name: str = "landmarks") -> Array:
 
 
 def normalize_landmarks(lm: Float[Array, "... 68 2"]) -> Float[Array, "... 136"]:
-    """Factor translation and scale out of 2-D landmarks (spec 2.8 [R]).
+    """Factor translation and scale out of 2-D landmarks (thesis Sec. 3.2.3; the exact recipe is ours).
 
     ``lm`` (..., 68, 2) in any consistent unit (pixels, say), iBUG-68 order. Subtracts the centroid of
     all 68 points, divides by the distance between the outer eye corners (0-based 36 and 45) and
@@ -135,14 +135,14 @@ def _act(cfg: Config):
 
 
 def init(key, cfg: Config, n_exp: int, landmarks: Float[Array, "N 136"] | None = None) -> dict:
-    """Glorot-uniform weights, zero biases (as the SDFM, spec 2.3) for a network 136 -> ``n_exp``.
+    """Glorot-uniform weights, zero biases (as the SDFM, thesis Sec. 3.2.2) for a network 136 -> ``n_exp``.
 
     ``landmarks`` (N, 136): the training set's normalised landmarks, from which the frozen input
     standardisation ``input/mean`` (136,) and scalar ``input/scale`` (RMS deviation from that mean) are
     set [R, our addition]. Normalised landmarks are a large mean face plus expression changes of a few
     per cent of it, which a Glorot-initialised network learns from very slowly; centring and one scalar
     scale (isotropic, so the 2-D geometry is not distorted) fix that. Without ``landmarks`` they are 0
-    and 1 (the spec's plain network). They are never trained (``stop_gradient`` in :func:`apply`)."""
+    and 1 (a plain network). They are never trained (``stop_gradient`` in :func:`apply`)."""
     if int(n_exp) <= 0:
         raise ValueError(f"n_exp must be positive, got {n_exp}")
     mean, scale = jnp.zeros(_IN, jnp.float32), jnp.ones((), jnp.float32)
@@ -173,7 +173,7 @@ def apply(params: dict, cfg: Config, lm_normalised: Float[Array, "... 136"]) -> 
     """Normalised landmarks (..., 136) (see :func:`normalize_landmarks`) -> expression codes (..., n_exp).
 
     ``(x - input/mean) / input/scale`` (frozen, see :func:`init`), ``Linear(136 -> width) + LReLU``,
-    ``n_layers`` residual FC layers ``h + LReLU(W h + c)``, linear ``width -> n_exp`` (spec 2.8 [R])."""
+    ``n_layers`` residual FC layers ``h + LReLU(W h + c)``, linear ``width -> n_exp`` (our layout)."""
     x = jnp.asarray(lm_normalised, jnp.float32)
     if x.ndim < 1 or x.shape[-1] != _IN:
         raise ValueError(f"normalised landmarks must have a last axis of {_IN} (68 x 2 flattened), "
@@ -197,7 +197,7 @@ def _apply(params: dict, cfg: Config, x):
 
 def loss(params: dict, cfg: Config, sdfm_params: dict, sdfm_cfg: sdfm.Config, batch: dict, key=None
          ) -> tuple[Array, dict]:
-    """Spec 2.8 [R]: ``L = l1_code + lambda_g * l1_geo`` with the SDFM frozen.
+    """Our form of the thesis's losses (Sec. 3.2.3): ``L = l1_code + lambda_g * l1_geo`` with the SDFM frozen.
 
     batch: ``landmarks`` (B, 136) normalised; ``b`` (B, n_blend) ground-truth blendweights (affine, as the
     SDFM is trained); ``x_id`` (B, V, c) the subject's normalised neutral displacements; ``target``

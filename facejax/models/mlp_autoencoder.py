@@ -1,13 +1,13 @@
-"""Fixed-topology MLP autoencoder: a baseline shape model for the Shape Transformer comparison (spec 04
-section 4.4 item 2, Table 3.3).
+"""Fixed-topology MLP autoencoder: a baseline shape model for the Shape Transformer comparison (beside
+those of thesis Table 3.3).
 
 Unlike the Shape Transformer it is bound to one mesh topology: a shape is the flat vector of its ``V``
 per-vertex offsets (shape minus canonical, 3V numbers), the encoder is an MLP ``3V -> hidden... -> D``
 and the decoder its mirror ``D -> ...reversed(hidden) -> 3V``. GELU between layers [R] (the activation
-the spec uses in every point MLP, 2.2); the code and the output layers are linear.
+our Shape Transformer uses in every point MLP); the code and the output layers are linear.
 
 Data convention. Offsets are in *normalised units*: the caller divides millimetre offsets by the scalar
-offset RMS ``sigma_o`` (spec 2.1 [R]) and multiplies decoded offsets back before measuring errors.
+offset RMS ``sigma_o`` (our normalisation) and multiplies decoded offsets back before measuring errors.
 Vertex order must match the training topology.
 
 Params::
@@ -38,7 +38,7 @@ __all__ = ["Config", "init", "encode", "decode", "apply", "loss", "make_loss_fn"
 @dataclass(frozen=True)
 class Config:
     """n_verts: vertices V of the (fixed) topology; code: code size D (64, as the Shape Transformer on
-    COMA/SDFM, spec 4.1 [T]); hidden: encoder widths from the input side, mirrored by the decoder
+    COMA/SDFM, thesis Sec. 3.3.2); hidden: encoder widths from the input side, mirrored by the decoder
     ((512, 256) [R]; ``()`` makes both maps single linear layers); activation: name for
     :func:`facejax.nn.activations.get` ("gelu" [R]; "identity" gives a linear autoencoder)."""
     n_verts: int
@@ -107,7 +107,7 @@ def apply(params: dict, cfg: Config, offsets: Float[Array, "*b V 3"]) -> Float[A
 
 
 def loss(params: dict, cfg: Config, batch: dict, key=None) -> tuple[Array, dict]:
-    """L2 reconstruction loss (spec 3 [R]): mean squared error over vertices, coordinates and batch of
+    """L2 reconstruction loss (the thesis's, as a mean): mean squared error over vertices, coordinates and batch of
     ``batch["offsets"]`` (B, V, 3) in normalised units. ``key`` is unused (no stochastic layers); it is
     accepted for the :func:`facejax.train.train` signature. Returns (loss, {"mse": loss})."""
     del key

@@ -1,4 +1,4 @@
-"""Linear (PCA) shape model: the identity baseline of the SDFM's Fig. 3.4 right (spec 03 section 4.2).
+"""Linear (PCA) shape model: the identity baseline of the SDFM's Fig. 3.4 right (thesis Sec. 3.2.3).
 
 A :class:`PCAModel` is the mean shape and the ``k`` leading principal directions of a set of registered
 meshes in full correspondence (millimetres). Shapes are flattened vertex-major, ``(V, 3) -> (3V,)`` as
@@ -25,7 +25,7 @@ from jaxtyping import Array, Float
 __all__ = ["PCAModel", "fit_pca", "encode", "decode", "reconstruct", "mean_vertex_error", "compare_pca",
            "PCA_DIMS"]
 
-PCA_DIMS = (4, 8, 16, 32, 64, 128)    # latent sizes of Fig. 3.4 right (spec 4.2 [R])
+PCA_DIMS = (4, 8, 16, 32, 64, 128)    # latent sizes for Fig. 3.4 right (our choice)
 
 
 class PCAModel(NamedTuple):
@@ -170,7 +170,7 @@ def mean_vertex_error(a: Float[Array, "... V 3"], b: Float[Array, "... V 3"],
 def compare_pca(train_neutrals: Float[Array, "N V 3"], val_neutrals: Float[Array, "M V 3"],
                 dims: Sequence[int] = PCA_DIMS,
                 nonlinear: Callable[[int], Float[Array, "M V 3"] | None] | None = None) -> list[dict]:
-    """Nonlinear vs PCA identity models (Fig. 3.4 right, spec 4.2): one row per latent size in ``dims``.
+    """Nonlinear vs PCA identity models (Fig. 3.4 right, thesis Sec. 3.2.3): one row per latent size in ``dims``.
 
     PCA with k components is fitted on ``train_neutrals`` (N, V, 3) mm and reconstructs (projects) the
     held-out ``val_neutrals`` (M, V, 3). ``nonlinear(k)`` (optional) returns the nonlinear model's

@@ -1,4 +1,4 @@
-"""Semantic Deep Face Model (SDFM; spec 03 sections 1-3 and 5): an identity VAE, an expression VAE and a
+"""Semantic Deep Face Model (SDFM; thesis Sec. 3.2): an identity VAE, an expression VAE and a
 joint decoder of per-vertex geometry (and albedo) displacements.
 
 Data convention. The networks see *normalised displacements* ``d`` of shape (..., V, c): columns 0-2
@@ -6,10 +6,10 @@ are the geometry displacement from the mean neutral ``R`` divided by the scalar 
 and, when ``cfg.albedo``, columns 3-5 are the albedo displacement from the mean albedo ``abar`` divided
 by ``sigma_alb`` (c = 6; geometry-only models have c = 3). :func:`to_displacements` and
 :func:`from_displacements` convert to and from millimetres and linear RGB with a :class:`Normaliser`
-(spec 2.1 [R]). Internally an input is flattened to the spec's vector ``[geometry (3V) ; albedo (3V)]``
+(our scaling). Internally an input is flattened to the model's vector ``[geometry (3V) ; albedo (3V)]``
 (:func:`_flatten`), and the decoder's 6V output is split back the same way.
 
-Disentanglement is by design (spec 1.1): :func:`encode_identity` takes only the displacements of a
+Disentanglement is by design (thesis Sec. 3.2.1): :func:`encode_identity` takes only the displacements of a
 subject's *neutral* and :func:`encode_expression` only a blendweight vector ``b`` (..., n_blend), so the
 expression code cannot depend on the identity and vice versa; only the decoder sees both.
 
@@ -50,7 +50,7 @@ __all__ = ["Config", "Output", "Normaliser", "Dataset", "init", "n_vertices", "e
 
 @dataclass(frozen=True)
 class Config:
-    """SDFM settings (spec 03; [T] thesis, [R] our resolution).
+    """SDFM settings (thesis Sec. 3.2; [T] thesis, [R] our resolution).
 
     n_id / n_exp: code sizes (32 / 256 [T]); n_blend: blendweights (24 [T]); n_layers: residual FC
     layers per network (4 [T]); slope: leaky-ReLU negative slope (0.01 [R]); decoder_width: None = n_id +
@@ -87,7 +87,7 @@ class Config:
 
     @property
     def width(self) -> int:
-        """Decoder width W_D (spec 2.6)."""
+        """Decoder width W_D (our default: n_id + n_exp)."""
         return self.decoder_width if self.decoder_width is not None else self.n_id + self.n_exp
 
     @property
@@ -103,7 +103,7 @@ def _act(cfg: Config):
 # ------------------------------------------------------------------------------------------------- init
 
 def _vae_init(key, d_in: int, width: int, depth: int, zero_logvar: bool) -> dict:
-    # Input projection to the code width, then `depth` residual layers of that width (spec 2.4, gap 2).
+    # Input projection (ours) to the code width, then `depth` residual layers of that width (thesis Sec. 3.2.1).
     k = jax.random.split(key, 4)
     return {"inp": dense.init(k[0], d_in, width), "blocks": resmlp.stack_init(k[1], width, depth),
             "mu": dense.init(k[2], width, width),
@@ -111,7 +111,7 @@ def _vae_init(key, d_in: int, width: int, depth: int, zero_logvar: bool) -> dict
 
 
 def init(key, cfg: Config, n_verts: int) -> dict:
-    """Glorot-uniform weights, zero biases (spec 2.3) for a model of ``n_verts`` vertices (log-variance
+    """Glorot-uniform weights, zero biases (thesis Sec. 3.2.2) for a model of ``n_verts`` vertices (log-variance
     heads: see ``Config.zero_logvar_init``)."""
     if int(n_verts) <= 0:
         raise ValueError(f"n_verts must be positive, got {n_verts}")
@@ -157,7 +157,7 @@ def _check_last(x, n: int, name: str) -> Array:
 
 
 def _flatten(d: Float[Array, "... V c"]) -> Float[Array, "... cV"]:
-    """(..., V, c) -> the spec's (..., cV) vector [geometry xyz of all vertices ; albedo rgb of all vertices]."""
+    """(..., V, c) -> the model's (..., cV) vector [geometry xyz of all vertices ; albedo rgb of all vertices]."""
     lead = d.shape[:-2]
     parts = [d[..., :3]] + ([d[..., 3:]] if d.shape[-1] == 6 else [])
     return jnp.concatenate([p.reshape(lead + (-1,)) for p in parts], -1)
@@ -174,12 +174,12 @@ def _unflatten(v: Float[Array, "... cV"], c: int) -> Float[Array, "... V c"]:
 def _vae_apply(p: dict, x, act):
     h = act(dense.apply(p["inp"], x))
     h = resmlp.stack_apply(p["blocks"], h, activation=act)
-    return dense.apply(p["mu"], h), dense.apply(p["logvar"], h)     # linear heads (spec 2.3)
+    return dense.apply(p["mu"], h), dense.apply(p["logvar"], h)     # linear heads (thesis Sec. 3.2.1)
 
 
 def encode_identity(params: dict, cfg: Config, x_id: Float[Array, "... V c"]
                     ) -> tuple[Float[Array, "... n_id"], Float[Array, "... n_id"]]:
-    """Identity VAE (spec 2.4): normalised displacements of a subject's *neutral* (..., V, c) ->
+    """Identity VAE (thesis Eq. 3.1-3.2): normalised displacements of a subject's *neutral* (..., V, c) ->
     (mu_id, logvar_id), each (..., n_id)."""
     x = _check_faces(params, cfg, x_id, "x_id")
     return _vae_apply(params["id"], _flatten(x), _act(cfg))
@@ -187,7 +187,7 @@ def encode_identity(params: dict, cfg: Config, x_id: Float[Array, "... V c"]
 
 def encode_expression(params: dict, cfg: Config, b: Float[Array, "... nb"]
                       ) -> tuple[Float[Array, "... n_exp"], Float[Array, "... n_exp"]]:
-    """Expression VAE (spec 2.5): blendweights (..., n_blend) -> (mu_exp, logvar_exp), each (..., n_exp)."""
+    """Expression VAE (thesis Eq. 3.3-3.4): blendweights (..., n_blend) -> (mu_exp, logvar_exp), each (..., n_exp)."""
     b = _check_last(b, cfg.n_blend, "blendweights b")
     return _vae_apply(params["exp"], b, _act(cfg))
 
@@ -199,7 +199,7 @@ def reparameterise(key, mu: Float[Array, "... n"], logvar: Float[Array, "... n"]
 
 def decode(params: dict, cfg: Config, z_id: Float[Array, "... n_id"], z_exp: Float[Array, "... n_exp"]
            ) -> Float[Array, "... V c"]:
-    """Joint decoder (spec 2.6): codes -> normalised displacements (..., V, c). Leading axes of the two
+    """Joint decoder (thesis Eq. 3.5): codes -> normalised displacements (..., V, c). Leading axes of the two
     codes broadcast (one identity code against a sequence of expression codes, say)."""
     z_id = _check_last(z_id, cfg.n_id, "z_id")
     z_exp = _check_last(z_exp, cfg.n_exp, "z_exp")
@@ -226,7 +226,7 @@ class Output(NamedTuple):
 def apply(params: dict, cfg: Config, x_id: Float[Array, "... V c"], b: Float[Array, "... nb"],
           key=None) -> Output:
     """Encode a neutral (..., V, c) and blendweights (..., n_blend), decode their codes. With ``key`` the
-    codes are reparameterised samples (training); without, the means (inference, spec 2.4 [R])."""
+    codes are reparameterised samples (training); without, the means (inference, our choice)."""
     mu_id, lv_id = encode_identity(params, cfg, x_id)
     mu_exp, lv_exp = encode_expression(params, cfg, b)
     if key is None:
@@ -240,12 +240,12 @@ def apply(params: dict, cfg: Config, x_id: Float[Array, "... V c"], b: Float[Arr
 # ----------------------------------------------------------------------------------------------- losses
 
 def kl_divergence(mu: Float[Array, "... n"], logvar: Float[Array, "... n"]) -> Float[Array, "..."]:
-    """KL(N(mu, diag exp(logvar)) || N(0, I)) = -1/2 sum_j (1 + logvar_j - mu_j^2 - exp(logvar_j)) (spec 3.1)."""
+    """KL(N(mu, diag exp(logvar)) || N(0, I)) = -1/2 sum_j (1 + logvar_j - mu_j^2 - exp(logvar_j)) (Sec. 3.2.2)."""
     return -0.5 * jnp.sum(1.0 + logvar - mu ** 2 - jnp.exp(logvar), -1)
 
 
 def loss(params: dict, cfg: Config, batch: dict, key=None) -> tuple[Array, dict]:
-    """Spec 3.1: ``L = L1_geo + lambda_a * L1_alb + beta (KL_id + KL_exp)``.
+    """Thesis Sec. 3.2.2: ``L = L1_geo + lambda_a * L1_alb + beta (KL_id + KL_exp)``.
 
     batch: ``x_id`` (B, V, c) normalised neutral displacements, ``b`` (B, n_blend), ``target``
     (B, V, c), and for albedo models ``albedo_mask`` (B,) (1 where the sample has albedo, else 0).
@@ -283,7 +283,7 @@ def _loss_for_train(params, batch, key, *, cfg):
 # ----------------------------------------------------------------------------------------- normalising
 
 class Normaliser(NamedTuple):
-    """Mean-subtraction and scalar scaling (spec 2.1): ``mean_neutral`` R (V, 3) mm, ``mean_albedo``
+    """Mean-subtraction and scalar scaling (thesis Sec. 3.2.1): ``mean_neutral`` R (V, 3) mm, ``mean_albedo``
     abar (V, 3) linear RGB or None (geometry only), scalar ``sigma_geo`` (mm) and ``sigma_alb``."""
     mean_neutral: np.ndarray
     mean_albedo: np.ndarray | None
@@ -305,7 +305,7 @@ def _as_meshes(x, name: str, n_verts: int | None = None) -> np.ndarray:
 def build_reference(neutrals: Float[Array, "S V 3"], neutral_albedos: Float[Array, "S V 3"] | None = None,
                     shapes: Float[Array, "N V 3"] | None = None, albedos: Float[Array, "N V 3"] | None = None
                     ) -> Normaliser:
-    """R = mean neutral, abar = mean neutral albedo (gap 3); sigma_geo / sigma_alb = scalar std of the
+    """R = mean neutral, abar = mean neutral albedo (our choice); sigma_geo / sigma_alb = scalar std of the
     displacements of ``shapes`` / ``albedos`` (all training meshes; default: the neutrals) from R / abar."""
     neutrals = _as_meshes(neutrals, "neutrals")
     if neutrals.ndim != 3:
@@ -361,7 +361,7 @@ def from_displacements(norm: Normaliser, d: Float[Array, "... V c"]
 
 def fit_blendweights(shapes: Float[Array, "nb V 3"], frame: Float[Array, "V 3"],
                      bounds: tuple[float, float] | None = None) -> np.ndarray:
-    """Affine least-squares blendweights of a frame in a subject's shapes (spec 2.2 [R]).
+    """Affine least-squares blendweights of a frame in a subject's shapes (thesis Sec. 3.2.1; affine: ours).
 
     ``b* = argmin_b |sum_j b_j S_j - F|^2`` s.t. ``sum_j b_j = 1``, shapes (nb, V, 3) with the neutral
     first, frame (V, 3) mm; returns b (nb,) float64. Unbounded: closed form from the KKT system. We
@@ -415,7 +415,7 @@ def affine_blendweights(cfg: Config, indices: Sequence[int], weights: Sequence[f
 # -------------------------------------------------------------------------------------------- datasets
 
 class Dataset(NamedTuple):
-    """Training samples (spec 2.1-2.2). ``identity_inputs`` (S, V, c): each subject's normalised neutral,
+    """Training samples (thesis Sec. 3.2.1). ``identity_inputs`` (S, V, c): each subject's normalised neutral,
     the only thing the identity encoder ever sees; ``subject`` (N,) its row for each sample; ``b``
     (N, n_blend); ``target`` (N, V, c) normalised displacements; ``albedo_mask`` (N,) (0 for frames
     without albedo); ``normaliser``. :func:`batch` gathers ``x_id`` per sample."""
@@ -469,7 +469,7 @@ def build_dataset(static: Float[Array, "S nb V 3"], static_albedo: Float[Array, 
     mask = [np.ones(S * nb)]
     if frames.shape[0]:
         geo = np.asarray(to_displacements(norm, frames))
-        # Frames have no albedo: zero target, masked out of the loss (gap 9).
+        # Frames have no albedo: zero target, masked out of the loss (our choice).
         targets.append(np.concatenate([geo, np.zeros(geo.shape[:-1] + (c - 3,))], -1))
         bs.append(np.stack([fit_blendweights(static[s], f, bounds) for s, f in zip(frame_subjects, frames)]))
         subject.append(frame_subjects)
@@ -520,10 +520,10 @@ def batch(ds: Dataset, idx) -> dict:
 
 def make_sampler(ds: Dataset, batch_size: int, mix: float = 0.0):
     """``data(step, key) -> batch`` for :func:`facejax.train.train`: ``batch_size`` samples drawn
-    uniformly (with replacement) over all static and dynamic samples (spec 3.1 [R]).
+    uniformly (with replacement) over all static and dynamic samples (our choice).
 
     ``mix`` in [0, 1): the fraction of each batch replaced by *synthetic identities* (Jiang et al.'s
-    augmentation, spec 4.1 [R]): two subjects a != b and alpha ~ U(0, 1), the neutral ``alpha x_a + (1 -
+    augmentation, as we read it): two subjects a != b and alpha ~ U(0, 1), the neutral ``alpha x_a + (1 -
     alpha) x_b`` and, for one static expression j, the target ``alpha T_a,j + (1 - alpha) T_b,j`` with
     b = e_j. Normalisation is affine, so mixing normalised displacements is mixing the meshes. It
     gives the identity encoder more than the S neutrals it would otherwise memorise."""

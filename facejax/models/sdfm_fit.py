@@ -1,4 +1,4 @@
-"""Fitting the SDFM to geometry by optimising its codes (spec 03 section 5; thesis Fig. 3.5c).
+"""Fitting the SDFM to geometry by optimising its codes (thesis Sec. 3.2.3, Fig. 3.5c).
 
 Three entry points, all geometry-only (the albedo channels of an XYZRGB model are decoded but not
 fitted):

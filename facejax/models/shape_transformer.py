@@ -1,12 +1,12 @@
-"""Shape Transformer: a topology-independent 3-D shape autoencoder with XCiT attention (thesis §3.3, spec 04).
+"""Shape Transformer: a topology-independent 3-D shape autoencoder with XCiT attention (thesis Sec. 3.3).
 
 A *canonical shape* gives a continuous domain of 3-D query points; a *code* says how to deform it. The
 **encoder** maps canonical points and their offsets to a target shape, in any number and order, to a
 code; the **decoder** maps a code and any set of canonical query points to one offset per point:
 
-    tokens_n = concat(PosMLP_enc(c_n), OffsetMLP(o_n))                        (spec §2.3)
+    tokens_n = concat(PosMLP_enc(c_n), OffsetMLP(o_n))                        (Sec. 3.3.1)
     z        = Linear(LN(XCiT^4([q0, tokens])_0))                             q0 a learned query token
-    u_m      = PosMLP_dec(q_m);  U_b = XCiT_b(U_{b-1} * s_b(z))               (spec §2.5, style-modulated)
+    u_m      = PosMLP_dec(q_m);  U_b = XCiT_b(U_{b-1} * s_b(z))               (Sec. 3.3.1, style-modulated)
     offset_m = sigma_o * ResMLP(LN(U_4))_m
 
 XCA (cross-covariance attention) couples tokens only through sums over tokens, so cost and memory are
@@ -21,7 +21,7 @@ by its RMS radius, offsets divided by their RMS), stored in ``params["norm"]`` a
 Codes: (B, D) one per shape; (B, blocks, D) one per decoder block (style mixing); (B, M, D) one per
 query point (local codes); (B, blocks, M, D) both.
 
-The identity/expression **disentangled** variant (spec §2.6) splits the code in halves: the identity half
+The identity/expression **disentangled** variant (thesis Sec. 3.3.2) splits the code in halves: the identity half
 is the encoder's code of the subject's neutral (so every expression of a subject shares it by
 construction) and the expression half is an MLP of the blendweights (``expression_source="blendweights"``)
 or the second half of the encoder's code of the target (``"encoder"``, for data without blendweights).
@@ -44,14 +44,14 @@ __all__ = ["Config", "Normaliser", "init", "n_params", "prepare_dataset", "norma
            "loss", "make_loss_fn", "make_sampler", "calibrate_batchnorm", "DECODE_MODES"]
 
 DECODE_MODES = ("exact", "independent")
-_BLOCK_INIT = "trunc_normal"   # XCiT: linear layers in the blocks ~ trunc-normal, std 0.02 (spec §2.4)
+_BLOCK_INIT = "trunc_normal"   # XCiT: linear layers in the blocks ~ trunc-normal, std 0.02 (XCiT's init)
 _MLP_INIT = "glorot_uniform"   # point / style / output MLPs: four 0.02-std layers in a row would start with
                                # a vanishing signal (no norm layer between them) [R]
 
 
 @dataclass(frozen=True)
 class Config:
-    """Architecture (spec §2; defaults = the face / hand models: C = D = 64).
+    """Architecture (thesis Sec. 3.3.1; defaults = the face / hand models: C = D = 64).
 
     width: token width C. code: code size D (the disentangled variant uses D = width, split in halves).
     heads: XCA heads. blocks: XCiT blocks in the encoder and in the decoder. mlp_ratio: block MLP hidden /
@@ -59,7 +59,7 @@ class Config:
     and offset MLPs. style_depth: layers of each style MLP (the first style_depth - 1 shared by all
     blocks). out_depth: layers of the residual output MLP. concat_positions: concatenate the encoder's
     position and offset features (each C/2) rather than add them (each C) (Appendix A.1.3).
-    disentangled / n_blend / expression_source: spec §2.6.
+    disentangled / n_blend / expression_source: see the module docstring.
     """
     width: int = 64
     code: int = 64
@@ -177,7 +177,7 @@ def n_params(params: dict) -> int:
     return count(params)
 
 
-# --- data preparation (spec §2.1) -----------------------------------------------------------------------
+# --- data preparation (Sec. 3.3.1) -----------------------------------------------------------------------
 
 def prepare_dataset(shapes: Float[Array, "S V 3"], canonical: str | int | np.ndarray = "mean"
                     ) -> tuple[np.ndarray, np.ndarray, Normaliser]:
@@ -207,7 +207,7 @@ def prepare_dataset(shapes: Float[Array, "S V 3"], canonical: str | int | np.nda
 
 
 def normaliser_for(canonical: Float[Array, "V 3"], offsets: Float[Array, "S V 3"]) -> Normaliser:
-    """Centroid and RMS radius of ``canonical``; RMS of all coordinates of ``offsets`` (spec §2.1 [R])."""
+    """Centroid and RMS radius of ``canonical``; RMS of all coordinates of ``offsets`` (our normalisation)."""
     canonical, offsets = np.asarray(canonical, np.float64), np.asarray(offsets, np.float64)
     centre = canonical.mean(0)
     radius = float(np.sqrt(np.mean(np.sum((canonical - centre) ** 2, -1))))
@@ -438,7 +438,7 @@ def apply(params: dict, cfg: Config, enc_points, enc_offsets, queries, enc_mask=
     return decode(params, cfg, z, queries, dec_mask, bn=bn, chunk_size=chunk_size)
 
 
-# --- disentangled variant (spec §2.6) -------------------------------------------------------------------
+# --- disentangled variant (Sec. 3.3.2) -------------------------------------------------------------------
 
 def identity_code(params: dict, cfg: Config, neutral_points, neutral_offsets, mask=None, *,
                   bn: str = "stats") -> Float[Array, "B n_id"]:
@@ -498,7 +498,7 @@ def _forward(params, cfg: Config, batch: dict, bn: str):
 
 
 def loss(params: dict, cfg: Config, batch: dict, key=None, *, bn: str = "batch") -> tuple[Array, dict]:
-    """Mean squared error of the decoded offsets in normalised units (spec §3) over valid points.
+    """Mean squared error of the decoded offsets in normalised units (the thesis's L2 loss) over valid points.
 
     batch: ``enc_points``, ``enc_offsets`` (B, N, 3) mm (the subject's neutral for the disentangled
     model), optional ``enc_mask`` (B, N); ``queries``, ``targets`` (B, M, 3) mm (target offsets at the
@@ -521,7 +521,7 @@ def make_sampler(canonical: Float[Array, "V 3"], offsets: Float[Array, "S V 3"],
                  blendweights: np.ndarray | None = None, neutral_of: np.ndarray | None = None):
     """``data(step, key) -> batch`` for :func:`loss` from training ``offsets`` (S, V, 3) mm of one topology.
 
-    Sampling strategies (spec §3, §2.7): the encoder sees all vertices, or the fixed index set
+    Sampling strategies (thesis Sec. 3.3.2): the encoder sees all vertices, or the fixed index set
     ``encoder_points`` (e.g. :func:`facejax.geometry.resample.dart_throw`); the decoder sees all
     vertices, or ``decoder_points`` random vertices per shape and step. Disentangled data:
     ``blendweights`` (S, n_blend) of each shape and ``neutral_of`` (S,), the index of each shape's
@@ -562,7 +562,7 @@ def make_sampler(canonical: Float[Array, "V 3"], offsets: Float[Array, "S V 3"],
 def calibrate_batchnorm(params: dict, cfg: Config, batches: Iterable[dict]) -> dict:
     """Set every block's stored BatchNorm statistics to the population statistics of ``batches`` (training
     batches of :func:`loss`'s form, forward in batch-statistics mode): the mean of the batch means and the
-    pooled variance. This replaces the running averages of the spec (§2.4), which a pure training loop
+    pooled variance. This replaces BatchNorm's usual running averages, which a pure training loop
     cannot carry."""
     if cfg.lpi == "linear":
         return params

@@ -1,4 +1,4 @@
-"""What a trained Shape Transformer is used for (thesis §3.3.4-3.3.6, spec 04 §4.4): reconstruction on
+"""What a trained Shape Transformer is used for (thesis Sec. 3.3.2): reconstruction on
 any topology, completion and sparse encoding, code optimisation, style mixing, local interpolation,
 attention-radius probes, code sampling and identity/expression retargeting.
 
@@ -110,7 +110,7 @@ def local_interpolate(params: dict, cfg: st.Config, z_a, z_b, t: float, region: 
                       queries: Float[Array, "M 3"], **kw) -> Float[Array, "M 3"]:
     """Interpolate only inside a region: point m gets code z_a + t w_m (z_b - z_a), ``region`` w (M,) in
     [0, 1] (a 0/1 mask, or a soft one for a smooth seam). Per-point codes need no retraining because the
-    decoder modulates every token separately (spec §2.5)."""
+    decoder modulates every token separately (thesis Sec. 3.3.1)."""
     z_a, z_b = _code(params, cfg, z_a, "z_a"), _code(params, cfg, z_b, "z_b")
     w = jnp.asarray(region, jnp.float32)
     if w.shape != (jnp.shape(queries)[0],):
@@ -120,7 +120,7 @@ def local_interpolate(params: dict, cfg: st.Config, z_a, z_b, t: float, region: 
 
 
 def sample_codes(train_codes: Float[Array, "S D"], n: int, key) -> Float[Array, "n D"]:
-    """``n`` codes from a full-covariance Gaussian fitted to ``train_codes`` (S, D) (spec gap 21)."""
+    """``n`` codes from a full-covariance Gaussian fitted to ``train_codes`` (S, D) (our choice)."""
     c = np.asarray(train_codes, np.float64)
     if c.ndim != 2 or c.shape[0] < 2:
         raise ValueError(f"train_codes must be (S >= 2, D), got shape {c.shape}")
@@ -132,7 +132,7 @@ def decode_with_radius(params: dict, cfg: st.Config, z, canonical: Float[Array, 
                        radius: float, *, mode: str = "fixed_count", k: int | None = None, draws: int = 5,
                        seed: int = 0) -> Float[Array, "3"]:
     """Offset (3,) mm at canonical vertex ``center`` when it may attend only to points within ``radius`` mm
-    (spec §4.4 item 4): with XCA that means decoding only canonical points inside the ball.
+    (thesis Fig. 3.19): with XCA that means decoding only canonical points inside the ball.
     ``mode="all_in_ball"`` decodes the whole ball; ``"fixed_count"`` decodes ``k`` points drawn from the
     ball (the centre always among them) and averages ``draws`` draws, so the number of decoded points
     is the same for every radius."""
@@ -166,7 +166,7 @@ def project(params: dict, cfg: st.Config, queries: Float[Array, "M 3"], target_o
             steps: int = 500, lr: float = 1e-2) -> Float[Array, "..."]:
     """Fit codes so the decoded offsets at ``queries`` (M, 3) match ``target_offsets`` (M, 3) mm (known
     correspondence), the network frozen; Adam (cosine-decayed from ``lr``) inside one jitted ``lax.scan``
-    (spec §4.4 item 9).
+    (thesis Sec. 3.3.2, Fig. 3.23).
 
     mode: "global" -> (D,); "per_region" -> (R, D), one code per label of ``region_labels`` (M,) (labels
     0..R-1); "per_vertex" -> (M, D). ``init`` (D,) (e.g. the encoder's code) starts every code; default

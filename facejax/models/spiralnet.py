@@ -1,5 +1,5 @@
 """SpiralNet++ mesh-convolution autoencoder: a fixed-topology baseline for the Shape Transformer
-comparison (spec 04 section 4.4). Gong et al. 2019, "SpiralNet++: A Fast and Highly Efficient Mesh
+comparison (thesis Table 3.1). Gong et al. 2019, "SpiralNet++: A Fast and Highly Efficient Mesh
 Convolution Operator", on the COMA mesh hierarchy of Ranjan et al. 2018.
 
 Three pieces, top to bottom:

@@ -1,5 +1,5 @@
-"""Per-vertex attributes to UV textures, and the image metrics of the albedo super-resolution (spec 03
-sections 2.7 item 1 and 3.2).
+"""Per-vertex attributes to UV textures, and the image metrics of the albedo super-resolution (thesis
+Sec. 3.2.1-3.2.2).
 
 UV convention (the OBJ / OpenGL one of :func:`facejax.render.skin.sample_texture` and
 :func:`facejax.data.synthfaces.albedo.albedo_texture`): a ``res x res`` texture's texel ``[i, j]`` has its
@@ -46,7 +46,7 @@ def _check_mesh(values, uv, faces):
 def rasterise_uv(values: Float[np.ndarray, "V C"], uv: Float[np.ndarray, "V 2"], faces: Int[np.ndarray, "F 3"],
                  res: int) -> tuple[Float[np.ndarray, "res res C"], np.ndarray]:
     """Rasterise per-vertex ``values`` (V, C) over the UV triangles ``faces`` (F, 3) of ``uv`` (V, 2) into a
-    ``res x res`` texture (spec 03 2.7 item 1 [R]).
+    ``res x res`` texture (our rasterisation).
 
     Each texel centre inside a UV triangle (boundary included) gets the barycentric interpolation of the
     triangle's vertex values; texels outside every triangle are 0. Returns ``(texture (res, res, C)
@@ -100,7 +100,7 @@ def rasterise_uv(values: Float[np.ndarray, "V C"], uv: Float[np.ndarray, "V 2"],
 def low_res_input(per_vertex_albedo: Float[np.ndarray, "V 3"], uv: Float[np.ndarray, "V 2"],
                   faces: Int[np.ndarray, "F 3"], res_low: int = 256, factor: int = 4
                   ) -> tuple[Float[np.ndarray, "H W 3"], np.ndarray]:
-    """The SR generator's input (spec 03 2.7 items 1-2): per-vertex albedo (V, 3) rasterised into a
+    """The SR generator's input (thesis Sec. 3.2.1): per-vertex albedo (V, 3) rasterised into a
     ``res_low`` UV map, then bilinearly upscaled by ``factor`` (:func:`albedo_sr.upsample`) to
     ``A_up`` (H, W, 3) float32 with H = W = res_low * factor; and the low-resolution chart mask
     (res_low, res_low) bool. Texels outside the charts are 0 before the upscale, so A_up darkens

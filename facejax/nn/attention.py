@@ -113,7 +113,7 @@ def alibi_bias(slopes: Float[Array, "heads"], n_q: int, n_k: int,
     """ALiBi logit bias -slope_h * distance(i, j) for query position i and key position j.
 
     Positions are 0..n_q-1 and 0..n_k-1. ``causal=False`` (default) uses the symmetric distance
-    |i - j|, for bidirectional encoders (spec 06, R-9). ``causal=True`` is the paper's form, distance
+    |i - j|, for bidirectional encoders (our choice). ``causal=True`` is the paper's form, distance
     i - j for keys j <= i; future keys (j > i) get 0 and must be removed with ``causal_mask``.
     """
     slopes = jnp.asarray(slopes)

@@ -1,7 +1,7 @@
 """Feature-wise modulation by a condition: FiLM, and StyleGAN2 weight (de)modulation for dense layers.
 
-Used by the Shape Transformer's style-modulated XCiT decoder (spec 04 Sec. 2.5) and the performance
-transformer's decoder (spec 06 Sec. 2.5).
+Used by the Shape Transformer's style-modulated XCiT decoder (thesis Sec. 3.3.1, Fig. 3.13) and the performance
+transformer's decoder (thesis Sec. 4.3.3).
 """
 
 from __future__ import annotations

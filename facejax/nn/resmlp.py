@@ -3,8 +3,8 @@
 Two forms, chosen by ``hidden`` at init (the params' keys record which):
 
 * ``hidden=None``, the thesis's residual FC layer: ``x + act(W x + c)`` (SDFM encoders/decoder with leaky
-  ReLU, spec 03 Sec. 2.3; performance-transformer encoder and shape decoder and the Shape Transformer's
-  Output Offset MLP with GELU, spec 06 Sec. 2.1/2.6, spec 04 Sec. 2.5). params ``{"fc": dense}``.
+  ReLU, thesis Sec. 3.2.1; performance-transformer encoder and shape decoder and the Shape Transformer's
+  Output Offset MLP with GELU, thesis Sec. 4.3.3 and 3.3.1). params ``{"fc": dense}``.
 * ``hidden=h``, a two-layer bottleneck: ``x + W2 act(W1 x + c1) + c2``.
   params ``{"fc1": dense, "fc2": dense}``.
 

@@ -1,5 +1,5 @@
 """SIREN: dense layers with sine activations (Sitzmann et al. 2020), as in the performance transformer's
-time encoder (spec 06 Sec. 2.4).
+time encoder (thesis Sec. 4.3.3, Fig. A.5).
 
 Layer params ``{"w": (d_in, d_out), "b": (d_out,)}``; network params ``{"layers": [layer, ...]}``.
 Initialisation follows the official code: weights from :func:`initializers.siren_uniform`

@@ -7,7 +7,7 @@ Pre-norm (default, Xiong et al. 2020):
     x <- x + MLP(LN(x))                                # D -> mlp_ratio D -> D, GELU
 
 ``post_norm=True`` gives the original / PyTorch-default ordering ``x <- LN(x + f(x))`` with the same
-params, which the performance transformer of spec 06 (R-8) uses. No dropout: callers that train
+params, which the performance transformer uses (our choice). No dropout: callers that train
 with it add it outside (it needs a key).
 
 params: ``{"norm_attn", "attn", ["norm_cross", "cross"], "norm_mlp", "mlp"}``.

@@ -1,4 +1,4 @@
-"""Cross-covariance attention, XCA (El-Nouby et al. 2021, "XCiT", Sec. 3.1; spec 04 §2.4).
+"""Cross-covariance attention, XCA (El-Nouby et al. 2021, "XCiT", Sec. 3.1; thesis Sec. 3.3.1).
 
 Attention runs between the d_h channels of each head instead of between tokens:
 
@@ -63,7 +63,7 @@ def apply(params: dict, x: Float[Array, "*b n d"], *, heads: int,
     return y[0] if unbatched else y
 
 
-# --- the same computation in pieces, for accumulating over chunks of tokens (spec 04 §2.7) -------------
+# --- the same computation in pieces, for accumulating over chunks of tokens (thesis Sec. 3.3.1) --------
 # XCA's only reductions over tokens are sum_n q_a k_b, sum_n q_a^2 and sum_n k_b^2, so a long token set can
 # be processed chunk by chunk: accumulate ``statistics`` over chunks, form the attention once, then
 # ``apply_attention`` chunk by chunk. The result equals ``apply`` on all tokens at once.

@@ -1,4 +1,4 @@
-"""XCiT block (El-Nouby et al. 2021) for unordered point tokens (spec 04 §2.4).
+"""XCiT block (El-Nouby et al. 2021) for unordered point tokens (thesis Sec. 3.3.1).
 
 Pre-norm residual block on tokens X (B, N, D):
 
@@ -10,15 +10,15 @@ XCiT's local patch interaction is conv3x3 -> GELU -> BatchNorm -> conv3x3 (depth
 grid; Shape Transformer tokens are unordered points, so the convolutions become 1x1 (per token), which
 keeps the block permutation-equivariant. ``lpi`` picks the form:
 
-* ``"dense"``: ``BN(GELU(X W1 + c1)) W2 + c2`` with dense D x D matrices (spec 04 §2.4; the parameter
-  counts of spec §2.8 assume it);
+* ``"dense"``: ``BN(GELU(X W1 + c1)) W2 + c2`` with dense D x D matrices (our choice; with it
+  the C = 128 count, 2.13 M, matches the 2.1 M of thesis Table 3.2);
 * ``"depthwise"``: the same with per-channel (diagonal) W1, W2, as in XCiT;
 * ``"linear"``: ``GELU(X W + c)``, one dense layer and no BatchNorm (the lighter variant).
 
 BatchNorm normalises over all valid tokens of the batch when ``bn="batch"`` (training) and with the
 stored ``bn_stats`` when ``bn="stats"`` (inference; per token, so it is independent of which tokens are
 processed together). The stored statistics are not trained (``stop_gradient``); set them from data with
-:func:`set_bn_stats` (spec's running averages, computed as population statistics after training).
+:func:`set_bn_stats` (in place of running averages: population statistics computed after training).
 
 LayerScale vectors start at ``layer_scale_init`` (1.0, XCiT-nano's value).
 """

@@ -1,4 +1,4 @@
-"""FFHQ-style face alignment (spec 08 section 2.2; Karras et al. 2019, ``NVlabs/ffhq-dataset``).
+"""FFHQ-style face alignment (thesis Sec. 5.3.3; Karras et al. 2019, ``NVlabs/ffhq-dataset``).
 
 The FFHQ crop is the square ``quad`` built from the eye centres and mouth corners of the 68 iBUG
 landmarks, mapped onto the output square. The transform is a similarity (rotation, uniform scale,
@@ -81,7 +81,7 @@ def ffhq_transform(landmarks68: Float[np.ndarray, "68 2"], output_size: int = 10
 
     ``landmarks68`` are the 68 iBUG points in image pixels ``(x, y)``; only the eyes (36-47) and the mouth
     corners (48, 54) are used. For a fixed camera and head pose, pass mean landmarks to get one transform
-    for a whole sequence (spec R-7).
+    for a whole sequence (our choice).
     """
     s_out = _check_size(output_size)
     quad = ffhq_quad(landmarks68)

@@ -78,7 +78,7 @@ __all__ = ["Item", "BuildResult", "item_seed", "build", "to_uint8", "read_png", 
            "subject_identity", "split_subjects", "landmark_visibility", "aligned_camera", "landmark_images",
            "projection_pairs", "multiview", "LANDMARK_RESOLUTIONS", "LAYOUTS", "FORMATS"]
 
-LANDMARK_RESOLUTIONS = (256, 512, 1024, 2048, 4096)   # the thesis's per-resolution experiments (spec 02)
+LANDMARK_RESOLUTIONS = (256, 512, 1024, 2048, 4096)   # the thesis's per-resolution experiments (Sec. 2.3.3)
 LAYOUTS = ("ibug68", "studio89")
 FORMATS = (".png", ".npz", ".json")
 _PROJECTION_SIZES = (64, 128, 256, 512, 1024)         # StyleGAN2 output sizes
@@ -361,7 +361,7 @@ def subject_identity(subject: int, seed: int = 0) -> dict:
 
 
 def split_subjects(n: int = 47, train: int = 24, seed: int = 0) -> tuple[tuple[int, ...], tuple[int, ...]]:
-    """The thesis's random subject split of its in-house 4K landmark set (spec 02 Sec. 4.1: 47
+    """The thesis's random subject split of its in-house 4K landmark set (Sec. 2.3.3, "Training Data": 47
     subjects, 24 for training, 23 for testing): a permutation of ``range(n)`` drawn with ``seed``;
     returns the sorted ``(train ids, test ids)``."""
     n, train = _check_int(n, "n", 2), _check_int(train, "train", 1)
@@ -709,7 +709,7 @@ def projection_pairs(out_dir, *, subjects: Sequence[int], expressions: Sequence[
                      light_yaw_deg: float = 0.0, specular: float = 0.5, exposure: float = 1.0,
                      diffusion: bool = True, seed: int = 0, shard: tuple[int, int] = (0, 1),
                      progress: bool = True) -> BuildResult:
-    """FFHQ-aligned render pairs for StyleGAN2 projection (spec 08 Sec. 2.1-2.2): the complete head and
+    """FFHQ-aligned render pairs for StyleGAN2 projection (thesis Sec. 5.3.3): the complete head and
     the skin alone, same head, lighting, camera and seed.
 
     The FFHQ transform comes from the ibug68 landmarks projected into the source camera (``views``: a
@@ -728,8 +728,8 @@ def projection_pairs(out_dir, *, subjects: Sequence[int], expressions: Sequence[
     For the full heads of :mod:`facejax.render.head` pass ``extras_fn=head.scene`` (strand hair:
     ``functools.partial(head.scene, hair="strands")``) and
     ``vertices=head.open_topology(sf.topology.grid_for("50k"))``: the closed SynthFaceDB sheet covers
-    the eyes and the mouth, the open one lets them show, and its skin mask then leaves them out (spec
-    08: eyes and inner mouth are not skin). ``extras_fn`` is only called, never imported here.
+    the eyes and the mouth, the open one lets them show, and its skin mask then leaves them out (thesis
+    Sec. 5.3.3: eyes and inner mouth are not skin). ``extras_fn`` is only called, never imported here.
     """
     if resolution not in _PROJECTION_SIZES:
         raise ValueError(f"resolution must be one of {_PROJECTION_SIZES}, got {resolution!r}")

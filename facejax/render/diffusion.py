@@ -1,6 +1,6 @@
 """Subsurface scattering of skin as heat diffusion on the mesh surface (d'Eon et al. 2007).
 
-d'Eon, Luebke & Enderton 2007 ("Efficient Rendering of Human Skin"; spec 08 §2.1 item 3) model the
+d'Eon, Luebke & Enderton 2007 ("Efficient Rendering of Human Skin"; used in thesis Sec. 5.3.3) model the
 diffuse subsurface transport of skin as a blur of the irradiance with a per-channel sum of six
 Gaussians ``G(v, r) = exp(-r² / 2v) / (2πv)`` (variances ``v_i`` in mm², RGB weights ``w_i``
 summing to 1 per channel; :data:`DEON_SKIN_PROFILE`), with the albedo split into a pre- and a
@@ -8,8 +8,8 @@ post-scatter factor (``mix = 0.5``: ``sqrt(A)`` before and after)::
 
     E' = E ⊙ A^mix,    D = Σ_i w_i ⊙ Blur_{v_i}(E'),    out = A^(1 - mix) ⊙ D
 
-``out`` is the diffuse radiosity leaving the skin (irradiance units); the exit radiance of spec 08
-§2.1 3(e) is ``out / π · (1 - F(n·v))``.
+``out`` is the diffuse radiosity leaving the skin (irradiance units); the exit radiance (d'Eon
+et al. 2007) is ``out / π · (1 - F(n·v))``.
 
 **On the surface, not in texture space.** The thesis blurs an irradiance *texture*, which needs
 per-texel stretch maps to turn millimetres into texels, and leaks or breaks across UV seams. Here the
@@ -72,7 +72,7 @@ class DiffusionProfile(NamedTuple):
     weights: Float[np.ndarray, "K 3"]
 
 
-# d'Eon et al. 2007, three-layer skin fit (spec 08 §2.1 item 3(c)).
+# d'Eon et al. 2007, three-layer skin fit (their sum of six Gaussians).
 DEON_SKIN_PROFILE = DiffusionProfile(
     variances=np.array([0.0064, 0.0484, 0.187, 0.567, 1.99, 7.41]),
     weights=np.array([[0.233, 0.455, 0.649],

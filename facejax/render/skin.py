@@ -1,4 +1,4 @@
-"""Two-layer skin rendering with Mitsuba 3 (spec 08, Sec. 2.1): a microfacet specular layer over a
+"""Two-layer skin rendering with Mitsuba 3 (thesis Sec. 5.3.3): a microfacet specular layer over a
 diffuse layer whose subsurface scattering is d'Eon's sum-of-Gaussians diffusion.
 
 The render has three passes:

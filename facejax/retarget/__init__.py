@@ -1,1 +1,1 @@
-"""Facial performance retargeting (spec 05): patch blendshapes, anatomical local model, baselines."""
+"""Facial performance retargeting (thesis Sec. 4.2): patch blendshapes, anatomical local model, baselines."""

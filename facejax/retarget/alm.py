@@ -1,4 +1,4 @@
-"""The anatomical local model (ALM) of the target and its fit to the patch retarget (spec 05 §2.5-2.6).
+"""The anatomical local model (ALM) of the target and its fit to the patch retarget (thesis Sec. 4.2.3).
 
 Model (Eq. 4.3-4.6, [Wu16]). Every patch ``p`` of a :class:`~facejax.retarget.patches.PatchLayout`
 has its own rigid motion ``M_p = (Q_p, t_p)`` and weights ``w_p (K,)`` over a deformation subspace
@@ -7,9 +7,9 @@ built with rigid motion removed::
     X_p = Q_p (U_p + sum_k w_{p,k} D_{p,k}) + t_p
 
 ``U_p`` is the neutral patch and ``D_{p,k}`` the k-th training shape's patch Kabsch-aligned onto it,
-minus ``U_p`` (R-5: neutral reference, ``K = N - 1``). The same weights drive per-vertex anatomy
+minus ``U_p`` (our choice: neutral reference, ``K = N - 1``). The same weights drive per-vertex anatomy
 measured against the target's skull (fixed in the canonical frame): bone point ``b``, skin normal
-``n`` and soft-tissue thickness ``d`` of every training shape (R-6: a ray from the skin along its
+``n`` and soft-tissue thickness ``d`` of every training shape (our choice: a ray from the skin along its
 negative vertex normal onto the skull, so ``T_k(v) = b^k_v + d^k_v n^k_v`` holds exactly), blended
 linearly with ``w_p`` and the normal renormalised.
 
@@ -18,12 +18,12 @@ Fit (Eq. 4.12 plus [Wu16]'s terms, squares restored, sums over (patch, vertex) p
     E = lam_d  sum_p sum_{v in p} |X_p(v) - Y_p(v)|^2                          data: the patch targets
       + lam_a1 sum_p sum_{v in p, v in V_A} |X_p(v) - (b~ + d~ n~)(v; w_p)|^2     anatomy
       + lam_o  sum_v sum_{p < q in P(v)} |X_p(v) - X_q(v)|^2                    overlap
-      + lam_w  sum_p |w_p|^2                                                    ridge (R-7)
+      + lam_w  sum_p |w_p|^2                                                    ridge (ours)
 
 The overlap term is evaluated through the identity ``sum_{p<q} |a_p - a_q|^2 = n sum_p |a_p - a|^2``
 (``a`` the mean of the ``n`` values), so it costs one scatter-mean per evaluation.
 
-Solver (R-8). Levenberg-Marquardt with rotations updated on SO(3) (``Q <- exp([dw]x) Q``) and an
+Solver (ours). Levenberg-Marquardt with rotations updated on SO(3) (``Q <- exp([dw]x) Q``) and an
 exact gradient. The data, anatomy and ridge terms are block diagonal (one 6+K block per patch); only
 the overlap term couples patches, and weakly (``lam_o (|P(v)| - 1)`` against ``lam_d + lam_a1``), so
 each step solves the patch blocks alone with the overlap term's own diagonal blocks folded in (a
@@ -31,13 +31,13 @@ block-Jacobi Gauss-Newton step). The data and overlap parts of the blocks come f
 precomputed with the model, so their cost does not grow with the patch size; the anatomy part is
 summed over the entries. Blocks are rebuilt only every few steps and after a rejected one (they
 change slowly; the gradient does not need them). Initialisation: Kabsch of ``U_p`` onto ``Y_p`` and
-ridge-stabilised least-squares ``w_p``. Stopping: at most ``max_iters`` steps (thesis 20), a relative
-energy decrease below ``rtol`` (thesis 1e-6) or a step that moves no patch vertex by more than
+ridge-stabilised least-squares ``w_p``. Stopping: at most ``max_iters`` steps (default 20), a relative
+energy decrease below ``rtol`` (default 1e-6) or a step that moves no patch vertex by more than
 ``xtol_mm``. Everything is pure JAX with fixed shapes, so :func:`fit_alm` is jitted (and vmappable
 over frames, though at 95k vertices the fit is memory-bound and frame-by-frame is as fast).
 Measured on SynthFaceDB: 2-6 steps; the result is within 0.003 mm of 20-40 steps.
 
-Stitching (R-9): the ring fall-off average of :func:`facejax.retarget.patches.blend`.
+Stitching (our choice): the ring fall-off average of :func:`facejax.retarget.patches.blend`.
 """
 
 from __future__ import annotations
@@ -63,7 +63,7 @@ __all__ = ["ALM", "Moments", "ALMParams", "ALMFit", "SkullRays", "skull_rays", "
 
 
 class SkullRays(NamedTuple):
-    """Anatomy of ``N`` shapes against one skull (R-6), per vertex: ``bone (N, V, 3)`` mm the skull
+    """Anatomy of ``N`` shapes against one skull (our measurement), per vertex: ``bone (N, V, 3)`` mm the skull
     point under each skin vertex, ``normal (N, V, 3)`` the unit direction bone -> skin, ``thickness
     (N, V)`` mm, ``valid (V,)`` True where every shape hit the skull within the distance and angle
     limits (the anatomical vertex set V_A)."""
@@ -162,7 +162,7 @@ def skull_rays(shapes: Float[np.ndarray, "N V 3"], faces: Int[np.ndarray, "F 3"]
                max_thickness_mm: float = 25.0, max_angle_deg: float = 60.0) -> SkullRays:
     """Cast a ray from every skin vertex of every shape along its negative area-weighted vertex normal
     onto the skull mesh (Mitsuba's ray tracer) and record bone point, bone -> skin direction and
-    thickness (R-6). A vertex is valid only if every shape hits the skull within
+    thickness (our measurement). A vertex is valid only if every shape hits the skull within
     ``max_thickness_mm`` at an incidence angle (ray vs skull normal) under ``max_angle_deg``.
     Skin normals must point out of the head (counter-clockwise faces seen from outside)."""
     from facejax.render._mitsuba import mi as _mi
@@ -215,7 +215,7 @@ def build_alm(target_shapes: Float[Array, "N V 3"], layout: PatchLayout, faces: 
     first, canonical frame), the patch ``layout``, the target ``faces`` and ``skull = (verts (B, 3),
     faces (G, 3))``, the skull fitted to the target and fixed in the canonical frame (only the
     cranium: the thesis uses no jaw bone). ``lam_*`` are the fit weights stored with the model (thesis
-    10, 10, 0.85; ``lam_w`` R-7). ``rays``: a precomputed :func:`skull_rays` to reuse. Host side."""
+    10, 10, 0.85; ``lam_w`` ours). ``rays``: a precomputed :func:`skull_rays` to reuse. Host side."""
     S = _check_shapes(target_shapes, layout.n_verts, "target_shapes")
     lams = [_check_lam(n, x) for n, x in (("lam_d", lam_d), ("lam_a1", lam_a1), ("lam_o", lam_o), ("lam_w", lam_w))]
     if lams[0] <= 0:
@@ -366,7 +366,7 @@ def alm_energy(alm: ALM, params: ALMParams, targets: Float[Array, "P Kp 3"]) -> 
 # ------------------------------------------------------------------------------------------ the fit
 
 def init_alm(alm: ALM, targets: Float[Array, "P Kp 3"]) -> ALMParams:
-    """Patch-wise initialisation (R-8): Kabsch of U_p onto the target patch, then the ridge
+    """Patch-wise initialisation (ours): Kabsch of U_p onto the target patch, then the ridge
     least-squares weights of ``Q_p^T (Y_p - t_p) - U_p`` on the columns D_{p,k}."""
     m = alm.layout.mask.astype(targets.dtype)
     Q, tc = _kabsch_batch(alm.rest, targets, m)
@@ -526,7 +526,7 @@ def _stitch(alm, params, mode):
 
 def stitch(alm: ALM, params: ALMParams, mode: str = "ring") -> Float[Array, "*B V 3"]:
     """One mesh (V, 3) (or (B, V, 3)) from the fitted patches: the weighted average over the patches
-    containing each vertex, ``mode`` ``"ring"`` (linear fall-off across the overlap, R-9) or ``"uniform"``."""
+    containing each vertex, ``mode`` ``"ring"`` (linear fall-off across the overlap, our choice) or ``"uniform"``."""
     if mode not in ("ring", "uniform"):
         raise ValueError(f"mode must be 'ring' or 'uniform', got {mode!r}")
     return _stitch(alm, params, mode)

@@ -1,23 +1,23 @@
-"""Retargeting baselines of spec 05 §2.8: global blendshapes, deformation transfer, delta transfer.
+"""Retargeting baselines of thesis Sec. 4.2.4: global blendshapes, deformation transfer, delta transfer.
 
 All three move a source performance frame ``X_src (V_S, 3)`` onto a target character given ``N``
 corresponding shapes per character, ``S (N, V_S, 3)`` and ``T (N, V_T, 3)`` with ``S[0]``, ``T[0]``
-the neutrals, in millimetres, stabilised into one canonical frame (spec 05 §1). The output is the
+the neutrals, in millimetres, stabilised into one canonical frame (thesis Sec. 4.2.3). The output is the
 target frame in that canonical frame: the source frame's leftover rigid head motion is removed, not
 re-applied. Every function takes one frame ``(V, 3)`` or a sequence ``(T, V, 3)`` (frames are
 independent, so sequences are vmapped through one jitted computation).
 
-* :func:`global_blendshape_retarget` (§2.8.1, R-11): fit ``α`` (N-1,) shared by the whole face,
+* :func:`global_blendshape_retarget` (Lewis et al. 2014): fit ``α`` (N-1,) shared by the whole face,
   ``min Σ_v |X_src(v) - R(S_0(v) + Σ_i α_i (S_i(v) - S_0(v)))|² + λ_Reg |α|²`` (λ_Reg = 35, sums over
-  vertices as in R-1) alternating a closed-form α-step and a Kabsch R-step as in §2.3, then output
+  vertices as in Eq. 4.7) alternating a closed-form α-step and a Kabsch R-step as in our patch fit, then output
   ``T_0 + Σ_i α_i (T_i - T_0)``. Needs shape correspondence only (any V_S, V_T).
-* :func:`deformation_transfer` (§2.8.2, R-13; Sumner & Popović 2004): per-triangle deformation gradients
+* :func:`deformation_transfer` (Sumner & Popović 2004): per-triangle deformation gradients
   of the source frame relative to the source neutral, built with the fourth-vertex construction, are
   imposed on the target neutral by a sparse linear least-squares solve over target vertices plus one
   free fourth vertex per triangle. The normal matrix depends only on the target neutral, so it is
   factorised once (:func:`prepare_deformation_transfer`) and every frame is one multi-column solve.
   Needs shared topology.
-* :func:`delta_transfer` (§2.8.3): ``T_0 + (R⁻¹(X_src) - S_0)``. Needs vertex correspondence.
+* :func:`delta_transfer`: ``T_0 + (R⁻¹(X_src) - S_0)``. Needs vertex correspondence.
 
 Rigid motion. The global fit solves its rigid transform ``R`` jointly (it is part of its energy). The
 other two remove the frame's rigid motion first with one weighted Kabsch fit of ``S_0`` onto the frame
@@ -261,7 +261,7 @@ def _global_fit_one(model: GlobalBlendshapes, X, w_init, tol, n_alt: int, use_ri
         *_, change, k = state
         return (k < n_alt) & (change > tol)
 
-    # Initialisation of §2.3: Kabsch from the neutral to the frame over the (stable) weighted vertices.
+    # Initialisation as in the patch fit: Kabsch from the neutral to the frame over the (stable) weighted vertices.
     R0, t0 = _rigid.kabsch(neutral, X, w_init)
     state = (jnp.zeros(deltas.shape[0], dtype), R0, t0, jnp.asarray(jnp.inf, dtype), jnp.zeros((), jnp.int32))
     a, R, t, _, k = jax.lax.while_loop(cond, body, state)
@@ -297,14 +297,14 @@ def _fit_args(model, X_src, rigid, rigid_weights, n_alt, tol):
 def global_blendshape_fit(model: GlobalBlendshapes, X_src: Float[Array, "*T V 3"], *, rigid: bool = True,
                           rigid_weights: Float[Array, "V"] | None = None, n_alt: int = 50, tol: float = 1e-5
                           ) -> GlobalFit:
-    """Fit the global rig ``model`` to source frame(s) ``X_src`` (V, 3) or (T, V, 3) (mm): spec 05 §2.8.1.
+    """Fit the global rig ``model`` to source frame(s) ``X_src`` (V, 3) or (T, V, 3) (mm): thesis Sec. 4.2.4.
 
     Minimises ``Σ_v |X_src(v) - R(S_0(v) + Σ_i α_i ΔS_i(v))|² + λ_Reg |α|²`` over α (N-1,) and a rigid
-    ``R(x) = R x + t`` (``rigid=True``), alternating as in §2.3: R starts as the Kabsch fit of S_0 onto
+    ``R(x) = R x + t`` (``rigid=True``), alternating as in the patch fit: R starts as the Kabsch fit of S_0 onto
     the frame weighted by ``rigid_weights`` (V,) (default all ones; stable skin is better), then each
     round solves α exactly with R fixed and R by Kabsch (all vertices alike, as in the energy) with α
     fixed, so the energy never rises. It stops after ``n_alt`` rounds or once no coefficient changes by
-    more than ``tol`` in a round. The spec's "5 rounds or a 1e-6 relative energy change" is replaced
+    more than ``tol`` in a round. A stop after "5 rounds or a 1e-6 relative energy change" is avoided
     because rounds here cost O(N) (the frame's moments are gathered once), and on SynthFaceDB (started
     from an all-vertex fit) 5 rounds left coefficients 5e-3 off while 10-30 reach the float32 floor; the
     energy cannot resolve 1e-6 relative changes in float32, the coefficients resolve about 1e-5.
@@ -320,7 +320,7 @@ def global_blendshape_retarget(S: Float[Array, "N V_S 3"] | GlobalBlendshapes, T
                                X_src: Float[Array, "*T V_S 3"], lam_reg: float = 35.0, *, rigid: bool = True,
                                rigid_weights: Float[Array, "V_S"] | None = None, n_alt: int = 50,
                                tol: float = 1e-5) -> Float[Array, "*T V_T 3"]:
-    """Global blendshape retarget (spec 05 §2.8.1): fit α to ``X_src`` with the source rig (see
+    """Global blendshape retarget (thesis Sec. 4.2.4): fit α to ``X_src`` with the source rig (see
     :func:`global_blendshape_fit`) and return ``T_0 + Σ_i α_i (T_i - T_0)``, (V_T, 3) or (T, V_T, 3) mm.
 
     ``S`` (N, V_S, 3) source shapes, or a :func:`build_global_blendshapes` model of them (skips the
@@ -392,7 +392,7 @@ def _check_neutrals(S0, T0, faces):
 def prepare_deformation_transfer(S0: Float[Array, "V 3"], T0: Float[Array, "V 3"], faces: Int[Array, "F 3"], *,
                                  anchor_weights: Float[Array, "V"] | None = None, anchor_weight: float = 1e3
                                  ) -> DeformationTransfer:
-    """Build and factorise deformation transfer (spec 05 §2.8.2, R-13) from source neutral ``S0`` onto
+    """Build and factorise deformation transfer (Sumner & Popović 2004) from source neutral ``S0`` onto
     target neutral ``T0`` (both (V, 3) mm) sharing the triangles ``faces`` (F, 3). Host-side, once per pair.
 
     Unknowns are the target vertices and one free fourth vertex per triangle, x (V+F, 3). The target
@@ -501,7 +501,7 @@ def _delta_frames(S0, T0, X, w, use_rigid):
 
 def delta_transfer(S0: Float[Array, "V 3"], T0: Float[Array, "V 3"], X_src: Float[Array, "*T V 3"], *,
                    rigid: bool = True, rigid_weights: Float[Array, "V"] | None = None) -> Float[Array, "*T V 3"]:
-    """Per-vertex delta transfer (spec 05 §2.8.3): ``T0 + (R⁻¹(X_src) - S0)``, (V, 3) or (T, V, 3) mm.
+    """Per-vertex delta transfer (thesis Sec. 4.2.4): ``T0 + (R⁻¹(X_src) - S0)``, (V, 3) or (T, V, 3) mm.
 
     ``S0``, ``T0`` (V, 3) source and target neutrals in vertex correspondence; R is the Kabsch fit of S0
     onto each frame weighted by ``rigid_weights`` (V,) (default all ones; pass stable-skin weights,

@@ -1,16 +1,16 @@
-"""Per-patch artist controls of the retarget (spec 05 §2.4, §2.7): a painted strength map and the
+"""Per-patch artist controls of the retarget (thesis Sec. 4.2.3-4.2.4): a painted strength map and the
 calibrated strength map kappa.
 
 Both produce a (P,) map for :func:`facejax.retarget.patch_fit.transfer_coefficients`
 (``patch_strength`` and ``kappa``), which scales every coefficient of a patch before the target is
 evaluated: ``alpha' = s * s_p * kappa_p * alpha * gamma``.
 
-**Painted strength (R-4).** ``s_p`` is the mean of the bilinear lookups of a strength texture at the
+**Painted strength (our lookup).** ``s_p`` is the mean of the bilinear lookups of a strength texture at the
 UVs of the *core* vertices of patch ``p``. Cores partition the mesh, so every vertex counts for
 exactly one patch and a sharp painted edge stays sharp at core resolution (the overlap rings would
 smear it over neighbouring patches).
 
-**Calibration (§2.7, R-10).** With M extra corresponding pairs (S^c, T^c) that are *not* in the rig,
+**Calibration (thesis Fig. 4.18).** With M extra corresponding pairs (S^c, T^c) that are *not* in the rig,
 kappa_p is the least-squares gain that maps the transferred patch deformation onto the calibration
 target, at patch level (before any ALM step)::
 
@@ -18,7 +18,7 @@ target, at patch level (before any ALM step)::
     Delta_c = pT^c - pT_0
     E(kappa) = sum_p sum_c ||kappa_p D_c - Delta_c||^2 + lam_kappa sum_p sum_{q in N(p)} (kappa_p - kappa_q)^2
 
-The sums are over the real (unpadded) vertices of each patch, in mm^2 (R-1). As in Eq. 4.9 the
+The sums are over the real (unpadded) vertices of each patch, in mm^2 (our convention). As in Eq. 4.9 the
 smoothing sum runs over ordered pairs, so every unordered neighbour pair counts twice:
 ``lam_kappa sum_{p,q in N(p)} (...)^2 = 2 lam_kappa kappa^T L_P kappa`` with the patch graph
 Laplacian L_P of :func:`facejax.retarget.patches.patch_laplacian`. The normal equations are
@@ -49,7 +49,7 @@ __all__ = ["strength_from_texture", "calibrate_strength_map", "calibration_momen
 
 def strength_from_texture(texture: Float[np.ndarray, "H W"], uv: Float[np.ndarray, "V 2"],
                           layout: PatchLayout) -> Float[np.ndarray, "P"]:
-    """Per-patch strength ``s_p`` (P,) float32 from a painted strength ``texture (H, W)`` (R-4).
+    """Per-patch strength ``s_p`` (P,) float32 from a painted strength ``texture (H, W)`` (our lookup).
 
     ``uv (V, 2)`` in [0, 1]^2 are the UVs of the layout's ``V`` vertices. UV convention (OBJ /
     OpenGL, the one of :func:`facejax.render.skin.sample_texture`, which does the lookup): ``u`` runs
@@ -127,7 +127,7 @@ def _moments(tgt: _pf.PatchModel, coeffs: np.ndarray, calib_tgt: np.ndarray):
 def calibration_moments(src: _pf.PatchModel, tgt: _pf.PatchModel, calib_src: Float[Array, "M V_S 3"],
                         calib_tgt: Float[Array, "M V_T 3"], gamma=None, *,
                         system: _pf.PatchFitSystem | None = None, **fit_kwargs) -> tuple[np.ndarray, np.ndarray]:
-    """The per-patch sufficient statistics of the calibration (§2.7): ``a (P,) = sum_c <D_c, D_c>`` and
+    """The per-patch sufficient statistics of the calibration: ``a (P,) = sum_c <D_c, D_c>`` and
     ``b (P,) = sum_c <D_c, Delta_c>`` (float64, mm^2), see the module docstring. Arguments as in
     :func:`calibrate_strength_map`. Useful to inspect which patches the calibration informs."""
     _pf.check_compatible(src, tgt)
@@ -151,7 +151,7 @@ def calibrate_strength_map(src: _pf.PatchModel, tgt: _pf.PatchModel, calib_src: 
                            calib_tgt: Float[Array, "M V_T 3"], gamma=None, *, lam_kappa: float = 0.0,
                            clip: tuple[float, float] | None = (0.0, 3.0), min_rms_mm: float = 1e-3,
                            system: _pf.PatchFitSystem | None = None, **fit_kwargs) -> Float[np.ndarray, "P"]:
-    """The calibrated per-patch strength map kappa (P,) float32 (spec 05 §2.7, R-10).
+    """The calibrated per-patch strength map kappa (P,) float32 (thesis Sec. 4.2.4, Fig. 4.18).
 
     ``src`` / ``tgt``: the source and target patch models (one-to-one patches, the same rig size N);
     ``calib_src (M, V_S, 3)``: extra source shapes, not in the rig (mm; they may carry rigid head
@@ -168,7 +168,7 @@ def calibrate_strength_map(src: _pf.PatchModel, tgt: _pf.PatchModel, calib_src: 
     n_p vertices and the M shapes; default a micron), is uninformative: the calibration barely moves
     it, so nearly any gain fits and b_p / a_p would be dominated by float32 rounding (about 1e-5 mm
     at face-sized coordinates) and by whatever the rig cannot explain. Such patches get kappa = 1, the
-    identity gain that leaves the transfer as it is (the default of §2.4); with smoothing they are held
+    identity gain that leaves the transfer as it is (the default); with smoothing they are held
     at 1 and act as boundary values for their neighbours, which also keeps the system positive definite
     for any patch graph. Set ``min_rms_mm=0`` to keep every patch with a_p > 0.
 

@@ -1,6 +1,6 @@
-"""Evaluation helpers of the retargeting protocols (spec 05 §4, §5): leave-out splits of a rig,
+"""Evaluation helpers of the retargeting protocols (thesis Sec. 4.2.4): leave-out splits of a rig,
 per-vertex errors in mm, their summaries and heat-map colours, and the shape selection of the
-shape-count study (R-12).
+shape-count study (thesis Fig. 4.15).
 
 Host-side (numpy) except :func:`per_vertex_error`, which is JAX and jit friendly.
 """
@@ -153,7 +153,7 @@ def error_heatmap_colors(err: Float[np.ndarray, "V"], vmax_mm: float, cmap: str 
 
 def select_shapes_by_deformation(S: Float[np.ndarray, "N V 3"], budget: int,
                                  T: Float[np.ndarray, "N V_T 3"] | None = None) -> Int[np.ndarray, "budget"]:
-    """The shapes to keep in a rig of ``budget`` shapes (R-12; the 20/15/10/5 study of §4).
+    """The shapes to keep in a rig of ``budget`` shapes (the 20/15/10/5 study of thesis Fig. 4.15).
 
     Shapes ``1..N-1`` of ``S (N, V, 3)`` (mm, index 0 = neutral, all in one canonical frame) are ranked
     by their displacement energy ``sum_v ||S_i(v) - S_0(v)||^2`` (mm^2), plus the same for the target
@@ -167,7 +167,7 @@ def select_shapes_by_deformation(S: Float[np.ndarray, "N V 3"], budget: int,
     energy = np.sum((S[1:] - S[:1]) ** 2, (1, 2))
     if T is not None:
         T = _check_shapes(T, "T", N)
-        # Summed raw, not normalised: a character with larger motion counts more, as R-12 states.
+        # Summed raw, not normalised: a character with larger motion counts more (our reading).
         energy = energy + np.sum((T[1:] - T[:1]) ** 2, (1, 2))
     keep = 1 + np.argsort(-energy, kind="stable")[:budget - 1]
     return np.sort(np.r_[0, keep]).astype(np.int64)

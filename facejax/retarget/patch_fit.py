@@ -1,4 +1,4 @@
-"""Patch blendshape models, their fit to a source frame and the transfer to a target (spec 05 §2.2-2.4).
+"""Patch blendshape models, their fit to a source frame and the transfer to a target (thesis Sec. 4.2.3).
 
 Model (Eq. 4.1 / 4.11). Each patch ``p`` of a :class:`~facejax.retarget.patches.PatchLayout` has its
 own coefficients ``alpha_p (N-1,)`` over the restriction of a global rig of ``N`` shapes::
@@ -8,12 +8,12 @@ own coefficients ``alpha_p (N-1,)`` over the restriction of a global rig of ``N`
 The rigid motion of each patch stays inside the deltas (nothing is factored out), so the coefficients
 explain all skin motion and transfer character-specifically (thesis Fig. 4.16).
 
-Fit (Eq. 4.7-4.10, squares restored, sums over (patch, vertex) pairs, R-1)::
+Fit (Eq. 4.7-4.10, squares restored, sums over (patch, vertex) pairs in mm)::
 
     E = lam_fit sum_p sum_{v in p} |X_src(v) - R(X_p(v))|^2 + lam_reg sum |alpha|^2
         + lam_o sum_p sum_{q in N(p)} |alpha_p - alpha_q|^2,      R(x) = Q x + t one global rigid motion
 
-Solver (R-3, made fast). For a fixed R the energy is a ridge least-squares problem in alpha whose
+Solver (ours: alternation, made fast). For a fixed R the energy is a ridge least-squares problem in alpha whose
 normal matrix ``A = lam_fit blockdiag(Gamma G_p Gamma) + lam_reg I + 2 lam_o (L_P (x) I)`` depends only
 on the model and gamma, so :func:`prepare_fit` factors it once: sparse Cholesky (CHOLMOD through
 :mod:`facejax.geometry.sparse`, float64, about 0.5 s for P (N-1) = 7,600 unknowns; the dense factor
@@ -25,17 +25,17 @@ pass over the deltas. The right-hand sides are linear in the 9 entries of C, so 
 frame (plus 13 frame-independent columns solved in :func:`prepare_fit`) gives the alpha-step for *any*
 R: the rounds themselves need no further solves and cost O(P (N-1)), independent of the vertex count.
 
-Rounds. Round 1 is the alternation of R-3 (alpha-step from the Kabsch of the neutral onto the frame,
+Rounds. Round 1 is the plain alternation (alpha-step from the Kabsch of the neutral onto the frame,
 then a Kabsch R-step). Each further round is a Gauss-Newton step on the joint problem (alpha plus a
 rotation / translation update), solved exactly through the Schur complement of the 6 rigid unknowns,
 whose alpha is then followed by the exact Kabsch R for it. Plain alternation converges only linearly
 here, because a global rotation and the jaw / mouth deltas explain similar motion (on SynthFaceDB
 10 alternation rounds leave coefficient errors of 1e-2, two joint rounds 1e-3, three reach the float32
-floor of about 1e-4); ``solver="alternate"`` keeps plain R-3. Both are exactly equivariant: a rigid
+floor of about 1e-4); ``solver="alternate"`` keeps plain alternation. Both are exactly equivariant: a rigid
 motion of the frame changes only the recovered R.
 
-Transfer (§2.4): ``alpha' = s * s_p * kappa_p * alpha * gamma`` evaluated on the target's patch model
-and blended into one mesh with the ring fall-off weights of R-9 (:func:`patch_retarget`).
+Transfer (thesis Sec. 4.2.3): ``alpha' = s * s_p * kappa_p * alpha * gamma`` evaluated on the target's patch model
+and blended into one mesh with the ring fall-off weights (our choice; :func:`patch_retarget`).
 """
 
 from __future__ import annotations
@@ -228,7 +228,7 @@ def evaluate_patches(model: PatchModel, coeffs: Float[Array, "... P M"]) -> Floa
 
 def prepare_fit(model: PatchModel, gamma=None, *, lam_fit: float = 1.0, lam_reg: float = 35.0,
                 lam_o: float = 100.0) -> PatchFitSystem:
-    """Assemble and factor the normal matrix of the alpha-step (R-3) for ``model`` and preference weights
+    """Assemble and factor the normal matrix of the alpha-step for ``model`` and preference weights
     ``gamma`` (None = 1; (N-1,) per shape or (P, N-1) per patch, in [0, 1]) with the energy weights of
     Eq. 4.10, ``A = lam_fit blockdiag(Gamma_p G_p Gamma_p) + lam_reg I + 2 lam_o (L_P (x) I)``.
     Host work (sparse CHOLMOD factorisation in float64, about 1 s for P (N-1) = 7,600); reuse the
@@ -304,7 +304,7 @@ def _fit(model: PatchModel, system: PatchFitSystem, X, rigid_weights, n_alt: int
     Sxx = jnp.einsum("pka,pkb->ab", Xg, Xg)
     Cxb = jnp.einsum("pka,pkb->ab", Xg, bc)
     C = jnp.einsum("pka,pmkb->pmab", Xg, model.deltas)                        # (P, M, 3, 3)
-    # The only sparse solve of the frame: every alpha-step right-hand side (R-3) is
+    # The only sparse solve of the frame: every alpha-step right-hand side is
     # lam_fit gamma (<Q, C> - d . s - e), linear in the 9 entries of C, so A^-1 of those 9 columns
     # (and the precomputed solves for d and e) give the alpha-step for any R as a contraction.
     Ch = _sparse.solve(system.factor, (lam_fit * gam[..., None, None] * C).reshape(P * M, 9)).reshape(P, M, 3, 3)
@@ -355,7 +355,7 @@ def _fit(model: PatchModel, system: PatchFitSystem, X, rigid_weights, n_alt: int
     Q, tp = r_step(alpha)
     if solver == "gauss_newton":
         (alpha, Q, tp), _ = jax.lax.scan(gauss_newton, (alpha, Q, tp), None, length=n_alt - 1)
-    else:       # plain alternation (R-3); finish on an R-step like the other branch
+    else:       # plain alternation; finish on an R-step like the other branch
         (alpha, _, _), _ = jax.lax.scan(alternate, (alpha, Q, tp), None, length=n_alt - 1)
         Q, tp = r_step(alpha)
     t = tp + mx - Q @ system.centre
@@ -372,7 +372,7 @@ def fit_frame(model: PatchModel, system: PatchFitSystem, X_src: Float[Array, "V 
     checked here (see :func:`fit_patch_blendshapes`). ``rigid_weights (V,)``: weights of the initial
     Kabsch of the neutral onto the frame (e.g. a stable-region mask; default all ones). ``n_alt``:
     rounds (the first is an alpha-step and a Kabsch R-step from that initial R; each further round a
-    Gauss-Newton step, or with ``solver="alternate"`` another alpha / R alternation of R-3)."""
+    Gauss-Newton step, or with ``solver="alternate"`` another alpha / R alternation)."""
     return _fit(model, system, X_src, rigid_weights, n_alt, solver)
 
 
@@ -419,11 +419,11 @@ def fit_patch_blendshapes(model: PatchModel, X_src: Float[Array, "V 3"] | Float[
 def transfer_coefficients(alpha: Float[Array, "... P M"], gamma=None, global_strength: float = 1.0,
                           patch_strength: Float[Array, "P"] | None = None, kappa: Float[Array, "P"] | None = None
                           ) -> Float[Array, "... P M"]:
-    """Coefficients to evaluate on the target (§2.4): ``s * s_p * kappa_p * alpha * gamma``.
+    """Coefficients to evaluate on the target (thesis Sec. 4.2.3): ``s * s_p * kappa_p * alpha * gamma``.
 
     ``alpha (..., P, N-1)`` from the fit; ``gamma`` as given to the fit (None = 1); ``global_strength``
     s (finite, e.g. 1.5 exaggerates); ``patch_strength (P,)`` s_p >= 0 (a painted map, e.g. 0 to leave a
-    region neutral); ``kappa (P,)``: calibrated strength map (§2.7), >= 0."""
+    region neutral); ``kappa (P,)``: calibrated strength map (thesis Fig. 4.18), >= 0."""
     alpha = jnp.asarray(alpha)
     if alpha.ndim < 2:
         raise ValueError(f"alpha must be (..., P, N-1), got shape {alpha.shape}")
@@ -440,7 +440,7 @@ def transfer_coefficients(alpha: Float[Array, "... P M"], gamma=None, global_str
 def check_compatible(src: PatchModel, tgt: PatchModel) -> None:
     """Raise ValueError unless source and target patch models can exchange coefficients: the same
     patch count P and shape count N; with the same vertex count (shared topology) also the same
-    cores, since patches must correspond one-to-one by index (spec 05 §2.1)."""
+    cores, since patches must correspond one-to-one by index (thesis Sec. 4.2.3)."""
     if src.deltas.shape[0] != tgt.deltas.shape[0]:
         raise ValueError(f"source and target layouts differ: {src.deltas.shape[0]} vs {tgt.deltas.shape[0]} patches")
     if src.n_shapes != tgt.n_shapes:
@@ -455,9 +455,9 @@ def patch_retarget(src: PatchModel, tgt: PatchModel, X_src: Float[Array, "V_S 3"
                    gamma=None, global_strength: float = 1.0, patch_strength: Float[Array, "P"] | None = None,
                    kappa: Float[Array, "P"] | None = None, stitch: str = "ring", system: PatchFitSystem | None = None,
                    **fit_kwargs) -> tuple[Float[Array, "... V_T 3"], PatchFit]:
-    """Local-only retarget (step 1 of spec 05 §1, without the ALM): fit ``src`` to the frame(s), transfer
+    """Local-only retarget (step 1 of thesis Sec. 4.2.3, without the ALM): fit ``src`` to the frame(s), transfer
     the coefficients with the artist controls (:func:`transfer_coefficients`), evaluate the target
-    patches and blend them (``stitch``: ``"ring"`` fall-off of R-9 or ``"uniform"`` average).
+    patches and blend them (``stitch``: ``"ring"`` fall-off (our choice) or ``"uniform"`` average).
 
     Returns the target frame(s) ``(V_T, 3)`` / ``(B, V_T, 3)`` in the canonical frame (the source's rigid
     motion is not applied) and the source :class:`PatchFit`. ``fit_kwargs`` go to

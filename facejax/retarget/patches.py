@@ -1,4 +1,4 @@
-"""Patch layouts: overlapping surface patches for the local retargeting models (spec 05 §2.1, R-2).
+"""Patch layouts: overlapping surface patches for the local retargeting models (thesis Sec. 4.2.3; our construction).
 
 A layout splits a template mesh into ``P`` disjoint **cores** and grows each core by ``R`` one-ring
 layers (``overlap_rings``) into an overlapping **patch**:
@@ -165,7 +165,7 @@ def _nearest_to_centroid(points: np.ndarray, labels: np.ndarray, n: int) -> np.n
 
 def _repair(labels: np.ndarray, e: np.ndarray, n_labels: int, min_core: int) -> np.ndarray:
     """Merge disconnected core pieces and cores below ``min_core`` vertices into their largest
-    neighbouring core (R-2 step 2). Labels are not renumbered; labels may disappear."""
+    neighbouring core (step 2 of the module docstring). Labels are not renumbered; labels may disappear."""
     labels = labels.copy()
     V = len(labels)
     both_u, both_v = np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]]
@@ -322,12 +322,12 @@ def build_patch_layout(verts: Float[Array, "V 3"], faces: Int[Array, "F 3"], n_p
     return _assemble(core, seeds, e, V, overlap_rings)
 
 
-layout = build_patch_layout   # short name used in the issue; spec 05 §5 calls it build_patch_layout
+layout = build_patch_layout   # short name used in the issue
 
 
 def transfer_patch_layout(layout_src: PatchLayout, uv_src: Float[Array, "Vs 2"], uv_tgt: Float[Array, "Vt 2"],
                           faces_tgt: Int[Array, "F 3"], overlap_rings: int | None = None) -> PatchLayout:
-    """The source layout carried to another topology through UV (spec 05 §5): every target vertex takes
+    """The source layout carried to another topology through UV: every target vertex takes
     the core of the source vertex nearest in UV, disconnected pieces join a neighbouring core, and the
     cores are grown on the target mesh by ``overlap_rings`` (default: the source's R). Patch ``p`` of
     the result corresponds to patch ``p`` of the source. Raises if a core gets no target vertex."""
@@ -362,7 +362,7 @@ def gather(lay: PatchLayout, values: Float[Array, "V ..."]) -> Float[Array, "P K
 
 
 def stitch_weights(lay: PatchLayout, mode: str = "ring") -> Float[Array, "P K"]:
-    """Blending weight of each patch entry (0 on padding). ``"ring"`` (R-9): ``1 - ring / (R + 1)``, a
+    """Blending weight of each patch entry (0 on padding). ``"ring"`` (our choice): ``1 - ring / (R + 1)``, a
     linear fall-off across the overlap so seams stay smooth; ``"uniform"``: 1."""
     mask = jnp.asarray(lay.mask)
     if mode == "uniform":

@@ -1,4 +1,4 @@
-"""The two-step retarget of spec 05 §1, frames in and meshes out.
+"""The two-step retarget of thesis Sec. 4.2.3 (Fig. 4.2), frames in and meshes out.
 
 :func:`prepare` builds everything that depends only on the characters (the patch layout, both patch
 blendshape models, the factored patch-fit system and the target's ALM); :func:`retarget` then maps
@@ -88,7 +88,7 @@ def prepare(source_shapes: Float[Array, "N V 3"], target_shapes: Float[Array, "N
     faces)`` fixed in the canonical frame (None: no ALM, only the local retarget is available; for
     SynthFaceDB use :func:`synthfaces_skull`); ``layout``: a patch layout to reuse (default: built on
     the target neutral with ``n_patches``, ``overlap_rings`` and ``layout_seed``, with seeds sampled
-    in UV space when the shared ``uv (V, 2)`` is given, as R-2 prefers; on a UV grid that also
+    in UV space when the shared ``uv (V, 2)`` is given (our preference); on a UV grid that also
     balances the patches' vertex counts, which the padded per-patch arrays reward); ``gamma``:
     preference weights ((N-1,) or (P, N-1) in [0, 1]); ``lam_*``: Eq. 4.10 weights (thesis 1, 35,
     100); ``alm_weights``: keyword arguments for :func:`facejax.retarget.alm.build_alm` (``lam_d``,
@@ -119,7 +119,7 @@ def retarget(rt: Retargeter, X_src: Float[Array, "V 3"] | Float[Array, "T V 3"],
     """Retarget one source frame (V, 3) or a sequence (T, V, 3) mm; returns target frames of the same
     leading shape in the target's canonical frame (the source's head motion is not applied).
 
-    Controls (spec 05 §2.4): ``global_strength`` s (1.5 exaggerates, 0 gives the target neutral),
+    Controls (thesis Sec. 4.2.3): ``global_strength`` s (1.5 exaggerates, 0 gives the target neutral),
     ``patch_strength`` s_p (P,) (e.g. :func:`facejax.retarget.controls.strength_from_texture`),
     ``kappa`` (P,) (:func:`facejax.retarget.controls.calibrate_strength_map`); gamma is fixed in
     :func:`prepare`. ``use_alm``: fit the ALM (needs a skull) or only blend the target patches;
@@ -167,14 +167,14 @@ def retarget(rt: Retargeter, X_src: Float[Array, "V 3"] | Float[Array, "T V 3"],
 
 
 def retarget_frame(rt: Retargeter, X_src: Float[Array, "V 3"], **kwargs) -> Float[Array, "V 3"]:
-    """:func:`retarget` of one frame (V, 3) (spec 05 §5 name)."""
+    """:func:`retarget` of one frame (V, 3) only."""
     if jnp.ndim(X_src) != 2:
         raise ValueError(f"retarget_frame takes one frame (V, 3), got shape {jnp.shape(X_src)}")
     return retarget(rt, X_src, **kwargs)
 
 
 def retarget_sequence(rt: Retargeter, X_src_seq: Float[Array, "T V 3"], **kwargs) -> Float[Array, "T V 3"]:
-    """:func:`retarget` of a sequence (T, V, 3) (spec 05 §5 name)."""
+    """:func:`retarget` of a sequence (T, V, 3) only."""
     if jnp.ndim(X_src_seq) != 3:
         raise ValueError(f"retarget_sequence takes frames (T, V, 3), got shape {jnp.shape(X_src_seq)}")
     return retarget(rt, X_src_seq, **kwargs)

@@ -76,7 +76,7 @@ def test_fit_recovers_random_weights_and_rigid_float64(face, seed, at_bounds):
     with jax.enable_x64(True):
         # tol: stop on a 1e-10 mm RMS change, not the default 1e-6, to test convergence to the optimum
         r = bs.fit_to_landmarks(target, face["neutral"], face["deltas"], face["idx"], tol=1e-10)
-    np.testing.assert_allclose(r.w, w_true, atol=1e-8)          # spec 01 section 4.4 asks for 1e-3
+    np.testing.assert_allclose(r.w, w_true, atol=1e-8)          # much tighter than 1e-3
     np.testing.assert_allclose(r.R, R0, atol=1e-10)
     np.testing.assert_allclose(r.t, t0, atol=1e-8)
     np.testing.assert_allclose(r.mesh, X @ R0.T + t0, atol=1e-7)

@@ -108,7 +108,7 @@ def test_dart_throw_edge_cases():
 
 
 def test_dart_throw_500k_to_20k():
-    # A wavy 200 x 150 mm sheet with 500k random points, the size of the high-quality model (§2.7).
+    # A wavy 200 x 150 mm sheet with 500k random points, the size of the high-quality model (thesis Sec. 3.3.2).
     rng = np.random.default_rng(0)
     xy = rng.uniform(size=(500_000, 2)) * [200.0, 150.0]
     p = np.c_[xy, 10 * np.sin(xy[:, 0] / 30) * np.cos(xy[:, 1] / 40)]

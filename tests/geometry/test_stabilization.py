@@ -311,7 +311,7 @@ def test_robust_none_without_skull_is_weighted_kabsch():
 
 
 def test_rigid_copies_are_recovered_exactly_in_float64():
-    """Spec 01 §4 item 5: rigidly moved copies of a mesh must coincide after stabilisation."""
+    """Rigidly moved copies of a mesh must coincide after stabilisation."""
     ref = np.asarray(data()["ref"], np.float64)[::7]
     rv, tr = random_motion(9, 4)
     with jax.enable_x64(True):

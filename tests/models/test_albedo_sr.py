@@ -1,4 +1,4 @@
-"""Tests of the albedo super-resolution GAN (facejax.models.albedo_sr, spec 03 sections 2.7 and 3.2)."""
+"""Tests of the albedo super-resolution GAN (facejax.models.albedo_sr, thesis Sec. 3.2.1-3.2.2)."""
 
 import jax
 import jax.numpy as jnp

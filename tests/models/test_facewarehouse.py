@@ -1,4 +1,4 @@
-"""Tests of the FaceWarehouse protocol (facejax.models.facewarehouse, spec 03 section 4.1) on a tiny fake
+"""Tests of the FaceWarehouse protocol (facejax.models.facewarehouse, thesis Sec. 3.2.3) on a tiny fake
 dataset written in the real folder layout."""
 
 import jax
@@ -225,7 +225,7 @@ def test_evaluate_equals_hand_computation(fake, protocol):
     assert got["mean"] == pytest.approx(want.mean(), rel=1e-4)
     assert got["median"] == pytest.approx(np.median(want), rel=1e-4)
     assert got["max"] == pytest.approx(want.max(), rel=1e-4)
-    # facewarehouse_eval (spec 5) is evaluate on the split's test part.
+    # facewarehouse_eval is evaluate on the split's test part.
     direct = fw.evaluate(params, cfg, ds.normaliser, te["verts"])
     np.testing.assert_allclose(fw.facewarehouse_eval(params, cfg, ds.normaliser, data, N_TRAIN)["per_mesh"],
                                direct["per_mesh"], rtol=1e-6)

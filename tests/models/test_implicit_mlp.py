@@ -1,4 +1,4 @@
-"""Tests of the DeepSDF-style Implicit MLP offset auto-decoder (facejax.models.implicit_mlp, spec 04 4.4 item 2)."""
+"""Tests of the DeepSDF-style Implicit MLP offset auto-decoder (facejax.models.implicit_mlp, thesis Table 3.3)."""
 
 import dataclasses
 

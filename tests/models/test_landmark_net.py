@@ -1,4 +1,4 @@
-"""Tests of the 2-D landmark -> SDFM expression-code network (facejax.models.landmark_net, spec 03 2.8, 5)."""
+"""Tests of the 2-D landmark -> SDFM expression-code network (facejax.models.landmark_net, thesis Sec. 3.2.3)."""
 
 import jax
 import jax.numpy as jnp

@@ -1,4 +1,4 @@
-"""Tests of the fixed-topology MLP autoencoder baseline (facejax.models.mlp_autoencoder, spec 04 4.4 item 2)."""
+"""Tests of the fixed-topology MLP autoencoder baseline (facejax.models.mlp_autoencoder, thesis Sec. 3.3.2)."""
 
 import jax
 import jax.numpy as jnp

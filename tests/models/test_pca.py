@@ -1,4 +1,4 @@
-"""Tests of the PCA identity baseline (facejax.models.pca, spec 03 section 4.2) against numpy references."""
+"""Tests of the PCA identity baseline (facejax.models.pca, thesis Fig. 3.4 right) against numpy references."""
 
 import jax
 import numpy as np

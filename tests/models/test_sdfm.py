@@ -1,4 +1,4 @@
-"""Tests of the Semantic Deep Face Model (facejax.models.sdfm, spec 03)."""
+"""Tests of the Semantic Deep Face Model (facejax.models.sdfm, thesis Sec. 3.2)."""
 
 import jax
 import jax.numpy as jnp

@@ -1,4 +1,4 @@
-"""Shape Transformer core (spec 04 §4.6 checks): parameter counts, permutation invariance/equivariance,
+"""Shape Transformer core (our checks): parameter counts, permutation invariance/equivariance,
 exact chunked decoding, padding, style sanity, radius-equivalence, BatchNorm calibration, bad input."""
 
 import jax
@@ -160,7 +160,7 @@ def test_sampler_batches():
 
 @pytest.mark.slow
 def test_overfits_eight_shapes_below_five_hundredths_of_a_mm():
-    """Spec §4.6: overfit 8 synthetic face-sized shapes (coarse smooth deformations) to < 0.05 mm."""
+    """Sanity check: overfit 8 synthetic face-sized shapes (coarse smooth deformations) to < 0.05 mm."""
     rng = np.random.default_rng(0)
     u = rng.uniform(-1, 1, (120, 2))
     canon = np.c_[70 * u, 20 * (1 - u[:, 0] ** 2 - 0.5 * u[:, 1] ** 2)].astype(np.float32)

@@ -1,5 +1,5 @@
 """Tests of UV rasterisation, the SR input and the image metrics (facejax.models.uv_texture), and of the
-ground-truth albedo textures (facejax.data.synthfaces.albedo.albedo_texture), spec 03 2.7 / 3.2."""
+ground-truth albedo textures (facejax.data.synthfaces.albedo.albedo_texture), thesis Sec. 3.2.1-3.2.2."""
 
 import cv2
 import jax

@@ -69,7 +69,7 @@ def test_unbatched_equals_batched():
 
 
 def test_mask_equals_dropping_masked_tokens():
-    # Masking tokens out of the XCA sums == running XCA on the valid subset (spec 04 §4.6).
+    # Masking tokens out of the XCA sums == running XCA on the valid subset (the thesis Fig. 3.19 probe).
     params, x = _setup(seed=1, n=9, heads=4)
     valid = np.array([[1, 1, 0, 1, 0, 1, 1, 1, 0], [0, 1, 1, 1, 1, 1, 1, 1, 1]], bool)
     y = _jit_apply(params, x, heads=4, mask=jnp.asarray(valid))

@@ -47,7 +47,7 @@ def _xca(p, x, heads, valid):
 
 
 def naive_lpi(p, h, valid, bn):
-    """LPI by the formulas of spec 04 §2.4: BN(GELU(h W1 + c1)) W2 + c2 (diagonal W for depthwise)."""
+    """1x1 LPI (thesis Sec. 3.3.1) by its formulas: BN(GELU(h W1 + c1)) W2 + c2 (diagonal W for depthwise)."""
     lin = lambda q, v: v * q["w"] + q["b"] if q["w"].ndim == 1 else v @ q["w"] + q["b"]  # noqa: E731
     y = _gelu(lin(p["fc1"], h))
     if "bn" not in p:

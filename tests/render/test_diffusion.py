@@ -2,7 +2,7 @@
 
 References are independent of the module: analytic Gaussians (moments, kernel, erf step edge),
 sphere eigenfunctions (spherical harmonics decay as exp(-l(l+1) t / R²)), the profile table of
-spec 08 §2.1, and mass-weighted sums computed here from libigl's mass matrix.
+d'Eon et al. 2007, and mass-weighted sums computed here from libigl's mass matrix.
 """
 
 import time

@@ -38,7 +38,7 @@ def _onehot(lay, k, M=N_RIG - 1, scale=1.0):
 
 
 def test_skull_rays_are_exact_and_match_the_generator(data):
-    """T_k(v) = b + d n holds exactly on every shape (R-6); the neutral's thickness along the vertex
+    """T_k(v) = b + d n holds exactly on every shape (by construction); the neutral's thickness along the vertex
     normal agrees with SynthFaceDB's soft-tissue thickness where the ray hit; no anatomy on the jaw."""
     T, rays, top = data["T"][:N_RIG], data["rays"], data["top"]
     v = rays.valid

@@ -1,4 +1,4 @@
-"""Retargeting baselines (facejax.retarget.baselines, spec 05 §2.8) on SynthFaceDB.
+"""Retargeting baselines (facejax.retarget.baselines, thesis Sec. 4.2.4) on SynthFaceDB.
 
 The exact retarget of a source frame with blendweights b is the target identity evaluated with the
 same b, so errors are measured against it. Checks: deformation transfer against a naive
@@ -18,7 +18,7 @@ from facejax.data import synthfaces as sf
 from facejax.geometry import stabilization
 from facejax.retarget import baselines as rb
 
-N_RIG = 20          # spec 05: N <= 20 shapes per character; the rig is the first 20 expressions
+N_RIG = 20          # thesis Sec. 4.2.3: N <= 20 shapes per character; the rig is the first 20 expressions
 IN_RIG = [          # held-out combinations of rig shapes (the rigs hold single expressions only)
     {"smile": 0.6, "jaw_open": 0.5, "brows_up": 0.4},
     {"kiss": 0.7, "eyes_closed_left": 1.0},

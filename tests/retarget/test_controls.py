@@ -1,5 +1,5 @@
-"""Tests for facejax.retarget.controls: the painted strength map (R-4) and the calibrated strength map
-kappa (spec 05 §2.7, R-10) on SynthFaceDB (5k grid, about 40 patches, two identities, a rig of the first
+"""Tests for facejax.retarget.controls: the painted strength map and the calibrated strength map
+kappa (thesis Sec. 4.2.4, Fig. 4.18) on SynthFaceDB (5k grid, about 40 patches, two identities, a rig of the first
 12 expressions; the other 12 are calibration shapes).
 
 References: texture lookups written out by hand (a linear ramp is reproduced exactly by bilinear

@@ -1,4 +1,4 @@
-"""Tests for facejax.retarget.evaluation against hand-computed values (spec 05 §4, §5, R-12)."""
+"""Tests for facejax.retarget.evaluation against hand-computed values (thesis Sec. 4.2.4)."""
 
 import jax
 import jax.numpy as jnp

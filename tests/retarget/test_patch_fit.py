@@ -59,7 +59,7 @@ def test_model_arrays(data):
 
 def test_training_shapes_recovered_exactly_without_regulariser(data, exact_system):
     """lam_reg = 0: a training shape is fitted exactly by one-hot coefficients (E = 0), even under a
-    rigid motion, and transfers to the target's corresponding shape (spec 05 §5)."""
+    rigid motion, and transfers to the target's corresponding shape (Eq. 4.10 at lam_reg = 0)."""
     src, tgt, S, T = data["src"], data["tgt"], data["S"], data["T"]
     ks = [1, 2, 5, 10, 12]
     Q, t = _rigid_motion(0)
@@ -142,7 +142,7 @@ def test_fit_is_a_stationary_point_of_eq_4_10(data):
         assert float(jnp.linalg.norm(gw)) < 1e-3 * float(jnp.linalg.norm(gw_ref))
         assert float(jnp.linalg.norm(gt)) < 1e-3 * float(jnp.linalg.norm(gt_ref))
 
-    # plain alternation (R-3) converges to the same minimum, only more slowly
+    # plain alternation converges to the same minimum, only more slowly
     alt = pf.fit_patch_blendshapes(src, X, system=system, solver="alternate", n_alt=80)
     np.testing.assert_allclose(np.asarray(alt.alpha), np.asarray(fit.alpha), atol=2e-3)
     assert abs(float(alt.energy) - float(fit.energy)) < 1e-3 * float(fit.energy)

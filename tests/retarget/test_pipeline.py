@@ -34,7 +34,7 @@ def _rigid(seed):
 
 
 def test_model_shapes_reproduced_exactly_without_regularisers(data):
-    """lam_reg = 0 (spec 05 §5; one-hot coefficients also zero the overlap term): source model shape k, under a rigid motion, comes out as the
+    """lam_reg = 0 (exact case; one-hot coefficients also zero the overlap term): source model shape k, under a rigid motion, comes out as the
     target's model shape k after the whole two-step retarget."""
     S, T = data["S"], data["T"]
     Q, t = _rigid(0)

@@ -2,7 +2,7 @@
 
 Two layouts: ``"ibug68"`` (the 300-W order, 0-based) and ``"studio89"`` (an 89-point studio layout in the
 spirit of the thesis's in-house set). Each has region groups (subject's right eye = image left, subject's
-left eye, nose, mouth): 51 of the 68 and 78 of the 89 points fall in them (spec 02, Sec. 2.4).
+left eye, nose, mouth): 51 of the 68 and 78 of the 89 points fall in them (thesis Sec. 2.3.3, Fig. 2.11).
 """
 
 from __future__ import annotations
