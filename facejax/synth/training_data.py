@@ -234,7 +234,8 @@ _TEXTURE_CHUNK = 1 << 18     # texels per albedo call: bounds the temporaries
 def sr_data(key, n_identities: int, res_high: int, factor: int, uv: Float[np.ndarray, "V 2"],
             faces: np.ndarray, b: Float[Array, "nb"] | None = None, *, face_model: FaceModel = SYNTHFACES
             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Albedo super-resolution training pairs from a face model (spec 03 3.2 [R]: inputs built from the ground truth).
+    """Albedo super-resolution training pairs from a face model (our choice: inputs built from the
+    ground truth).
 
     For each of ``n_identities`` identities drawn with ``key``: the per-vertex albedo at the mesh's
     vertex ``uv`` (V, 2) (point samples of the continuous ground truth), rasterised over ``faces``
