@@ -45,7 +45,7 @@ from facejax.models import shape_transformer as st
 DATASETS = ("coma", "dfaust", "mano")
 WIDTH = {"coma": 64, "dfaust": 128, "mano": 64}     # C = D (thesis Sec. 3.3.2)
 BATCH = {"coma": 16, "dfaust": 8, "mano": 16}       # our choice
-EPOCHS = {"coma": 300, "dfaust": 170, "mano": 300}  # DFAUST [T]; COMA, MANO [R]
+EPOCHS = {"coma": 300, "dfaust": 170, "mano": 300}  # DFAUST: the thesis; COMA, MANO: our choice
 
 # The thesis's numbers (Sec. 3.3.2). THESIS of experiments.shape_transformer carries the means; Table 3.1's
 # std and median and Table 3.2's model size are added here.

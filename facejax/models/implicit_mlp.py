@@ -53,7 +53,7 @@ class Config:
     width / depth: hidden FC layers (512 x 8 [R, DeepSDF]); skip: 0-based index of the layer whose input
     gets ``concat(z, xyz)`` re-injected (4 [R, DeepSDF]; None = no skip); weight_norm: reparameterise
     hidden layers as g v / ||v|| (True [R, DeepSDF]); dropout: drop probability after every hidden ReLU,
-    only when a key is given (0.0 for offsets [R]; DeepSDF used 0.2); code_reg: weight of ||z||^2 per shape
+    only when a key is given (0.0 for offsets (our choice); DeepSDF used 0.2); code_reg: weight of ||z||^2 per shape
     (1e-4 [R, DeepSDF])."""
     code: int = 64
     width: int = 512
@@ -96,7 +96,7 @@ class Config:
 # ------------------------------------------------------------------------------------------------- init
 
 def init(key, cfg: Config, n_shapes: int) -> dict:
-    """``{"net": ..., "codes": (n_shapes, D)}``. Hidden layers: He-uniform weights [R] (keeps the ReLU
+    """``{"net": ..., "codes": (n_shapes, D)}``. Hidden layers: He-uniform weights (our choice) (keeps the ReLU
     stack's activations at unit scale; DeepSDF took PyTorch's default), zero biases, ``g = ||v||``;
     output layer: Glorot-uniform, zero bias; codes ~ N(0, CODE_INIT_STD^2)."""
     if int(n_shapes) <= 0:

@@ -3,7 +3,7 @@ those of thesis Table 3.3).
 
 Unlike the Shape Transformer it is bound to one mesh topology: a shape is the flat vector of its ``V``
 per-vertex offsets (shape minus canonical, 3V numbers), the encoder is an MLP ``3V -> hidden... -> D``
-and the decoder its mirror ``D -> ...reversed(hidden) -> 3V``. GELU between layers [R] (the activation
+and the decoder its mirror ``D -> ...reversed(hidden) -> 3V``. GELU between layers (our choice) (the activation
 our Shape Transformer uses in every point MLP); the code and the output layers are linear.
 
 Data convention. Offsets are in *normalised units*: the caller divides millimetre offsets by the scalar
@@ -39,8 +39,8 @@ __all__ = ["Config", "init", "encode", "decode", "apply", "loss", "make_loss_fn"
 class Config:
     """n_verts: vertices V of the (fixed) topology; code: code size D (64, as the Shape Transformer on
     COMA/SDFM, thesis Sec. 3.3.2); hidden: encoder widths from the input side, mirrored by the decoder
-    ((512, 256) [R]; ``()`` makes both maps single linear layers); activation: name for
-    :func:`facejax.nn.activations.get` ("gelu" [R]; "identity" gives a linear autoencoder)."""
+    ((512, 256) (our choice); ``()`` makes both maps single linear layers); activation: name for
+    :func:`facejax.nn.activations.get` ("gelu" (our choice); "identity" gives a linear autoencoder)."""
     n_verts: int
     code: int = 64
     hidden: tuple[int, ...] = (512, 256)

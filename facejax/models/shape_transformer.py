@@ -46,7 +46,7 @@ __all__ = ["Config", "Normaliser", "init", "n_params", "prepare_dataset", "norma
 DECODE_MODES = ("exact", "independent")
 _BLOCK_INIT = "trunc_normal"   # XCiT: linear layers in the blocks ~ trunc-normal, std 0.02 (XCiT's init)
 _MLP_INIT = "glorot_uniform"   # point / style / output MLPs: four 0.02-std layers in a row would start with
-                               # a vanishing signal (no norm layer between them) [R]
+                               # a vanishing signal (no norm layer between them) (our choice)
 
 
 @dataclass(frozen=True)
