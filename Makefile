@@ -24,7 +24,7 @@ demo: $(STAMP)
 # Two worker processes (pytest-xdist), one test file each at a time: most of the suite is
 # single-threaded XLA compilation, so the two cores halve the wall time that one process takes.
 test: $(STAMP)
-	$(PY) -m pytest -q -n 2 --dist loadfile
+	$(PY) -m pytest -q -n 2 --dist loadfile --durations=15
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -q -n 2 --dist loadfile -m slow

@@ -1,6 +1,6 @@
 """facejax: a JAX functional library for controllable face-capture training data.
 
-Models are pairs of pure functions ``init(key, ...) -> params`` and ``apply(params, x, ...)``
+Models are pure functions ``init(key, cfg, ...) -> params`` and ``apply(params, cfg, x, ...)``
 whose params are nested dicts of arrays. See README.md for the layout.
 """
 
