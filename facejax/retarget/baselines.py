@@ -21,8 +21,8 @@ independent, so sequences are vmapped through one jitted computation).
 
 Rigid motion. The global fit solves its rigid transform ``R`` jointly (it is part of its energy). The
 other two remove the frame's rigid motion first with one weighted Kabsch fit of ``S_0`` onto the frame
-(``rigid_weights``, e.g. :func:`facejax.geometry.stabilization.stable_weights`: skin that expressions
-barely move; default every vertex with weight 1). With ``rigid=True`` all three are therefore exactly
+(``rigid_weights``, e.g. a face model's ``stable_weights`` such as
+:func:`facejax.data.synthfaces.layout.stable_weights`: skin that expressions barely move; default every vertex with weight 1). With ``rigid=True`` all three are therefore exactly
 invariant to a rigid motion of the input frame; ``rigid=False`` takes the frame as already canonical.
 Measured on SynthFaceDB (5k, frames without head motion): an all-vertex fit of jaw_open rotates the
 frame by 2.5 degrees (up to 9.4 mm of spurious motion); brows_up slides the forehead, so even the

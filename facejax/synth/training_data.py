@@ -26,7 +26,7 @@ from facejax.models import sdfm, uv_texture
 from facejax.models.landmark_net import N_LANDMARKS, LandmarkData, normalize_landmarks
 from facejax.render import camera as cam_mod
 
-__all__ = ["sdfm_dataset", "landmark_data", "frontal_landmarks", "sr_data", "random_blendweights",
+__all__ = ["sdfm_dataset", "landmark_data", "frontal_landmarks", "landmarks_fn", "sr_data", "random_blendweights",
            "sample_identities", "surfaces", "FRONTAL_DISTANCE_MM"]
 
 FRONTAL_DISTANCE_MM = 700.0   # the landmark sets' frontal camera distance to the face centre (camera's default)
