@@ -9,7 +9,6 @@ or on a hole / scan boundary). Units are millimetres.
 
 from __future__ import annotations
 
-import weakref
 from typing import NamedTuple
 
 import numpy as np
@@ -21,7 +20,8 @@ from facejax.geometry import mesh as _mesh
 from facejax.geometry import rigid as _rigid
 from facejax.geometry import sparse as _sparse
 
-__all__ = ["Target", "Matches", "make_target", "match", "reweight", "match_cloud", "rigid_icp", "nonrigid_step"]
+__all__ = ["Target", "Matches", "Gram", "make_target", "make_gram", "match", "reweight", "match_cloud", "rigid_icp",
+           "nonrigid_step"]
 
 
 class Target(NamedTuple):
@@ -170,19 +170,31 @@ def rigid_icp(points, target: Target, *, normals=None, valid=None, iterations: i
 POINT_TO_PLANE_SOLVES = (False, True, "projected")
 
 
-_DIAGONAL_POSITIONS: dict = {}
+class Gram(NamedTuple):
+    """``L^T L`` of a Laplacian ``L`` (V, V) for repeated :func:`nonrigid_step` calls: the CSR
+    ``matrix`` (V, V) and ``diagonal`` (V,) int, the positions of its diagonal entries in
+    ``matrix.data`` (None when it does not store its whole diagonal). Build it with :func:`make_gram`."""
+    matrix: sp.csr_matrix
+    diagonal: np.ndarray | None
 
 
-def _gram_plus_diagonal(G: sp.csr_matrix, w: float, d: np.ndarray) -> sp.csr_matrix:
-    """``w G + diag(d)`` for a CSR ``G`` (V, V) that stores its whole diagonal (a Laplacian's Gram
-    matrix does): one pass over G's values instead of a sparse sum, which runs every ICP step."""
-    ref, on_diag = _DIAGONAL_POSITIONS.get(id(G.indices), (None, None))
-    if ref is None or ref() is not G.indices:   # keyed on the index array, which copies of G share
-        rows = np.repeat(np.arange(G.shape[0]), np.diff(G.indptr))
-        on_diag = np.flatnonzero(G.indices == rows)
-        _DIAGONAL_POSITIONS.clear()             # one sparsity pattern at a time is all ICP needs
-        _DIAGONAL_POSITIONS[id(G.indices)] = (weakref.ref(G.indices), on_diag)
-    if len(on_diag) != G.shape[0]:
+def make_gram(laplacian: sp.spmatrix) -> Gram:
+    """The :class:`Gram` of ``laplacian`` (V, V): build it once per Laplacian (its sparsity pattern
+    fixes ``diagonal``) and pass it to every :func:`nonrigid_step` as ``laplacian_gram``."""
+    L = sp.csr_matrix(laplacian)
+    if L.ndim != 2 or L.shape[0] != L.shape[1]:
+        raise ValueError(f"laplacian must be square (V, V), got {L.shape}")
+    G = (L.T @ L).tocsr()
+    rows = np.repeat(np.arange(G.shape[0]), np.diff(G.indptr))
+    on_diag = np.flatnonzero(G.indices == rows)
+    return Gram(G, on_diag if len(on_diag) == G.shape[0] else None)
+
+
+def _gram_plus_diagonal(gram: Gram, w: float, d: np.ndarray) -> sp.csr_matrix:
+    """``w G + diag(d)`` for ``G = gram.matrix``: where G stores its whole diagonal (a Laplacian's Gram
+    matrix does) one pass over G's values instead of a sparse sum, which runs every ICP step."""
+    G, on_diag = gram
+    if on_diag is None:
         return (w * G + sp.diags(d)).tocsr()
     out = sp.csr_matrix((w * G.data, G.indices, G.indptr), shape=G.shape)
     out.data[on_diag] += d[G.indices[on_diag]]
@@ -192,7 +204,7 @@ def _gram_plus_diagonal(G: sp.csr_matrix, w: float, d: np.ndarray) -> sp.csr_mat
 def nonrigid_step(X, matches: Matches, laplacian: sp.spmatrix, reference, *, w_icp: float = 1.0,
                   w_laplacian: float = 1.0, point_to_plane: bool | str = False, landmarks=None,
                   landmark_targets=None, w_landmarks: float = 10.0, shape_mask=None, shape_targets=None,
-                  w_shape: float = 0.0, laplacian_gram: sp.spmatrix | None = None,
+                  w_shape: float = 0.0, laplacian_gram: Gram | None = None,
                   solver: _sparse.WarmSolver | None = None,
                   preconditioner_weights: tuple[float, float] | None = None) -> np.ndarray:
     """One linear solve of the non-rigid ICP energy (spec 01, Sec. 2.6) for template positions
@@ -209,8 +221,9 @@ def nonrigid_step(X, matches: Matches, laplacian: sp.spmatrix, reference, *, w_i
     the tangential gap to the exact solution by about ``c / (c + regulariser)`` each, so where the
     regulariser is weak they are stiffer tangentially than exact point-to-plane. In the 10k-vertex
     registration benchmark both give the same mean error to 1e-3 mm (``benchmarks/registration.py``).
-    laplacian_gram: ``L^T L`` if already computed; solver: a :class:`facejax.geometry.sparse.WarmSolver`
-    reused across steps (V x V forms) instead of a fresh factorisation per step;
+    laplacian_gram: :func:`make_gram` of ``laplacian``, built once and passed to every step (default:
+    built here); solver: a :class:`facejax.geometry.sparse.WarmSolver` reused across steps (V x V
+    forms) instead of a fresh factorisation per step;
     preconditioner_weights: ``(w_laplacian, w_shape)`` at which that solver builds the matrix it
     factorises when it needs a new factor (default this step's weights), e.g. the middle of the
     coming steps' weights, so one factor preconditions them all well.
@@ -223,9 +236,12 @@ def nonrigid_step(X, matches: Matches, laplacian: sp.spmatrix, reference, *, w_i
         raise ValueError(f"matches and laplacian must be for {V} vertices, got {c.shape} and {L.shape}")
     if point_to_plane not in POINT_TO_PLANE_SOLVES:
         raise ValueError(f"point_to_plane must be one of {POINT_TO_PLANE_SOLVES}, got {point_to_plane!r}")
-    # kept as the same object when already CSR, so its cached diagonal positions are found again
-    LtL = (L.T @ L).tocsr() if laplacian_gram is None else (
-        laplacian_gram if sp.isspmatrix_csr(laplacian_gram) else sp.csr_matrix(laplacian_gram))
+    gram = make_gram(L) if laplacian_gram is None else laplacian_gram
+    if not isinstance(gram, Gram):
+        raise ValueError(f"laplacian_gram must be make_gram(laplacian), got {type(gram).__name__}")
+    if gram.matrix.shape != (V, V):
+        raise ValueError(f"laplacian_gram must be for {V} vertices, got {gram.matrix.shape}")
+    LtL = gram.matrix
     rhs = w_laplacian * (LtL @ np.asarray(reference, np.float64))
     diag = np.zeros(V)
     if landmarks is not None:
@@ -255,9 +271,9 @@ def nonrigid_step(X, matches: Matches, laplacian: sp.spmatrix, reference, *, w_i
     if point_to_plane == "projected":
         n = matches.normals
         q = X + n * np.sum((q - X) * n, axis=1, keepdims=True)
-    A = _gram_plus_diagonal(LtL, w_laplacian, diag + w_icp * c)
+    A = _gram_plus_diagonal(gram, w_laplacian, diag + w_icp * c)
     rhs += (w_icp * c)[:, None] * q
     if solver is not None:
         wl, ws = (w_laplacian, w_shape) if preconditioner_weights is None else preconditioner_weights
-        return solver(A, rhs, X, preconditioner=lambda: _gram_plus_diagonal(LtL, wl, diag_fixed + ws * sm + w_icp * c))
+        return solver(A, rhs, X, preconditioner=lambda: _gram_plus_diagonal(gram, wl, diag_fixed + ws * sm + w_icp * c))
     return _sparse.solve_host(_sparse.factorize(A, check=False), rhs)

@@ -17,8 +17,8 @@ then the dense stages), ``register_subject`` registers all expressions of a subj
 from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
-from typing import NamedTuple
+from dataclasses import asdict, dataclass, field
+from typing import Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -33,8 +33,8 @@ from facejax.geometry import mesh as _mesh
 from facejax.geometry import rigid as _rigid
 from facejax.geometry import sparse as _sparse
 
-__all__ = ["Stage", "Schedule", "DEFAULT_SCHEDULE", "Registration", "register", "register_neutral",
-           "register_subject"]
+__all__ = ["Stage", "Schedule", "DEFAULT_SCHEDULE", "Energies", "StageReport", "Registration", "register",
+           "register_neutral", "register_subject"]
 
 
 @dataclass(frozen=True)
@@ -80,13 +80,71 @@ DEFAULT_SCHEDULE = Schedule()
 _vertex_normals = jax.jit(_mesh.vertex_normals)     # compiled once per mesh size, then ~1 ms a call
 
 
+@dataclass(frozen=True)
+class Energies:
+    """Unweighted energy terms of a stage's result ``X`` (V, 3), each a sum of squares in mm^2.
+
+    landmarks: ``sum_l ||X[landmark_index[l]] - landmarks[l]||^2``;
+    laplacian: ``||L X - L X_ref||^2``, ``X_ref`` the mesh the stage's last solve started from
+    (stage 1: its own result, so 0);
+    icp: ICP stages only, ``sum_i c_i ||p_i - x_i||^2`` with the last step's weights ``c_i`` and
+    matches ``p_i`` (point-to-plane stages: ``c_i (n_i . (p_i - x_i))^2``), else None;
+    shape: ICP stages only, ``||X - X_2||^2`` over the vertices outside ``template_valid`` (``X_2``
+    the stage-2 mesh they are held to), else None."""
+    landmarks: float
+    laplacian: float
+    icp: float | None = None
+    shape: float | None = None
+
+
+StageKind = Literal["landmark_fit", "laplacian", "point_to_point", "point_to_plane"]
+
+
+@dataclass(frozen=True)
+class StageReport:
+    """Diagnostics of one registration stage (an entry of ``Registration.stages``). Distances run from
+    the stage's mesh to the scan, over the vertices in ``template_valid`` whose closest scan point lies
+    on a valid scan triangle (no distance or normal limit).
+
+    index: stage number, 1-based, in the order the stages ran;
+    kind: ``"landmark_fit"`` (stage 1), ``"laplacian"`` (stage 2), ``"point_to_point"`` or
+    ``"point_to_plane"`` (an ICP stage);
+    name: a human-readable description, e.g. ``"point-to-point ICP"``;
+    solves: linear solves the stage made (0 for a closed-form fit);
+    mean_mm, p95_mm: mean and 95th-percentile distance to the scan, mm (NaN when ``matched`` is 0);
+    matched: how many vertices those distances are taken over;
+    energy: the stage's :class:`Energies` (mm^2); None for ``register_neutral``'s stages 1 and 2;
+    valid_correspondences: ICP stages, correspondences with nonzero weight at the stage's last step;
+    factorizations: ICP stages with ``Schedule.warm_solver``, sparse factorisations the stage made;
+    cg_iterations: same stages, the CG steps of each of its ``solves`` solves (-1: a direct solve);
+    weights: ``register``'s stage 1 with a basis, the fitted blendshape weights (B,), unitless;
+    scale: ``register_neutral``'s stage 1, the similarity's scale factor, unitless.
+    Fields that do not apply to a stage are None."""
+    index: int
+    kind: StageKind
+    name: str
+    solves: int
+    mean_mm: float
+    p95_mm: float
+    matched: int
+    energy: Energies | None = None
+    valid_correspondences: int | None = None
+    factorizations: int | None = None
+    cg_iterations: tuple[int, ...] | None = None
+    weights: tuple[float, ...] | None = None
+    scale: float | None = None
+
+    def to_dict(self) -> dict:
+        """All fields as plain JSON-ready values (nested dicts, tuples as sequences, None kept)."""
+        return asdict(self)
+
+
 class Registration(NamedTuple):
-    """``verts`` (V, 3) the registered template; ``stages`` one dict of diagnostics per stage (name,
-    solves, energy terms, mean and 95th-percentile distance to the scan, valid correspondences);
-    ``stage_verts`` the mesh after each stage."""
+    """``verts`` (V, 3) the registered template; ``stages`` one :class:`StageReport` per stage, in
+    order; ``stage_verts`` the mesh (V, 3) after each stage."""
     verts: np.ndarray
-    stages: list
-    stage_verts: list
+    stages: list[StageReport]
+    stage_verts: list[np.ndarray]
 
 
 def _unrestricted_matches(X, target, template_valid):
@@ -103,7 +161,7 @@ def _distance_report(X, target, template_valid, matches=None):
 
 
 def _energies(X, L, reference, landmark_index, landmarks, matches=None, point_to_plane=False,
-              shape_mask=None, shape_targets=None):
+              shape_mask=None, shape_targets=None) -> Energies:
     e = {"landmarks": float(np.sum((X[landmark_index] - landmarks) ** 2)),
          "laplacian": float(np.sum((L @ X - L @ reference) ** 2))}
     if matches is not None:
@@ -112,7 +170,7 @@ def _energies(X, L, reference, landmark_index, landmarks, matches=None, point_to
                                                    else np.sum(r * r, 1))))
     if shape_mask is not None:
         e["shape"] = float(np.sum((X[shape_mask] - shape_targets[shape_mask]) ** 2))
-    return e
+    return Energies(**e)
 
 
 def _check_inputs(template, faces, landmarks, landmark_index, basis):
@@ -160,7 +218,7 @@ def _dense_stages(X, faces, L, target, lm, idx, template_valid, schedule, stages
     for each stage's first step instead of searching again (as the end-of-stage report is)."""
     shape_mask = ~template_valid
     start = X.copy()
-    LtL = (L.T @ L).tocsr()
+    gram = _icp.make_gram(L)            # built once: every step reuses its matrix and diagonal positions
     solver = _sparse.WarmSolver() if schedule.warm_solver else None
     plan = iter(_factor_plan(schedule))
     for s_i, stage in enumerate(schedule.icp):
@@ -182,14 +240,16 @@ def _dense_stages(X, faces, L, target, lm, idx, template_valid, schedule, stages
                                    point_to_plane=stage.point_to_plane and schedule.point_to_plane_solve,
                                    landmarks=idx, landmark_targets=lm, w_landmarks=stage.w_landmarks,
                                    shape_mask=shape_mask, shape_targets=start, w_shape=p["w_shape"],
-                                   laplacian_gram=LtL, solver=solver, preconditioner_weights=pre_weights)
-        stages.append({"name": f"{3 + s_i}: {'point-to-plane' if stage.point_to_plane else 'point-to-point'} ICP",
-                       "solves": stage.steps, "valid_correspondences": int((matches.weights > 0).sum()),
-                       **({"factorizations": solver.factorizations - n_fac,
-                           "cg_iterations": solver.iterations[n_it:]} if solver else {}),
-                       "energy": _energies(X, L, X_prev, idx, lm, matches, stage.point_to_plane, shape_mask, start),
-                       **_distance_report(X, target, template_valid,
-                                          unrestricted := _unrestricted_matches(X, target, template_valid))})
+                                   laplacian_gram=gram, solver=solver, preconditioner_weights=pre_weights)
+        kind = "point_to_plane" if stage.point_to_plane else "point_to_point"
+        stages.append(StageReport(3 + s_i, kind, f"{kind.replace('_', '-')} ICP",
+                                  solves=stage.steps, valid_correspondences=int((matches.weights > 0).sum()),
+                                  **({"factorizations": solver.factorizations - n_fac,
+                                      "cg_iterations": tuple(solver.iterations[n_it:])} if solver else {}),
+                                  energy=_energies(X, L, X_prev, idx, lm, matches, stage.point_to_plane,
+                                                   shape_mask, start),
+                                  **_distance_report(X, target, template_valid,
+                                                     unrestricted := _unrestricted_matches(X, target, template_valid))))
         stage_verts.append(X.copy())
     return X
 
@@ -231,14 +291,16 @@ def register(template, faces, scan_verts, scan_faces, landmarks, landmark_index,
         X1, w = _stage1(X0, lm, idx, basis)
         d = stage2.result()
     stages, stage_verts = [], []
-    stages.append({"name": "1: linear model + rigid", "solves": 1, "weights": None if w is None else w.tolist(),
-                   "energy": _energies(X1, L, X1, idx, lm), **_distance_report(X1, target, tv)})
+    stages.append(StageReport(1, "landmark_fit", "linear model + rigid", solves=1,
+                              weights=None if w is None else tuple(w.tolist()),
+                              energy=_energies(X1, L, X1, idx, lm), **_distance_report(X1, target, tv)))
     stage_verts.append(X1)
     # Stage 2: landmarks + strong Laplacian around the stage-1 shape.
     X2 = _lap.apply_host(d, X1, handle_targets=lm)
-    stages.append({"name": "2: landmarks + strong Laplacian", "solves": 1,
-                   "energy": _energies(X2, L, X1, idx, lm),
-                   **_distance_report(X2, target, tv, unrestricted := _unrestricted_matches(X2, target, tv))})
+    stages.append(StageReport(2, "laplacian", "landmarks + strong Laplacian", solves=1,
+                              energy=_energies(X2, L, X1, idx, lm),
+                              **_distance_report(X2, target, tv,
+                                                 unrestricted := _unrestricted_matches(X2, target, tv))))
     stage_verts.append(X2)
     X = _dense_stages(X2, faces, L, target, lm, idx, tv, schedule, stages, stage_verts, progress, unrestricted)
     return Registration(X, stages, stage_verts)
@@ -270,9 +332,10 @@ def register_neutral(template, faces, scan_verts, scan_faces, landmarks, landmar
     d = _lap.prepare(X1, faces, handles=idx, handle_weight=100.0, contours=sel, contour_weight=100.0,
                      laplacian_weight=1.0, laplacian=L, factor_method="superlu")
     X2 = _lap.apply_host(d, X1, handle_targets=lm, contour_targets=None if sel is None else np.concatenate(pts))
-    stages = [{"name": "1: similarity on landmarks", "solves": 0, "scale": float(s), **_distance_report(X1, target, tv)},
-              {"name": "2: landmarks + contours + Laplacian", "solves": 1,
-               **_distance_report(X2, target, tv, unrestricted := _unrestricted_matches(X2, target, tv))}]
+    stages = [StageReport(1, "landmark_fit", "similarity on landmarks", solves=0, scale=float(s),
+                          **_distance_report(X1, target, tv)),
+              StageReport(2, "laplacian", "landmarks + contours + Laplacian", solves=1,
+                          **_distance_report(X2, target, tv, unrestricted := _unrestricted_matches(X2, target, tv)))]
     stage_verts = [X1, X2]
     X = _dense_stages(X2, faces, L, target, lm, idx, tv, schedule, stages, stage_verts, progress, unrestricted)
     return Registration(X, stages, stage_verts)

@@ -104,6 +104,12 @@ def test_bad_inputs_raise():
     L = lp.row_normalized_laplacian(SRC, TEMPLATE.faces)
     with pytest.raises(ValueError, match="landmark indices"):
         icp.nonrigid_step(SRC, m, L, SRC, landmarks=[len(SRC)], landmark_targets=np.zeros((1, 3)))
+    with pytest.raises(ValueError, match="make_gram"):                  # a bare L^T L is not a Gram
+        icp.nonrigid_step(SRC, m, L, SRC, laplacian_gram=(L.T @ L).tocsr())
+    with pytest.raises(ValueError, match=f"for {len(SRC)} vertices"):
+        icp.nonrigid_step(SRC, m, L, SRC, laplacian_gram=icp.make_gram(L[:10, :10]))
+    with pytest.raises(ValueError, match="square"):
+        icp.make_gram(L[:10])
 
 
 def test_projected_point_to_plane_iterates_to_the_exact_point_to_plane_solution():
@@ -147,12 +153,41 @@ def test_reweight_gives_the_weights_of_a_fresh_search():
 
 def test_gram_plus_diagonal_matches_the_sparse_sum():
     L = lp.row_normalized_laplacian(SRC, TEMPLATE.faces)
+    gram = icp.make_gram(L)
     G = (L.T @ L).tocsr()
+    assert (gram.matrix != G).nnz == 0
+    np.testing.assert_array_equal(gram.matrix.indices[gram.diagonal], np.arange(len(SRC)))     # one per row
+    np.testing.assert_array_equal(np.repeat(np.arange(len(SRC)), np.diff(gram.matrix.indptr))[gram.diagonal],
+                                  np.arange(len(SRC)))
     d = np.random.default_rng(0).uniform(0.0, 2.0, G.shape[0])
     ref = (3.5 * G + sp.diags(d)).toarray()
-    np.testing.assert_allclose(icp._gram_plus_diagonal(G, 3.5, d).toarray(), ref, rtol=1e-13, atol=1e-12)
-    np.testing.assert_allclose(icp._gram_plus_diagonal(G, 3.5, 2 * d).toarray(), (3.5 * G + sp.diags(2 * d)).toarray(),
-                               rtol=1e-13, atol=1e-12)             # the cached diagonal positions are reused
-    H = sp.csr_matrix(np.array([[0.0, 1.0], [1.0, 2.0]]))      # (0, 0) not stored: the general sum
-    H.eliminate_zeros()
-    np.testing.assert_allclose(icp._gram_plus_diagonal(H, 2.0, np.array([1.0, 1.0])).toarray(), [[1.0, 2.0], [2.0, 5.0]])
+    np.testing.assert_allclose(icp._gram_plus_diagonal(gram, 3.5, d).toarray(), ref, rtol=1e-13, atol=1e-12)
+    np.testing.assert_allclose(icp._gram_plus_diagonal(gram, 3.5, 2 * d).toarray(),
+                               (3.5 * G + sp.diags(2 * d)).toarray(), rtol=1e-13, atol=1e-12)   # the Gram is reused
+    # an empty Laplacian column leaves L^T L's (0, 0) unstored: the general sum
+    H = icp.make_gram(sp.csr_matrix(np.array([[0.0, 1.0], [0.0, 1.0]])))
+    assert H.diagonal is None
+    np.testing.assert_allclose(icp._gram_plus_diagonal(H, 2.0, np.array([1.0, 1.0])).toarray(),
+                               [[1.0, 0.0], [0.0, 5.0]])
+
+
+def test_gram_state_is_explicit():
+    """No module-level cache: steps alternating between two Laplacians of different sparsity patterns
+    (each with its Gram built once) give bit for bit what a fresh step builds for itself."""
+    assert not [k for k, v in vars(icp).items() if not k.startswith("__") and isinstance(v, (dict, list, set))]
+    L = lp.row_normalized_laplacian(SRC, TEMPLATE.faces)
+    V = len(SRC)
+    extra = sp.csr_matrix(([0.2, 0.2], ([0, V - 1], [V - 1, 0])), shape=(V, V))   # couples two far vertices
+    L2 = (L + extra).tocsr()
+    grams = [icp.make_gram(L), icp.make_gram(L2)]
+    assert grams[0].matrix.nnz != grams[1].matrix.nnz
+    m = icp.match(SRC + 0.3, TARGET, normals=np.asarray(vertex_normals(SRC, TEMPLATE.faces)))
+    kw = dict(w_laplacian=2.0, landmarks=np.arange(0, V, 25), landmark_targets=SRC[::25])
+    for lap, gram in [(L, grams[0]), (L2, grams[1])] * 2:
+        for plane in (False, "projected"):
+            fresh = icp.nonrigid_step(SRC, m, lap, SRC, point_to_plane=plane, **kw)
+            held = icp.nonrigid_step(SRC, m, lap, SRC, point_to_plane=plane, laplacian_gram=gram, **kw)
+            np.testing.assert_array_equal(held, fresh)
+    a = icp.nonrigid_step(SRC, m, L, SRC, laplacian_gram=grams[0], **kw)
+    b = icp.nonrigid_step(SRC, m, L2, SRC, laplacian_gram=grams[1], **kw)
+    assert np.abs(a - b).max() > 1e-6                   # the two patterns really are different problems
