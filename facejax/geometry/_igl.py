@@ -14,8 +14,8 @@ import numpy as np
 import scipy.sparse as sp
 from jaxtyping import Float, Int
 
-__all__ = ["cotmatrix", "massmatrix", "boundary_loops", "SurfaceIndex", "closest_points", "subdivide",
-           "decimate", "qslim"]
+__all__ = ["cotmatrix", "massmatrix", "boundary_loops", "SurfaceIndex", "closest_points", "first_ray_hits",
+           "subdivide", "decimate", "qslim"]
 
 _MASS_TYPES = {
     "voronoi": igl.MASSMATRIX_TYPE_VORONOI,
@@ -82,6 +82,18 @@ def closest_points(index: SurfaceIndex, points: Float[np.ndarray, "K 3"]
     bary = np.clip(bary, 0.0, None)
     bary = bary / bary.sum(axis=1, keepdims=True)
     return sqd, fid.astype(np.int32), closest, bary
+
+
+def first_ray_hits(index: SurfaceIndex, origins: Float[np.ndarray, "R 3"], directions: Float[np.ndarray, "R 3"],
+                   max_t: float) -> Int[np.ndarray, "R"]:
+    """The first face hit by each ray ``origins + t directions`` with ``0 < t < max_t`` (libigl's AABB
+    ``intersect_ray_first``; faces are two-sided, edges and corners count), -1 where none is.
+
+    Only the face index is returned: libigl stores ``t`` and the barycentrics in float32 (and leaves
+    them uninitialised on a miss), so callers recompute them in float64 on the face found."""
+    fid, _, _ = index.tree.intersect_ray_first(index.verts, index.faces, _v64(origins), _v64(directions),
+                                               min_t=float(max_t))
+    return np.asarray(fid, np.int64)
 
 
 def subdivide(verts: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"], scheme: str

@@ -20,8 +20,8 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float
 
-__all__ = ["kabsch", "umeyama", "irls_weight", "apply", "compose", "invert", "rotation_angle", "rotvec_to_matrix",
-           "skew", "vee_cross",
+__all__ = ["kabsch", "umeyama", "weighted_procrustes", "irls_weight", "apply", "compose", "invert", "rotation_angle",
+           "rotvec_to_matrix", "skew", "vee_cross",
            "robust_rigid", "check_correspondences", "check_rigid", "LOSSES"]
 
 LOSSES = ("huber", "geman_mcclure")
@@ -99,8 +99,19 @@ def check_rigid(R, t):
 
 # ------------------------------------------------------------------------------------------ closed form
 
-def _procrustes(src, dst, w, with_scale: bool):
-    """Weighted Umeyama (1991): returns (s, R, t); s = 1 when ``with_scale`` is False (Kabsch)."""
+def weighted_procrustes(src: Float[Array, "n 3"], dst: Float[Array, "n 3"], w: Float[Array, "n"], with_scale: bool
+                        ) -> tuple[Float[Array, ""], Float[Array, "3 3"], Float[Array, "3"]]:
+    """Weighted Umeyama (1991) closed form: ``(s, R, t)`` minimising ``sum_i w_i |s R src_i + t - dst_i|^2``
+    with det R = +1; ``s = 1`` when ``with_scale`` is False (Kabsch). Returns s (), R (3, 3), t (3,).
+
+    src, dst (n, 3) corresponding points, w (n,) weights >= 0 (zero on padding). The unchecked kernel of
+    :func:`kabsch` and :func:`umeyama`, for callers that vmap it over many small padded problems: only
+    shapes are checked, so the caller guarantees a positive weight sum and >= 3 non-collinear weighted
+    points (otherwise the result is meaningless or NaN). Not jitted; ``with_scale`` is a Python bool."""
+    if (jnp.ndim(src) != 2 or jnp.shape(src)[1] != 3 or jnp.shape(dst) != jnp.shape(src)
+            or jnp.shape(w) != jnp.shape(src)[:1]):
+        raise ValueError(f"expected src (n, 3), dst (n, 3) and w (n,), got {jnp.shape(src)}, {jnp.shape(dst)} "
+                         f"and {jnp.shape(w)}")
     wsum = jnp.sum(w)
     mu_s = w @ src / wsum
     mu_d = w @ dst / wsum
@@ -121,7 +132,7 @@ def _procrustes(src, dst, w, with_scale: bool):
     return s, R, t
 
 
-_procrustes_jit = jax.jit(_procrustes, static_argnames=("with_scale",))
+_procrustes_jit = jax.jit(weighted_procrustes, static_argnames=("with_scale",))
 
 
 def kabsch(src: Float[Array, "n 3"], dst: Float[Array, "n 3"], weights: Float[Array, "n"] | None = None
@@ -231,9 +242,10 @@ def _robust_factor(sq, loss: str, c):
     return jnp.where(big, jnp.sqrt(jnp.maximum(2.0 * c / d - (c / d) ** 2, 0.0)), 1.0)
 
 
-def irls_weight(sq, loss: str, c):
-    """rho'(d) / d in [0, 1] for squared residuals ``sq`` and scale ``c``: the weight each point gets in
-    iteratively reweighted least squares (small = treated as outlier); ``loss`` "huber" or "geman_mcclure"."""
+def irls_weight(sq: Float[Array, "*n"], loss: str, c) -> Float[Array, "*n"]:
+    """rho'(d) / d in [0, 1] for squared residuals ``sq`` (any shape; the result has the same) and scale
+    ``c``: the weight each point gets in iteratively reweighted least squares (small = treated as
+    outlier); ``loss`` "huber" or "geman_mcclure"."""
     if loss == "geman_mcclure":
         return 1.0 / (1.0 + sq / (c * c)) ** 2
     return jnp.minimum(1.0, c / jnp.sqrt(jnp.maximum(sq, 1e-30)))

@@ -1,9 +1,9 @@
 """Albedo super-resolution of the SDFM (spec 03 sections 2.7 and 3.2): a residual Pix2PixHD generator
 ``G_Res`` and multi-scale conditional PatchGAN critics trained with WGAN-GP, L1 and perceptual losses.
 
-Images are NHWC float32 linear RGB. The coarse 256^2 UV albedo is bilinearly upscaled (:func:`upsample`)
-to ``a_up`` (B, H, W, 3); the generator predicts a residual and ``A' = a_up + G_Res(a_up)``
-(:func:`super_resolve`). No normalisation layers anywhere (spec 2.7 [T]).
+Images are NHWC float32 linear RGB. The coarse 256^2 UV albedo is bilinearly upscaled
+(:func:`facejax.models.uv_texture.upsample`) to ``a_up`` (B, H, W, 3); the generator predicts a residual
+and ``A' = a_up + G_Res(a_up)`` (:func:`super_resolve`). No normalisation layers anywhere (spec 2.7 [T]).
 
 Params are nested dicts::
 
@@ -30,9 +30,8 @@ from jaxtyping import Array, Float
 from tqdm.auto import tqdm
 
 from facejax.nn import activations, conv, pool
-from facejax.nn import upsample as _upsample
 
-__all__ = ["Config", "DiscOutput", "reflect_pad", "upsample", "generator_init", "generator_apply",
+__all__ = ["Config", "DiscOutput", "reflect_pad", "generator_init", "generator_apply",
            "super_resolve", "discriminator_init", "discriminator_apply", "gradient_penalty", "critic_loss",
            "generator_loss", "l1_loss", "perceptual_loss", "vgg19_init", "vgg19_features", "make_features_fn",
            "default_features_fn", "optimizers", "VGG_LAYERS", "reconstruction_loss", "train_sr",
@@ -129,16 +128,6 @@ def reflect_pad(x: Float[Array, "b h w c"], p: int) -> Float[Array, "b h2 w2 c"]
     if p >= x.shape[1] or p >= x.shape[2]:
         raise ValueError(f"reflection padding {p} needs H, W > {p}, got {x.shape[1:3]}")
     return jnp.pad(x, ((0, 0), (p, p), (p, p), (0, 0)), mode="reflect")
-
-
-def upsample(texture: Float[Array, "b h w c"], factor: int = 4) -> Float[Array, "b fh fw c"]:
-    """Bilinear upscale of a UV texture by an integer ``factor`` (4: 256^2 -> 1024^2, spec 2.7 item 2).
-
-    Half-pixel-centre sampling (PyTorch ``align_corners=False``), via :func:`facejax.nn.upsample.bilinear`.
-    """
-    if not isinstance(factor, int) or factor < 1:
-        raise ValueError(f"factor must be a positive int, got {factor!r}")
-    return _upsample.bilinear(texture, factor)
 
 
 def _check_image(x, name: str, channels: int = 3) -> None:

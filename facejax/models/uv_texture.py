@@ -1,7 +1,7 @@
 """Per-vertex attributes to UV textures, and the image metrics of the albedo super-resolution (spec 03
 sections 2.7 item 1 and 3.2).
 
-UV convention (the OBJ / OpenGL one of :func:`facejax.render.skin.sample_texture` and
+UV convention (the OBJ / OpenGL one of :func:`facejax.geometry.texture.sample_texture` and
 :func:`facejax.data.synthfaces.albedo.albedo_texture`): a ``res x res`` texture's texel ``[i, j]`` has its
 centre at ``u = (j + 0.5) / res``, ``v = 1 - (i + 0.5) / res`` - row 0 is the top of the UV square
 (v near 1). In "pixel" coordinates ``x = u res - 0.5`` (column), ``y = (1 - v) res - 0.5`` (row) texel
@@ -14,11 +14,11 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-from jaxtyping import Float, Int
+from jaxtyping import Array, Float, Int
 
-from facejax.models import albedo_sr
+from facejax.nn import upsample as _upsample
 
-__all__ = ["rasterise_uv", "low_res_input", "psnr", "ssim"]
+__all__ = ["rasterise_uv", "upsample", "low_res_input", "psnr", "ssim"]
 
 # Candidate (triangle, texel) pairs handled at once: bounds memory at ~100 MB whatever the mesh.
 _CHUNK = 1 << 21
@@ -97,11 +97,21 @@ def rasterise_uv(values: Float[np.ndarray, "V C"], uv: Float[np.ndarray, "V 2"],
     return tex.reshape(res, res, C), mask.reshape(res, res)
 
 
+def upsample(texture: Float[Array, "b h w c"], factor: int = 4) -> Float[Array, "b fh fw c"]:
+    """Bilinear upscale of a UV texture by an integer ``factor`` (4: 256^2 -> 1024^2, spec 2.7 item 2).
+
+    Half-pixel-centre sampling (PyTorch ``align_corners=False``), via :func:`facejax.nn.upsample.bilinear`.
+    """
+    if not isinstance(factor, int) or factor < 1:
+        raise ValueError(f"factor must be a positive int, got {factor!r}")
+    return _upsample.bilinear(texture, factor)
+
+
 def low_res_input(per_vertex_albedo: Float[np.ndarray, "V 3"], uv: Float[np.ndarray, "V 2"],
                   faces: Int[np.ndarray, "F 3"], res_low: int = 256, factor: int = 4
                   ) -> tuple[Float[np.ndarray, "H W 3"], np.ndarray]:
     """The SR generator's input (spec 03 2.7 items 1-2): per-vertex albedo (V, 3) rasterised into a
-    ``res_low`` UV map, then bilinearly upscaled by ``factor`` (:func:`albedo_sr.upsample`) to
+    ``res_low`` UV map, then bilinearly upscaled by ``factor`` (:func:`upsample`) to
     ``A_up`` (H, W, 3) float32 with H = W = res_low * factor; and the low-resolution chart mask
     (res_low, res_low) bool. Texels outside the charts are 0 before the upscale, so A_up darkens
     within about one low-res texel of a chart border."""
@@ -109,7 +119,7 @@ def low_res_input(per_vertex_albedo: Float[np.ndarray, "V 3"], uv: Float[np.ndar
     if values.ndim != 2 or values.shape[1] != 3:
         raise ValueError(f"per_vertex_albedo must be (V, 3), got shape {values.shape}")
     low, mask = rasterise_uv(values, uv, faces, res_low)
-    a_up = np.asarray(albedo_sr.upsample(low[None], factor))[0]
+    a_up = np.asarray(upsample(low[None], factor))[0]
     return a_up, mask
 
 

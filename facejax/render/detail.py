@@ -13,8 +13,8 @@ Two ways to add detail finer than the mesh:
 :func:`normal_map_from_height` turns a height map into the matching normal map, so one height map can
 drive both (coarse part displaced, fine part shaded). Tangent frames follow Mitsuba's convention:
 ``s`` along increasing ``u`` (dp/du projected onto the tangent plane), ``t = n x s``, so a map value
-``(x, y, z)`` means the normal ``x s + y t + z n``. Textures use :func:`facejax.render.skin.sample_texture`'s
-orientation (``v = 1`` is the top row). Units: millimetres.
+``(x, y, z)`` means the normal ``x s + y t + z n``. Textures use
+:func:`facejax.geometry.texture.sample_texture`'s orientation (``v = 1`` is the top row). Units: millimetres.
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ import numpy as np
 from jaxtyping import Float, Int
 
 from facejax.geometry import mesh as _mesh
+from facejax.geometry.texture import sample_texture
 
 __all__ = ["tangent_frames", "perturbed_normals", "displace", "normal_map_from_height", "encode_normals",
            "pore_height_map"]
@@ -84,8 +85,6 @@ def perturbed_normals(verts, faces, uv, normal_map: Float[np.ndarray, "H W 3"]) 
     """Unit shading normals (V, 3): the tangent-space ``normal_map`` (values in [0, 1], i.e. ``2 c - 1``
     in [-1, 1]; flat is (0.5, 0.5, 1)) sampled bilinearly at each vertex's ``uv``, in its frame
     :func:`tangent_frames`."""
-    from facejax.render.skin import sample_texture
-
     nm = _image("normal_map", normal_map, 3)
     s, t, n = tangent_frames(verts, faces, uv)
     c = 2.0 * sample_texture(nm, np.asarray(uv, np.float64)) - 1.0
@@ -99,8 +98,6 @@ def perturbed_normals(verts, faces, uv, normal_map: Float[np.ndarray, "H W 3"]) 
 def displace(verts, faces, uv, height_map: Float[np.ndarray, "H W"], scale: float = 1.0) -> Float[np.ndarray, "V 3"]:
     """Vertices (V, 3) moved along their normals by ``scale`` times ``height_map`` (mm, (H, W) or
     (H, W, 1)) sampled bilinearly at their ``uv``."""
-    from facejax.render.skin import sample_texture
-
     v, f, t = _check(verts, faces, uv)
     h = _image("height_map", height_map, 1)
     if not np.isfinite(scale):
@@ -120,7 +117,7 @@ def normal_map_from_height(height_map: Float[np.ndarray, "H W"], texel_mm: tuple
     """The tangent-space normal map (H, W, 3) in [0, 1] of a surface displaced by ``height_map`` (mm),
     with ``texel_mm = (du, dv)`` the size of one texel along u and v on the surface, assuming the
     surface is locally flat and its UV map isometric up to those scales: ``n ~ (-dh/du, -dh/dv, 1)``.
-    Rows run from v = 1 (top) down, as in :func:`facejax.render.skin.sample_texture`."""
+    Rows run from v = 1 (top) down, as in :func:`facejax.geometry.texture.sample_texture`."""
     h = _image("height_map", height_map, 1)
     du, dv = (float(x) for x in texel_mm)
     if not (du > 0 and dv > 0):

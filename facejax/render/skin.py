@@ -32,13 +32,13 @@ import numpy as np
 from jaxtyping import Float, Int
 
 from facejax.geometry import mesh as _mesh
+from facejax.geometry import texture as _texture
 from facejax.render import _mitsuba
 from facejax.render import camera as _camera
 from facejax.render import detail as _detail
 from facejax.render import diffusion as _diffusion
 
-__all__ = ["SKIN_IOR", "F0", "LABEL_NAMES", "fresnel_schlick", "SkinRender", "irradiance", "render", "srgb",
-           "sample_texture"]
+__all__ = ["SKIN_IOR", "F0", "LABEL_NAMES", "fresnel_schlick", "SkinRender", "irradiance", "render", "srgb"]
 
 SKIN_IOR = 1.4
 F0 = ((SKIN_IOR - 1.0) / (SKIN_IOR + 1.0)) ** 2          # 0.0278, d'Eon & Luebke's 0.028
@@ -234,7 +234,7 @@ def _camera_scenes(mi, ply: Path, spec: np.ndarray, sensor: dict, emitters: dict
     bsdf = {"type": "blendbsdf", "weight": {"type": "mesh_attribute", "name": "vertex_specular"},
             "black": black, "coat": lobe}
     if normal_map is not None:
-        # Mitsuba's bitmap puts v = 0 on the first row; ours (sample_texture) puts v = 1 there
+        # Mitsuba's bitmap puts v = 0 on the first row; ours (geometry.texture.sample_texture) puts v = 1 there
         bitmap = mi.Bitmap(np.ascontiguousarray(normal_map[::-1], np.float32))
         bsdf = {"type": "normalmap", "bsdf": bsdf,
                 "normalmap": {"type": "bitmap", "bitmap": bitmap, "raw": True, "filter_type": "bilinear"}}
@@ -311,21 +311,6 @@ def _label_scene(ply: Path, sensor: dict, extras: dict, extra_labels: dict) -> d
     return {"type": "scene", "sensor": sensor, "skin": skin, **shapes, "integrator": {"type": "path", "max_depth": 1}}
 
 
-def sample_texture(texture: Float[np.ndarray, "H W C"], uv: Float[np.ndarray, "V 2"]) -> np.ndarray:
-    """Bilinear lookup of ``texture`` (H, W, C) at ``uv`` (V, 2) in [0, 1]^2; ``v = 1`` is the top row
-    (the OBJ / OpenGL convention), texel centres at ``(i + 0.5) / size``, clamped at the borders."""
-    from scipy.ndimage import map_coordinates
-
-    tex = np.asarray(texture, np.float64)
-    if tex.ndim != 3 or min(tex.shape[:2]) < 1 or not np.isfinite(tex).all():
-        raise ValueError(f"texture must be a finite (H, W, C) image, got shape {tex.shape}")
-    H, W = tex.shape[:2]
-    uv = np.asarray(uv, np.float64)
-    cols, rows = uv[:, 0] * W - 0.5, (1.0 - uv[:, 1]) * H - 0.5
-    return np.stack([map_coordinates(tex[..., c], [rows, cols], order=1, mode="nearest")
-                     for c in range(tex.shape[2])], axis=1)
-
-
 def _face_labels(vertex_labels: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Per-face label: the one at least two of its vertices share, else its first vertex's."""
     a, b, c = (vertex_labels[faces[:, k]] for k in range(3))
@@ -351,11 +336,11 @@ def render(verts: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"], cam: 
     """Render skin (V vertices, mm) from ``cam`` (:mod:`facejax.render.camera`).
 
     albedo: (V, 3) linear diffuse albedo in [0, 1] per vertex, or an (H, W, 3) UV texture sampled at
-    the vertices' ``uv`` (:func:`sample_texture`; detail finer than the mesh is lost, since lighting
-    and diffusion live on the vertices); specular: scalar or (V,) intensity ``rho_s`` in [0, 1];
-    roughness: Beckmann ``m`` of the coating, scalar or (V,) (a map: the smoothest and the roughest
-    lobe mixed per vertex, an approximation of a lobe of in-between roughness); envmap / lights:
-    Mitsuba emitter dicts
+    the vertices' ``uv`` (:func:`facejax.geometry.texture.sample_texture`; detail finer than the mesh is
+    lost, since lighting and diffusion live on the vertices); specular: scalar or (V,) intensity
+    ``rho_s`` in [0, 1]; roughness: Beckmann ``m`` of the coating, scalar or (V,) (a map: the smoothest
+    and the roughest lobe mixed per vertex, an approximation of a lobe of in-between roughness);
+    envmap / lights: Mitsuba emitter dicts
     (:mod:`facejax.render.lighting`); diffusion: True (d'Eon's profile on this mesh), False (none:
     Lambertian diffuse layer), or a prepared :class:`facejax.render.diffusion.SkinDiffusion` to reuse
     across frames of one mesh; uv: (V, 2), for textures and the UV output; extras: further Mitsuba
@@ -382,7 +367,7 @@ def render(verts: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"], cam: 
     if np.ndim(albedo) == 3:
         if uv is None:
             raise ValueError("an albedo texture needs the mesh's uv (V, 2)")
-        albedo = sample_texture(albedo, uv)
+        albedo = _texture.sample_texture(albedo, uv)
     A = _per_vertex("albedo", albedo, len(v), 3, 0.0, 1.0)
     rho = _per_vertex("specular", specular, len(v), 1, 0.0, 1.0)[:, 0]
     m = _per_vertex("roughness", roughness, len(v), 1, 1e-3, 1.0)[:, 0]

@@ -43,9 +43,7 @@ Stitching (R-9): the ring fall-off average of :func:`facejax.retarget.patches.bl
 from __future__ import annotations
 
 import numbers
-import tempfile
 from functools import partial
-from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -54,6 +52,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from facejax.geometry import mesh as _mesh
+from facejax.geometry import raycast as _raycast
 from facejax.geometry import rigid as _rigid
 from facejax.retarget import patches as _patches
 from facejax.retarget.patches import PatchLayout
@@ -161,13 +160,10 @@ def skull_rays(shapes: Float[np.ndarray, "N V 3"], faces: Int[np.ndarray, "F 3"]
                skull_verts: Float[np.ndarray, "B 3"], skull_faces: Int[np.ndarray, "G 3"], *,
                max_thickness_mm: float = 25.0, max_angle_deg: float = 60.0) -> SkullRays:
     """Cast a ray from every skin vertex of every shape along its negative area-weighted vertex normal
-    onto the skull mesh (Mitsuba's ray tracer) and record bone point, bone -> skin direction and
-    thickness (R-6). A vertex is valid only if every shape hits the skull within
+    onto the skull mesh (:func:`facejax.geometry.raycast.cast_rays`) and record bone point, bone -> skin
+    direction and thickness (R-6). A vertex is valid only if every shape hits the skull within
     ``max_thickness_mm`` at an incidence angle (ray vs skull normal) under ``max_angle_deg``.
     Skin normals must point out of the head (counter-clockwise faces seen from outside)."""
-    from facejax.render._mitsuba import mi as _mi
-    import trimesh
-
     S = np.asarray(shapes, np.float64)
     sv = np.asarray(skull_verts, np.float64)
     sf = np.asarray(skull_faces, np.int64)
@@ -175,24 +171,22 @@ def skull_rays(shapes: Float[np.ndarray, "N V 3"], faces: Int[np.ndarray, "F 3"]
         raise ValueError(f"skull_verts must be a finite (B, 3) array, got shape {sv.shape}")
     if sf.ndim != 2 or sf.shape[1] != 3 or len(sf) == 0 or sf.min() < 0 or sf.max() >= len(sv):
         raise ValueError(f"skull_faces must be (G, 3) indices into the {len(sv)} skull vertices")
-    mi = _mi()
-    with tempfile.TemporaryDirectory() as tmp:
-        ply = Path(tmp) / "skull.ply"
-        trimesh.Trimesh(sv, sf, process=False).export(ply)
-        scene = mi.load_dict({"type": "scene", "skull": {"type": "ply", "filename": str(ply)}})
+    index = _mesh.surface_index(_mesh.Mesh(sv, sf))            # one tree for all N shapes
+    skull_n = np.asarray(_mesh.face_normals(sv, sf), np.float64)
     N, V = S.shape[:2]
     bone, normal, thick = np.zeros((N, V, 3)), np.zeros((N, V, 3)), np.zeros((N, V))
     valid = np.ones(V, bool)
     cos_max = np.cos(np.deg2rad(max_angle_deg))
     for k in range(N):
         n = np.asarray(_mesh.vertex_normals(jnp.asarray(S[k], jnp.float32), jnp.asarray(faces)), np.float64)
-        ray = mi.Ray3f(mi.Point3f(S[k].T.astype(np.float32)), mi.Vector3f((-n).T.astype(np.float32)))
-        ray.maxt = float(max_thickness_mm)
-        si = scene.ray_intersect(ray)
-        hit = np.asarray(si.is_valid())
-        b = np.asarray(si.p).T.astype(np.float64)
-        ns = np.asarray(si.n).T.astype(np.float64)
-        cos = np.abs(np.sum(ns * n, -1))
+        length = np.linalg.norm(n, axis=-1)
+        has_n = length > 0                                 # a vertex in no face has no normal to follow
+        u = n[has_n] / length[has_n, None]
+        rays = _raycast.cast_rays(S[k][has_n], -u, index, max_distance=float(max_thickness_mm))
+        hit, b, cos = np.zeros(V, bool), S[k].copy(), np.zeros(V)
+        hit[has_n] = rays.hit
+        b[has_n] -= np.where(rays.hit, rays.distance, 0.0)[:, None] * u
+        cos[has_n] = np.abs(np.sum(skull_n[np.maximum(rays.face_ids, 0)] * u, -1))
         valid &= hit & (cos >= cos_max)
         b = np.where(hit[:, None], b, S[k] - n)            # placeholders where nothing was hit
         d = np.linalg.norm(S[k] - b, axis=-1)
@@ -204,7 +198,7 @@ def skull_rays(shapes: Float[np.ndarray, "N V 3"], faces: Int[np.ndarray, "F 3"]
 # ------------------------------------------------------------------------------------------ model
 
 def _kabsch_batch(src, dst, w):
-    return jax.vmap(lambda a, b, c: _rigid._procrustes(a, b, c, False)[1:])(src, dst, w)
+    return jax.vmap(lambda a, b, c: _rigid.weighted_procrustes(a, b, c, False)[1:])(src, dst, w)
 
 
 def build_alm(target_shapes: Float[Array, "N V 3"], layout: PatchLayout, faces: Int[Array, "F 3"], skull: tuple, *,

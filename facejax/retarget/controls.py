@@ -38,6 +38,7 @@ import scipy.sparse as sp
 from jaxtyping import Array, Float
 
 from facejax.geometry import sparse as _sparse
+from facejax.geometry.texture import sample_texture
 from facejax.retarget import patch_fit as _pf
 from facejax.retarget import patches as _patches
 from facejax.retarget.patches import PatchLayout
@@ -52,7 +53,7 @@ def strength_from_texture(texture: Float[np.ndarray, "H W"], uv: Float[np.ndarra
     """Per-patch strength ``s_p`` (P,) float32 from a painted strength ``texture (H, W)`` (R-4).
 
     ``uv (V, 2)`` in [0, 1]^2 are the UVs of the layout's ``V`` vertices. UV convention (OBJ /
-    OpenGL, the one of :func:`facejax.render.skin.sample_texture`, which does the lookup): ``u`` runs
+    OpenGL, the one of :func:`facejax.geometry.texture.sample_texture`, which does the lookup): ``u`` runs
     left to right along the columns, ``v`` runs *up*, so row 0 of the image is the top, ``v = 1``
     (on SynthFaceDB ``v = 1`` is the forehead and ``u`` grows towards the subject's left, +x).
     Texel ``(i, j)`` is centred at ``u = (j + 0.5) / W``, ``v = 1 - (i + 0.5) / H``; lookups are
@@ -60,10 +61,6 @@ def strength_from_texture(texture: Float[np.ndarray, "H W"], uv: Float[np.ndarra
     patch ``p`` (``layout.core``). Host-side (numpy); the texture's values are not restricted, but
     :func:`~facejax.retarget.patch_fit.transfer_coefficients` needs ``s_p >= 0``.
     """
-    # Lazy import: the bilinear lookup lives with the skin renderer; importing it only here keeps
-    # `facejax.retarget` from loading the render package.
-    from facejax.render.skin import sample_texture
-
     tex = np.asarray(texture)
     if tex.ndim != 2 or min(tex.shape) < 1:
         raise ValueError(f"texture must be a 2-D (H, W) image with H, W >= 1, got shape {tex.shape}")

@@ -58,7 +58,7 @@ from facejax.retarget.patches import PatchLayout
 
 __all__ = ["PatchModel", "PatchFitSystem", "PatchFit", "build_patch_blendshape_model", "evaluate_patches",
            "prepare_fit", "fit_frame", "fit_patch_blendshapes", "patch_energy", "transfer_coefficients",
-           "check_compatible", "patch_retarget", "SOLVERS"]
+           "check_compatible", "patch_retarget", "blend_target", "SOLVERS"]
 
 SOLVERS = ("gauss_newton", "alternate")
 
@@ -476,11 +476,19 @@ def patch_retarget(src: PatchModel, tgt: PatchModel, X_src: Float[Array, "V_S 3"
     alpha_t_fn(jnp.zeros((P, M)))             # validate the controls before the (costly) fit
     fit = fit_patch_blendshapes(src, X_src, None if system is not None else g, system=system, **fit_kwargs)
     alpha_t = alpha_t_fn(fit.alpha)
-    out = _blend_target(tgt, alpha_t, stitch)
+    out = blend_target(tgt, alpha_t, stitch)
     return out, fit
 
 
 @partial(jax.jit, static_argnames=("stitch",))
-def _blend_target(tgt: PatchModel, alpha_t, stitch: str):
+def blend_target(tgt: PatchModel, alpha_t: Float[Array, "*B P M"], stitch: str) -> Float[Array, "*B V 3"]:
+    """The target frame ``(V, 3)`` (or a batch ``(B, V, 3)``) from transferred coefficients ``alpha_t``
+    ``(P, N-1)`` (or ``(B, P, N-1)``): every patch of ``tgt`` evaluated (:func:`evaluate_patches`) and
+    blended with ``stitch`` (``"ring"`` fall-off of R-9 or ``"uniform"`` average). Jitted, ``stitch``
+    static."""
+    if stitch not in ("ring", "uniform"):
+        raise ValueError(f"stitch must be 'ring' or 'uniform', got {stitch!r}")
+    if alpha_t.ndim not in (2, 3):
+        raise ValueError(f"alpha_t must be (P, N-1) or (B, P, N-1), got shape {alpha_t.shape}")
     one = lambda a: _patches.blend(tgt.layout, evaluate_patches(tgt, a), stitch)
     return one(alpha_t) if alpha_t.ndim == 2 else jax.vmap(one)(alpha_t)

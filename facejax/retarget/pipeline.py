@@ -155,7 +155,7 @@ def retarget(rt: Retargeter, X_src: Float[Array, "V 3"] | Float[Array, "T V 3"],
         fit = _pf.fit_patch_blendshapes(rt.source, chunk, system=rt.system, **fit_kwargs)
         alpha_t = _pf.transfer_coefficients(fit.alpha, **controls)[:n]
         if not use_alm:
-            out.append(_pf._blend_target(rt.target, alpha_t, stitch))
+            out.append(_pf.blend_target(rt.target, alpha_t, stitch))
             continue
         for a in alpha_t:
             Y = _pf.evaluate_patches(rt.target, a)

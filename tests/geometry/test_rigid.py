@@ -172,6 +172,35 @@ def test_vmap_and_jit_over_batch():
         np.testing.assert_allclose(s[b], sb, rtol=1e-6)
 
 
+def test_weighted_procrustes_over_padded_problems_matches_horn():
+    """The unchecked kernel vmapped over zero-padded point sets (as the ALM uses it) recovers each
+    similarity, agrees with Horn's reference, and checks shapes."""
+    rng = np.random.default_rng(4)
+    src = cloud(rng, 3 * 10).reshape(3, 10, 3)
+    Rs, ss = np.stack([random_rotation(rng) for _ in range(3)]), np.array([0.5, 1.0, 2.0])
+    ts = rng.standard_normal((3, 3)) * 10
+    dst = ss[:, None, None] * np.einsum("bij,bnj->bni", Rs, src) + ts[:, None]
+    w = np.ones((3, 10))
+    w[0, 6:] = w[1, 8:] = 0.0                                   # padding: zero weight, garbage points
+    dst[w == 0] = 1e3
+    with jax.enable_x64(True):
+        for with_scale in (False, True):
+            s, R, t = jax.vmap(lambda a, b, c: rigid.weighted_procrustes(a, b, c, with_scale))(src, dst, w)
+            for k in range(3):
+                Rh, th, sh = horn(src[k], dst[k], w[k])
+                np.testing.assert_allclose(R[k], Rh, atol=1e-10)
+                if with_scale:
+                    np.testing.assert_allclose([s[k]], [ss[k]], rtol=1e-10)
+                    np.testing.assert_allclose(t[k], ts[k], atol=1e-9)
+                else:
+                    assert float(s[k]) == 1.0
+                    np.testing.assert_allclose(t[k], th, atol=1e-9)
+    with pytest.raises(ValueError, match="w \\(n,\\)"):
+        rigid.weighted_procrustes(src[0], dst[0], w[0, :5], False)
+    with pytest.raises(ValueError, match="src \\(n, 3\\)"):
+        rigid.weighted_procrustes(src[0, :, :2], dst[0, :, :2], w[0], True)
+
+
 def test_apply_compose_invert():
     rng = np.random.default_rng(4)
     R1, R2 = random_rotation(rng), random_rotation(rng)

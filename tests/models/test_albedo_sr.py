@@ -7,6 +7,7 @@ import optax
 import pytest
 
 from facejax.models import albedo_sr as sr
+from facejax.models import uv_texture as ut
 from facejax.nn import conv
 
 CFG = sr.Config.tiny()
@@ -27,7 +28,7 @@ def disc():
 def images():
     k1, k2 = jax.random.split(jax.random.PRNGKey(2))
     coarse = jax.random.uniform(k1, (B, H // 4, H // 4, 3))
-    a_up = sr.upsample(coarse, 4)
+    a_up = ut.upsample(coarse, 4)
     real = jnp.clip(a_up + 0.1 * jax.random.normal(k2, a_up.shape), 0.0, 1.0)
     return a_up, real
 
@@ -61,7 +62,7 @@ def test_generator_shapes_and_fully_convolutional(gen, images):
     f = jax.jit(sr.generator_apply, static_argnums=1)
     res = f(gen, CFG, a_up)
     assert res.shape == a_up.shape and bool(jnp.all(jnp.isfinite(res)))
-    big = sr.upsample(a_up, 2)                     # 64 x 64
+    big = ut.upsample(a_up, 2)                     # 64 x 64
     assert f(gen, CFG, big).shape == (B, 2 * H, 2 * H, 3)
     rect = jnp.zeros((1, 16, 24, 3))               # non-square, multiples of 2**n_down = 4
     assert f(gen, CFG, rect).shape == (1, 16, 24, 3)
@@ -88,12 +89,6 @@ def test_reflect_pad_matches_numpy():
     assert float(sr.reflect_pad(jnp.asarray(x), 1)[0, 0, 1, 0]) == x[0, 1, 0, 0]
     with pytest.raises(ValueError, match="reflection"):
         sr.reflect_pad(jnp.asarray(x), 5)
-
-
-def test_upsample_bilinear_half_pixel():
-    # 2 pixels [0, 1] upsampled x2 with half-pixel centres: [0, 0.25, 0.75, 1] along that axis.
-    x = jnp.array([0.0, 1.0]).reshape(1, 1, 2, 1) * jnp.ones((1, 2, 1, 1))
-    np.testing.assert_allclose(np.asarray(sr.upsample(x, 2))[0, 0, :, 0], [0, 0.25, 0.75, 1], atol=1e-6)
 
 
 def _np_avgpool_excl(x):
@@ -260,7 +255,7 @@ TRAIN_CFG = sr.Config.tiny(n_scales=1, n_down=1, n_res=1, lr=1e-3)
 def _pairs():
     rng = np.random.default_rng(7)
     coarse = rng.uniform(0.2, 0.8, (3, 8, 8, 3)).astype(np.float32)
-    a_up = np.asarray(sr.upsample(jnp.asarray(coarse), 4))               # (3, 32, 32, 3)
+    a_up = np.asarray(ut.upsample(jnp.asarray(coarse), 4))               # (3, 32, 32, 3)
     return a_up, a_up + 0.05                                             # learnable: a brightness offset
 
 

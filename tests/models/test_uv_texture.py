@@ -3,6 +3,7 @@ ground-truth albedo textures (facejax.data.synthfaces.albedo.albedo_texture), sp
 
 import cv2
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from matplotlib.path import Path
@@ -11,9 +12,9 @@ from scipy.spatial import Delaunay
 from facejax.data import synthfaces as sf
 from facejax.data.synthfaces.albedo import albedo_texture
 from facejax.data.synthfaces.layout import face_to_uv
+from facejax.geometry.texture import sample_texture
 from facejax.models import albedo_sr as sr
 from facejax.models import uv_texture as ut
-from facejax.render.skin import sample_texture
 
 
 def _centres(res):
@@ -103,6 +104,15 @@ def test_rasterise_validates():
         ut.rasterise_uv(np.full((3, 1), np.nan), uv, f, 8)
     with pytest.raises(ValueError, match="res"):
         ut.rasterise_uv(np.zeros((3, 1)), uv, f, 0)
+
+
+def test_upsample_bilinear_half_pixel():
+    # 2 pixels [0, 1] upsampled x2 with half-pixel centres: [0, 0.25, 0.75, 1] along that axis.
+    x = jnp.array([0.0, 1.0]).reshape(1, 1, 2, 1) * jnp.ones((1, 2, 1, 1))
+    np.testing.assert_allclose(np.asarray(ut.upsample(x, 2))[0, 0, :, 0], [0, 0.25, 0.75, 1], atol=1e-6)
+    for bad in (0, 2.0):
+        with pytest.raises(ValueError, match="factor"):
+            ut.upsample(x, bad)
 
 
 def test_low_res_input_matches_opencv_bilinear():

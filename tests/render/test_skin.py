@@ -161,13 +161,7 @@ def test_labels_and_landmarks():
 
 
 def test_albedo_texture_is_sampled_at_the_vertex_uvs():
-    tex = np.zeros((4, 8, 3))
-    tex[..., 0] = np.arange(8)[None, :]                                  # red = column index
-    tex[..., 1] = np.arange(4)[::-1, None]                               # green = 3 - row: v up
-    uv = np.array([[0.5 / 8, 0.5 / 4], [1.0, 1.0], [0.5, 0.5]])
-    got = skin.sample_texture(tex, uv)
-    np.testing.assert_allclose(got[:, 0], [0.0, 7.0, 3.5])
-    np.testing.assert_allclose(got[:, 1], [0.0, 3.0, 1.5])
+    # the lookup itself (geometry.texture.sample_texture) is tested in tests/geometry/test_texture.py
     uv_sphere = np.stack([(V[:, 0] / R_MM + 1) / 2, np.full(len(V), 0.5)], 1)
     colours = np.zeros((2, 2, 3))
     colours[:, 0] = [0.8, 0.1, 0.1]
@@ -178,7 +172,7 @@ def test_albedo_texture_is_sampled_at_the_vertex_uvs():
     with pytest.raises(ValueError, match="needs the mesh's uv"):
         skin.render(V, F, CAM, albedo=colours, envmap=WHITE_ENV, spp=1)
     with pytest.raises(ValueError, match="texture"):
-        skin.sample_texture(np.zeros((4, 0, 3)), uv)
+        skin.render(V, F, CAM, albedo=np.zeros((4, 0, 3)), uv=uv_sphere, envmap=WHITE_ENV, spp=1)
 
 
 def test_roughness_map_sharpens_the_highlight_where_smooth():

@@ -57,6 +57,24 @@ def test_model_arrays(data):
     np.testing.assert_allclose(pt.blend(lay, pf.evaluate_patches(src, onehot)), S[7], atol=1e-4)
 
 
+def test_blend_target_gives_the_target_shapes(data):
+    """One-hot coefficients give the target's training shapes (both stitches reproduce a shape every
+    patch agrees on); a batch is the frames one by one; bad stitch and rank are refused."""
+    tgt, T, lay = data["tgt"], data["T"], data["lay"]
+    alpha = np.zeros((3, lay.n_patches, N_TRAIN - 1), np.float32)
+    for b, k in enumerate((2, 5, 11)):
+        alpha[b, :, k - 1] = 1.0
+    batch = np.asarray(pf.blend_target(tgt, alpha, "ring"))
+    np.testing.assert_allclose(batch, T[[2, 5, 11]], atol=1e-4)
+    np.testing.assert_allclose(np.asarray(pf.blend_target(tgt, alpha[1], "uniform")), T[5], atol=1e-4)
+    # vmapped or not, the same float32 sums (coordinates ~100 mm, ulp ~1e-5 mm) up to their order
+    np.testing.assert_allclose(np.asarray(pf.blend_target(tgt, alpha[2], "ring")), batch[2], atol=1e-4)
+    with pytest.raises(ValueError, match="stitch"):
+        pf.blend_target(tgt, alpha[0], "max")
+    with pytest.raises(ValueError, match="alpha_t"):
+        pf.blend_target(tgt, alpha[0, 0], "ring")
+
+
 def test_training_shapes_recovered_exactly_without_regulariser(data, exact_system):
     """lam_reg = 0: a training shape is fitted exactly by one-hot coefficients (E = 0), even under a
     rigid motion, and transfers to the target's corresponding shape (spec 05 §5)."""

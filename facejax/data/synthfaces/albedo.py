@@ -66,7 +66,7 @@ def albedo_texture(ident: dict, res: int, b: Float[Array, "24"] | None = None) -
     """The continuous :func:`albedo` evaluated at the texel centres of a ``res x res`` UV texture:
     (res, res, 3) float32 numpy, linear RGB in [0, 1] (the ground-truth high-resolution albedo A_GT).
 
-    Convention (the OBJ / OpenGL one of :func:`facejax.render.skin.sample_texture`): texel ``[i, j]``
+    Convention (the OBJ / OpenGL one of :func:`facejax.geometry.texture.sample_texture`): texel ``[i, j]``
     (row i, column j) has its centre at ``u = (j + 0.5) / res``, ``v = 1 - (i + 0.5) / res``, so row 0 is
     the top of the UV square (v near 1, the forehead) and the last row the neck. The UV square spans
     ``layout.DOMAIN_MM`` = 280 x 245 mm, so a texel is 280 / res mm wide and 245 / res mm tall
