@@ -17,11 +17,11 @@ import numbers
 from pathlib import Path
 from typing import NamedTuple, Optional
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
+from facejax import checks
 from facejax.data import formats
 
 __all__ = ["ShapeSplit", "coma_split", "dfaust_split", "mano_split", "load_protocol",
@@ -215,8 +215,7 @@ def vertex_errors(pred: Float[Array, "n v 3"], gt: Float[Array, "n v 3"]) -> Flo
     d = pred - gt
     if not jnp.issubdtype(d.dtype, jnp.floating):
         d = d.astype(jnp.float32)
-    if not isinstance(d, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(d))):
-        raise ValueError("pred and gt: expected finite coordinates, found NaN/inf")
+    checks.finite(d, "pred and gt")
     return jnp.sqrt(jnp.sum(d * d, -1))
 
 

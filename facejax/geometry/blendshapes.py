@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
+from facejax import checks
 from facejax.geometry import rigid
 
 __all__ = ["evaluate", "fit_to_landmarks", "FitResult"]
@@ -61,12 +62,6 @@ def _check_model(neutral, deltas):
     if deltas.shape[0] < 1:
         raise ValueError("deltas must hold at least one blendshape, got B = 0")
     return neutral, deltas
-
-
-def _check_finite(**arrays):
-    for name, a in arrays.items():
-        if not isinstance(a, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(a))):
-            raise ValueError(f"{name} must be finite, found NaN or inf")
 
 
 def evaluate(neutral: Float[Array, "V 3"], deltas: Float[Array, "B V 3"], w: Float[Array, "B"]
@@ -234,7 +229,7 @@ def _bounds(bounds, nb, dtype):
     hi = jnp.broadcast_to(jnp.asarray(hi, dtype), (nb,)) if jnp.ndim(hi) in (0, 1) else None
     if lo is None or hi is None:
         raise ValueError(f"bounds must be scalars or ({nb},) arrays")
-    if not isinstance(lo, jax.core.Tracer) and not isinstance(hi, jax.core.Tracer):
+    if checks.is_concrete(lo, hi):
         if bool(jnp.any(jnp.isnan(lo) | jnp.isnan(hi))) or not bool(jnp.all(lo <= hi)):
             raise ValueError(f"bounds need lo <= hi everywhere, got lo={lo} hi={hi}")
     return lo, hi
@@ -272,22 +267,23 @@ def fit_to_landmarks(target: Float[Array, "L 3"], neutral: Float[Array, "V 3"], 
     if idx.shape != (nl,) or not jnp.issubdtype(idx.dtype, jnp.integer):
         raise ValueError(f"landmark_index must be an ({nl},) integer array (one vertex per target landmark), "
                          f"got shape {idx.shape} dtype {idx.dtype}")
-    if not isinstance(idx, jax.core.Tracer):
+    if checks.is_concrete(idx):
         ii = np.asarray(idx)
         if nl and (ii.min() < 0 or ii.max() >= nv):
             raise ValueError(f"landmark_index must lie in [0, {nv}), found range [{ii.min()}, {ii.max()}]")
     dtype = jnp.result_type(target.dtype, neutral.dtype, deltas.dtype, jnp.float32)
     target, neutral, deltas = target.astype(dtype), neutral.astype(dtype), deltas.astype(dtype)
-    _check_finite(target=target, neutral=neutral, deltas=deltas)
+    for name, a in (("target", target), ("neutral", neutral), ("deltas", deltas)):
+        checks.finite(a, name)
     # Weights and the landmark geometry (>= 3 non-collinear points on both sides).
     _, target, c = rigid.check_correspondences(neutral[idx], target, weights,
                                                names=("neutral landmarks", "target"))
     lo, hi = _bounds(bounds, nb, dtype)
-    if not isinstance(reg, jax.core.Tracer) and not (np.isfinite(reg) and float(reg) >= 0):
+    if checks.is_concrete(reg) and not (np.isfinite(reg) and float(reg) >= 0):
         raise ValueError(f"reg must be a finite number >= 0, got {reg!r}")
     if not isinstance(max_steps, numbers.Integral) or isinstance(max_steps, bool) or max_steps < 1:
         raise ValueError(f"max_steps must be a positive int, got {max_steps!r}")
-    if not isinstance(tol, jax.core.Tracer) and not (float(tol) >= 0):
+    if checks.is_concrete(tol) and not (float(tol) >= 0):
         raise ValueError(f"tol must be >= 0, got {tol!r}")
     if init is None:
         R0, t0 = rigid.kabsch(neutral[idx], target, c)

@@ -17,12 +17,12 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
 from jaxtyping import Array, Float, Int
 
+from facejax import checks
 from facejax.geometry import mesh as _mesh
 from facejax.geometry import sparse as _sparse
 
@@ -173,29 +173,19 @@ def _matmul(mat: sp.csr_matrix, x):
     return _mesh.laplacian_apply(mat, x)
 
 
-def _check_finite(name, x) -> None:
-    """One NaN/inf target makes every solved vertex NaN: name the first bad row (concrete arrays
-    only; a traced value under jit or grad cannot be inspected)."""
-    if isinstance(x, jax.core.Tracer):
-        return
-    x = np.asarray(x)
-    if not np.isfinite(x).all():
-        row = int(np.argwhere(~np.isfinite(x))[0, 0])
-        raise ValueError(f"{name} must be finite, got {x[row].tolist()} in row {row}")
-
-
 def _targets(d: Deformer, reference, handle_targets, hard_targets, contour_targets, shape_targets, xp, dtype):
     """Checked (reference, soft, hard, contour, shape) targets as ``xp`` arrays (jnp or np)."""
     ref = xp.asarray(reference) if dtype is None else xp.asarray(reference, dtype)
     if ref.shape != (d.n_verts, 3):
         raise ValueError(f"reference must be ({d.n_verts}, 3), got {ref.shape}")
-    _check_finite("reference", ref)
+    # One NaN/inf target makes every solved vertex NaN: name the first bad row (concrete arrays only).
+    checks.finite(ref, "reference")
 
     def target(name, x, rows):
         x = xp.zeros((rows, 3), ref.dtype) if x is None else xp.asarray(x, ref.dtype)
         if x.shape != (rows, 3):
             raise ValueError(f"{name} must be ({rows}, 3), got {x.shape}")
-        _check_finite(name, x)
+        checks.finite(x, name)
         return x
 
     return (ref, target("handle_targets", handle_targets, d.handle_rhs.shape[1]),

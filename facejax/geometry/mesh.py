@@ -33,6 +33,7 @@ import scipy.sparse as sp
 from jax.experimental import sparse as jsparse
 from jaxtyping import Array, Float, Int
 
+from facejax import checks
 from facejax.geometry import _igl
 from facejax.geometry._igl import SurfaceIndex
 
@@ -45,13 +46,6 @@ __all__ = ["Mesh", "validate", "face_normals", "vertex_normals", "face_areas", "
 # ----------------------------------------------------------------------------------------------
 # Mesh pytree
 
-def _concrete(x) -> np.ndarray | None:
-    """``x`` as a numpy array, or None when it is a tracer (value unknown at trace time)."""
-    if isinstance(x, jax.core.Tracer):
-        return None
-    return np.asarray(x)
-
-
 def _check_verts_array(shape, dtype) -> None:
     if len(shape) != 2 or shape[1] != 3:
         raise ValueError(f"verts must have shape (n, 3), got {tuple(shape)}")
@@ -63,9 +57,7 @@ def _faces_np(faces, n_verts: int | None = None) -> np.ndarray:
     """Check ``faces`` is a concrete (F, 3) integer array with indices in [0, n_verts); int32 copy."""
     if isinstance(faces, Mesh):
         faces = faces.faces
-    if isinstance(faces, jax.core.Tracer):
-        raise ValueError("faces must be a concrete array (topology is static), got a traced value")
-    f = np.asarray(faces)
+    f = checks.require_concrete(faces, "faces", "topology is static")
     if f.ndim != 2 or f.shape[1] != 3:
         raise ValueError(f"faces must have shape (m, 3), got {f.shape}")
     if not np.issubdtype(f.dtype, np.integer):
@@ -185,7 +177,7 @@ def validate(verts: Mesh | Float[Array, "V 3"], faces: Int[Array, "F 3"] | None 
         verts, faces = verts.verts, verts.faces
     elif faces is None:
         raise ValueError("validate needs faces when verts is not a Mesh")
-    if isinstance(verts, jax.core.Tracer):
+    if not checks.is_concrete(verts):
         raise ValueError("validate needs concrete verts, got a traced value; call it outside jit")
     v = np.asarray(verts)
     _check_verts_array(v.shape, v.dtype)
@@ -349,7 +341,7 @@ def uniform_laplacian(faces: Int[np.ndarray, "F 3"], n_verts: int) -> sp.csr_mat
 
 
 def _host_mesh(verts, faces) -> tuple[np.ndarray, np.ndarray]:
-    if isinstance(verts, jax.core.Tracer):
+    if not checks.is_concrete(verts):
         raise ValueError("host-side mesh functions need concrete verts, got a traced value")
     v = np.asarray(verts)
     _check_verts_array(v.shape, v.dtype)
@@ -413,7 +405,7 @@ def _check_face_ids(face_ids, n_faces: int, n_points: int) -> None:
         raise ValueError(f"face_ids must have shape ({n_points},), got {tuple(face_ids.shape)}")
     if not jnp.issubdtype(face_ids.dtype, jnp.integer):
         raise ValueError(f"face_ids must be integers, got dtype {face_ids.dtype}")
-    fid = _concrete(face_ids)
+    fid = checks.concrete(face_ids)
     if fid is not None and fid.size and (fid.min() < 0 or fid.max() >= n_faces):
         raise ValueError(f"face_ids must lie in [0, {n_faces}), got range [{fid.min()}, {fid.max()}]")
 

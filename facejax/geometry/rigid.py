@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float
+from facejax import checks
 
 __all__ = ["kabsch", "umeyama", "irls_weight", "apply", "compose", "invert", "rotation_angle", "rotvec_to_matrix",
            "skew", "vee_cross",
@@ -31,10 +32,6 @@ _COLLINEAR_RTOL = 1e-6
 
 
 # ---------------------------------------------------------------------------------------------- checks
-
-def _concrete(*xs) -> bool:
-    return not any(isinstance(x, jax.core.Tracer) for x in xs)
-
 
 def _as_points(x, name: str):
     x = jnp.asarray(x)
@@ -72,10 +69,9 @@ def check_correspondences(src, dst, weights=None, *, min_points: int = 3, names=
         w = w.astype(dtype)
     if n < min_points:
         raise ValueError(f"need at least {min_points} non-collinear points, got {n}")
-    if _concrete(src, dst, w):
+    if checks.is_concrete(src, dst, w):
         for name, a in ((names[0], src), (names[1], dst), ("weights", w)):
-            if not bool(jnp.all(jnp.isfinite(a))):
-                raise ValueError(f"{name} must be finite, found NaN or inf")
+            checks.finite(a, name)
         wn = np.asarray(w, np.float64)
         if (wn < 0).any():
             raise ValueError(f"weights must be non-negative, found min {wn.min()}")
@@ -301,9 +297,9 @@ def robust_rigid(src: Float[Array, "n 3"], dst: Float[Array, "n 3"], weights: Fl
     src, dst, w = check_correspondences(src, dst, weights)
     if loss not in LOSSES:
         raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
-    if not isinstance(scale, numbers.Real) and _concrete(scale):
+    if not isinstance(scale, numbers.Real) and checks.is_concrete(scale):
         scale = float(np.asarray(scale))
-    if _concrete(scale) and not (np.isfinite(scale) and float(scale) > 0):
+    if checks.is_concrete(scale) and not (np.isfinite(scale) and float(scale) > 0):
         raise ValueError(f"scale must be a positive finite number, got {scale!r}")
     if not isinstance(max_steps, numbers.Integral) or isinstance(max_steps, bool) or max_steps < 1:
         raise ValueError(f"max_steps must be a positive int, got {max_steps!r}")

@@ -76,6 +76,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from facejax import checks
 from facejax.geometry import rigid
 
 
@@ -258,18 +259,9 @@ def _stabilize(X, y, w, s, n, h, tau, c, lam, *, loss, use_skull, consensus, ite
 
 # -------------------------------------------------------------------------------------------- checking
 
-def _concrete(*xs) -> bool:
-    return not any(isinstance(x, jax.core.Tracer) for x in xs)
-
-
 def _float(x):
     x = jnp.asarray(x)
     return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.float32)
-
-
-def _check_finite(name, a):
-    if _concrete(a) and not bool(jnp.all(jnp.isfinite(a))):
-        raise ValueError(f"{name} must be finite, found NaN or inf")
 
 
 def _positive_number(name, value, *, allow_zero=False):
@@ -292,8 +284,8 @@ def _prepare(frames, reference, weights, skull, thickness, robust, scale, skull_
         raise ValueError(f"need at least 3 vertices, got {V}")
     dtype = jnp.result_type(_float(X).dtype, _float(y).dtype)
     X, y = X.astype(dtype), y.astype(dtype)
-    _check_finite(name, X)
-    _check_finite("reference", y)
+    checks.finite(X, name, what="frame")
+    checks.finite(y, "reference")
     if robust not in ROBUST:
         raise ValueError(f"robust must be one of {ROBUST}, got {robust!r}")
     scale = _positive_number("scale", scale)
@@ -314,10 +306,10 @@ def _prepare(frames, reference, weights, skull, thickness, robust, scale, skull_
     if s.shape != (V, 3):
         raise ValueError(f"skull must be (V, 3) = ({V}, 3) points in correspondence with the skin, got {s.shape}")
     s = s.astype(dtype)
-    _check_finite("skull", s)
+    checks.finite(s, "skull")
     d = y - s
     depth = jnp.linalg.norm(d, axis=-1)
-    if _concrete(depth, w):
+    if checks.is_concrete(depth, w):
         bad = np.flatnonzero((np.asarray(depth) <= 1e-6) & (np.asarray(w) > 0))
         if bad.size:
             raise ValueError(f"skull coincides with the reference skin at weighted vertex {bad[0]}; the tissue "
@@ -330,8 +322,8 @@ def _prepare(frames, reference, weights, skull, thickness, robust, scale, skull_
         if h.shape != (V,):
             raise ValueError(f"thickness must have shape ({V},), got {h.shape}")
         h = h.astype(dtype)
-        _check_finite("thickness", h)
-        if _concrete(h) and bool(jnp.any(h < 0)):
+        checks.finite(h, "thickness")
+        if checks.is_concrete(h) and bool(jnp.any(h < 0)):
             raise ValueError(f"thickness must be >= 0 mm, found min {float(jnp.min(h))}")
     if thin_tissue is None:
         tau = jnp.ones((V,), dtype)

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from facejax import checks
 from facejax import train as _train
 from facejax.data import formats
 from facejax.geometry import rigid
@@ -39,18 +40,11 @@ N_EXPRESSIONS = formats.FW_EXPRESSIONS   # 47, shape_0 = neutral
 N_TRAIN = 140                            # Jiang et al. 2019: identities 1-140 train, 141-150 test
 
 
-def _check_int(x, name: str, lo: int) -> int:
-    if isinstance(x, bool) or not isinstance(x, numbers.Integral) or x < lo:
-        raise ValueError(f"{name} must be an integer >= {lo}, got {x!r}")
-    return int(x)
-
-
 def _check_verts(verts, name: str) -> np.ndarray:
     v = np.asarray(verts)
     if v.ndim != 4 or v.shape[1] != N_EXPRESSIONS or v.shape[-1] != 3:
         raise ValueError(f"{name} must be (I, {N_EXPRESSIONS}, V, 3) FaceWarehouse meshes, got shape {v.shape}")
-    if not np.all(np.isfinite(v)):
-        raise ValueError(f"{name} contains NaN or inf")
+    checks.finite(v, name)
     return v
 
 
@@ -72,7 +66,7 @@ def split(data: dict, n_train: int = N_TRAIN) -> tuple[dict, dict]:
                          f"got shape {tester.shape}")
     if len(np.unique(tester)) != len(tester):
         raise ValueError(f"data['tester'] holds repeated tester numbers: {tester.tolist()}")
-    n_train = _check_int(n_train, "n_train", 2)
+    n_train = checks.integer(n_train, "n_train", 2)
     I = verts.shape[0]
     if I <= n_train:
         raise ValueError(f"the protocol needs more than n_train={n_train} identities ({n_train} to train, at "
@@ -91,7 +85,7 @@ def config(n_verts: int, **overrides) -> sdfm.Config:
     Config fields (e.g. ``kl_weight=1e-5`` as in Jiang et al.'s code). The Config does not depend on V;
     ``n_verts`` (the mesh's vertex count, for ``sdfm.init``) is checked here (>= 3, as Kabsch alignment
     needs) so a wrong count fails early."""
-    _check_int(n_verts, "n_verts", 3)
+    checks.integer(n_verts, "n_verts", 3)
     fields = {"n_id": 50, "n_exp": 25, "n_blend": N_EXPRESSIONS, "albedo": False}
     clash = sorted(set(overrides) & set(fields))
     if clash:
@@ -130,7 +124,7 @@ def make_augmented_sampler(ds: sdfm.Dataset, train_verts: Float[Array, "I 47 V 3
         raise ValueError("train_verts are not the meshes the dataset was built from (their neutrals differ)")
     if I < 2:
         raise ValueError(f"synthetic identities need at least 2 training identities, got {I}")
-    batch_size = _check_int(batch_size, "batch_size", 2)
+    batch_size = checks.integer(batch_size, "batch_size", 2)
     # sdfm's sampler mixes normalised displacements, which equals normalising the mixed meshes (the
     # normalisation is affine); only the keys a geometry-only loss reads are kept.
     sample = sdfm.make_sampler(ds, batch_size, mix=(batch_size // 2) / batch_size)
@@ -224,7 +218,7 @@ def run_protocol(root, steps: int, *, n_train: int = N_TRAIN, batch_size: int = 
     go to :func:`facejax.train.train`. Returns :func:`evaluate`'s dict plus ``"params"``, ``"config"``,
     ``"normaliser"``, ``"history"`` (training records) and ``"tester_train"`` / ``"tester_test"`` (numbers).
     """
-    steps = _check_int(steps, "steps", 1)
+    steps = checks.integer(steps, "steps", 1)
     if not (isinstance(scale, numbers.Real) and np.isfinite(scale) and scale > 0):
         raise ValueError(f"scale must be a finite number > 0, got {scale!r}")
     data = formats.load_facewarehouse(Path(root))

@@ -40,6 +40,7 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float
 
+from facejax import checks
 from facejax.nn import dense
 
 __all__ = ["Config", "CODE_INIT_STD", "init", "apply", "loss", "make_loss_fn", "fit_codes", "n_params"]
@@ -125,17 +126,11 @@ def _check_array(x, what: str) -> Array:
     x = jnp.asarray(x)
     if x.size == 0:
         raise ValueError(f"{what} is empty (shape {x.shape})")
-    # numpy on concrete values only: inside a jit trace the check is skipped.
-    if not isinstance(x, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(x))):
-        raise ValueError(f"{what} contains NaN or inf")
-    return x
+    return checks.finite(x, what)          # concrete values only: skipped inside a jit trace
 
 
 def _check_points(x, what: str) -> Array:
-    x = jnp.asarray(x)
-    if x.ndim < 2 or x.shape[-1] != 3:
-        raise ValueError(f"{what} must be (B, M, 3), got shape {x.shape}")
-    return _check_array(x, what)
+    return jnp.asarray(checks.points(x, what, lead=None))      # (..., M, 3), usually (B, M, 3)
 
 
 def _check_net(net: dict, cfg: Config) -> None:
@@ -219,7 +214,7 @@ def loss(params: dict, cfg: Config, batch: dict, key=None) -> tuple[Array, dict]
     index = jnp.asarray(batch["index"])
     if index.ndim != 1 or not jnp.issubdtype(index.dtype, jnp.integer):
         raise ValueError(f"index must be (B,) integers, got shape {index.shape} dtype {index.dtype}")
-    if not isinstance(index, jax.core.Tracer) and index.size:
+    if checks.is_concrete(index) and index.size:
         # numpy, not jnp: inside a jit trace jnp.min of a closed-over array would be traced
         lo, hi = int(np.min(np.asarray(index))), int(np.max(np.asarray(index)))
         if lo < 0 or hi >= codes.shape[0]:

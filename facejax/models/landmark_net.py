@@ -33,6 +33,7 @@ import numpy as np
 import scipy.spatial.transform
 from jaxtyping import Array, Float
 
+from facejax import checks
 from facejax.models import sdfm
 from facejax.nn import activations, dense, resmlp
 
@@ -78,23 +79,13 @@ class Config:
 
 # --------------------------------------------------------------------------------------- normalisation
 
-def _concrete(x) -> bool:
-    return not isinstance(x, jax.core.Tracer)
-
-
-def _has_nonfinite(x) -> bool:
-    # numpy, not jnp: on a concrete array closed over inside a jit trace, jnp ops would return tracers.
-    return _concrete(x) and not np.all(np.isfinite(np.asarray(x)))
-
-
 def _check_landmarks(lm, name: str = "landmarks") -> Array:
     lm = jnp.asarray(lm)
     if not jnp.issubdtype(lm.dtype, jnp.floating):
         lm = lm.astype(jnp.float32)
     if lm.ndim < 2 or lm.shape[-2:] != (N_LANDMARKS, 2):
         raise ValueError(f"{name} must be 2-D iBUG-68 landmarks (..., {N_LANDMARKS}, 2), got shape {lm.shape}")
-    if _has_nonfinite(lm):
-        raise ValueError(f"{name} contain NaN or inf")
+    checks.finite(lm, name)
     return lm
 
 
@@ -109,7 +100,7 @@ def normalize_landmarks(lm: Float[Array, "... 68 2"]) -> Float[Array, "... 136"]
     (concrete inputs; under jit only shapes are checked)."""
     lm = _check_landmarks(lm)
     out, d, spread = _normalise(lm)
-    if _concrete(d):
+    if checks.is_concrete(d):
         d, spread = np.asarray(d), np.asarray(spread)
         bad = (d <= _MIN_EYE_FRACTION * spread) | (d == 0)
         if bad.any():
@@ -178,8 +169,7 @@ def apply(params: dict, cfg: Config, lm_normalised: Float[Array, "... 136"]) -> 
     if x.ndim < 1 or x.shape[-1] != _IN:
         raise ValueError(f"normalised landmarks must have a last axis of {_IN} (68 x 2 flattened), "
                          f"got shape {x.shape}")
-    if _has_nonfinite(x):
-        raise ValueError("normalised landmarks contain NaN or inf")
+    checks.finite(x, "normalised landmarks")
     return _apply(params, cfg, x)
 
 

@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from facejax import checks
 from facejax.nn import activations, mlp
 
 __all__ = ["Config", "init", "encode", "decode", "apply", "loss", "make_loss_fn", "n_params"]
@@ -81,10 +82,7 @@ def _check(x, shape_tail: tuple[int, ...], what: str, expected: str) -> Array:
         raise ValueError(f"{what} must be {expected}, got shape {x.shape}")
     if x.size == 0:
         raise ValueError(f"{what} is empty (shape {x.shape})")
-    # numpy on concrete values only: inside a jit trace the check is skipped.
-    if not isinstance(x, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(x))):
-        raise ValueError(f"{what} contains NaN or inf")
-    return x
+    return checks.finite(x, what)          # concrete values only: skipped inside a jit trace
 
 
 def encode(params: dict, cfg: Config, offsets: Float[Array, "*b V 3"]) -> Float[Array, "*b D"]:

@@ -22,6 +22,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from facejax import checks
+
 __all__ = ["PCAModel", "fit_pca", "encode", "decode", "reconstruct", "mean_vertex_error", "compare_pca",
            "PCA_DIMS"]
 
@@ -88,11 +90,6 @@ def _check_model(model: PCAModel) -> tuple[int, int]:
     return k, V
 
 
-def _check_finite(name: str, x) -> None:
-    if not isinstance(x, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(x))):
-        raise ValueError(f"{name} contains NaN or inf")
-
-
 def _meshes_and_model(model: PCAModel, shapes):
     _, V = _check_model(model)
     x = jnp.asarray(shapes)
@@ -100,7 +97,7 @@ def _meshes_and_model(model: PCAModel, shapes):
         raise ValueError(f"shapes must be (..., {V}, 3), got shape {x.shape}")
     if not jnp.issubdtype(x.dtype, jnp.floating):
         x = x.astype(jnp.float32)
-    _check_finite("shapes", x)
+    checks.finite(x, "shapes")
     return x, jnp.asarray(model.mean, x.dtype), jnp.asarray(model.components, x.dtype)
 
 
@@ -134,7 +131,7 @@ def decode(model: PCAModel, coeffs: Float[Array, "... k"]) -> Float[Array, "... 
         raise ValueError(f"coeffs must have a last axis of length k={k}, got shape {c.shape}")
     if not jnp.issubdtype(c.dtype, jnp.floating):
         c = c.astype(jnp.float32)
-    _check_finite("coeffs", c)
+    checks.finite(c, "coeffs")
     return _decode(c, jnp.asarray(model.mean, c.dtype), jnp.asarray(model.components, c.dtype))
 
 
@@ -154,14 +151,14 @@ def mean_vertex_error(a: Float[Array, "... V 3"], b: Float[Array, "... V 3"],
     d = a - b
     if not jnp.issubdtype(d.dtype, jnp.floating):
         d = d.astype(jnp.float32)
-    _check_finite("a - b", d)
+    checks.finite(d, "a - b")
     dist = jnp.sqrt(jnp.sum(d * d, -1))
     if vertex_mask is None:
         return jnp.mean(dist, -1)
     m = jnp.asarray(vertex_mask)
     if m.shape != (a.shape[-2],):
         raise ValueError(f"vertex_mask must have shape ({a.shape[-2]},), got {m.shape}")
-    if not isinstance(m, jax.core.Tracer) and not bool(jnp.any(m)):
+    if checks.is_concrete(m) and not bool(jnp.any(m)):
         raise ValueError("vertex_mask selects no vertex")
     m = m.astype(dist.dtype)
     return jnp.sum(dist * m, -1) / jnp.sum(m)

@@ -36,6 +36,7 @@ import numpy as np
 import scipy.optimize
 from jaxtyping import Array, Float, Int
 
+from facejax import checks
 from facejax.nn import activations, dense, resmlp
 
 __all__ = ["Config", "Output", "Normaliser", "Dataset", "init", "n_vertices", "encode_identity",
@@ -131,12 +132,6 @@ def n_vertices(params: dict, cfg: Config) -> int:
 
 # ------------------------------------------------------------------------------------------- validation
 
-def _check_finite(name: str, x) -> None:
-    # numpy, not jnp: inside a jit trace a concrete (closed-over) array would give a traced jnp.all.
-    if not isinstance(x, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(x))):
-        raise ValueError(f"{name} contains NaN or inf")
-
-
 def _check_faces(params: dict, cfg: Config, x, name: str) -> Array:
     x = jnp.asarray(x, jnp.float32)
     V, c = n_vertices(params, cfg), cfg.channels
@@ -144,15 +139,7 @@ def _check_faces(params: dict, cfg: Config, x, name: str) -> Array:
         raise ValueError(f"{name} must be normalised displacements (..., {V}, {c}), got shape {x.shape}")
     if x.shape[-2] != V:
         raise ValueError(f"{name} has {x.shape[-2]} vertices but the model has {V}")
-    _check_finite(name, x)
-    return x
-
-
-def _check_last(x, n: int, name: str) -> Array:
-    x = jnp.asarray(x, jnp.float32)
-    if x.ndim < 1 or x.shape[-1] != n:
-        raise ValueError(f"{name} must have a last axis of length {n}, got shape {x.shape}")
-    _check_finite(name, x)
+    checks.finite(x, name)
     return x
 
 
@@ -188,7 +175,7 @@ def encode_identity(params: dict, cfg: Config, x_id: Float[Array, "... V c"]
 def encode_expression(params: dict, cfg: Config, b: Float[Array, "... nb"]
                       ) -> tuple[Float[Array, "... n_exp"], Float[Array, "... n_exp"]]:
     """Expression VAE (spec 2.5): blendweights (..., n_blend) -> (mu_exp, logvar_exp), each (..., n_exp)."""
-    b = _check_last(b, cfg.n_blend, "blendweights b")
+    b = checks.last_axis(b, "blendweights b", cfg.n_blend)
     return _vae_apply(params["exp"], b, _act(cfg))
 
 
@@ -201,8 +188,8 @@ def decode(params: dict, cfg: Config, z_id: Float[Array, "... n_id"], z_exp: Flo
            ) -> Float[Array, "... V c"]:
     """Joint decoder (spec 2.6): codes -> normalised displacements (..., V, c). Leading axes of the two
     codes broadcast (one identity code against a sequence of expression codes, say)."""
-    z_id = _check_last(z_id, cfg.n_id, "z_id")
-    z_exp = _check_last(z_exp, cfg.n_exp, "z_exp")
+    z_id = checks.last_axis(z_id, "z_id", cfg.n_id)
+    z_exp = checks.last_axis(z_exp, "z_exp", cfg.n_exp)
     lead = jnp.broadcast_shapes(z_id.shape[:-1], z_exp.shape[:-1])
     z = jnp.concatenate([jnp.broadcast_to(z_id, lead + z_id.shape[-1:]),
                          jnp.broadcast_to(z_exp, lead + z_exp.shape[-1:])], -1)
@@ -619,7 +606,7 @@ def interpolate_expressions(params: dict, cfg: Config, norm: Normaliser, z_id: F
     """Meshes along the straight blendweight path ``(1 - t) b_a + t b_b`` (Fig. 3.6): vertices (T, V, 3) mm,
     albedo (T, V, 3) or None, and with ``track_vertex`` the trajectory (T, 3) mm of that vertex (the
     decoder bends it even though the weights move on a line)."""
-    b_a, b_b = _check_last(b_a, cfg.n_blend, "b_a"), _check_last(b_b, cfg.n_blend, "b_b")
+    b_a, b_b = checks.last_axis(b_a, "b_a", cfg.n_blend), checks.last_axis(b_b, "b_b", cfg.n_blend)
     ts = jnp.asarray(ts, jnp.float32).reshape(-1)
     verts, alb = synthesize(params, cfg, norm, z_id, (1.0 - ts)[:, None] * b_a + ts[:, None] * b_b)
     if track_vertex is None:

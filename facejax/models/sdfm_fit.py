@@ -28,6 +28,7 @@ import optax
 import scipy.spatial
 from jaxtyping import Array, Float
 
+from facejax import checks
 from facejax.geometry import rigid
 from facejax.models import sdfm
 
@@ -108,11 +109,11 @@ def fit_codes(params: dict, cfg: sdfm.Config, norm: sdfm.Normaliser, target: Flo
     w = jnp.ones(V) if weights is None else jnp.asarray(weights, jnp.float32)
     if w.shape != (V,) or not bool(jnp.all(jnp.isfinite(w))) or bool(jnp.any(w < 0)) or not float(w.sum()) > 0:
         raise ValueError(f"weights must be ({V},), finite, >= 0 and not all 0")
-    zi = jnp.zeros(cfg.n_id) if z_id is None else sdfm._check_last(z_id, cfg.n_id, "z_id")
+    zi = jnp.zeros(cfg.n_id) if z_id is None else checks.last_axis(z_id, "z_id", cfg.n_id)
     if z_exp is None:
         b0 = jnp.eye(cfg.n_blend)[0] if b_init is None else b_init
         z_exp = sdfm.encode_expression(params, cfg, b0)[0]
-    ze = sdfm._check_last(z_exp, cfg.n_exp, "z_exp")
+    ze = checks.last_axis(z_exp, "z_exp", cfg.n_exp)
     zi, ze, errs = _adam_fit(params, cfg, jnp.asarray(norm.mean_neutral), float(norm.sigma_geo), target, w, zi, ze,
                              float(lr), float(prior), steps=int(steps), fit_identity=fit_identity,
                              fit_expression=fit_expression)

@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
+from facejax import checks
 from facejax.nn import dense, mlp, norm, xca, xcit
 
 __all__ = ["Config", "Normaliser", "init", "n_params", "prepare_dataset", "normaliser_for", "with_normaliser",
@@ -189,8 +190,7 @@ def prepare_dataset(shapes: Float[Array, "S V 3"], canonical: str | int | np.nda
     shapes = np.asarray(shapes, np.float32)
     if shapes.ndim != 3 or shapes.shape[-1] != 3 or shapes.shape[0] == 0 or shapes.shape[1] == 0:
         raise ValueError(f"shapes must be a non-empty (S, V, 3) array, got shape {shapes.shape}")
-    if not np.all(np.isfinite(shapes)):
-        raise ValueError("shapes contain NaN or inf")
+    checks.finite(shapes, "shapes")
     if isinstance(canonical, str):
         if canonical != "mean":
             raise ValueError(f"canonical must be 'mean', an index or a (V, 3) array, got {canonical!r}")
@@ -220,14 +220,7 @@ def normaliser_for(canonical: Float[Array, "V 3"], offsets: Float[Array, "S V 3"
 # --- checks ----------------------------------------------------------------------------------------------
 
 def _check_points(x, name: str, n: int | None = None) -> Array:
-    shape = getattr(x, "shape", None)
-    if shape is None or len(shape) != 3 or shape[-1] != 3:
-        raise ValueError(f"{name} must be a (B, N, 3) array of points, got shape {shape}")
-    if shape[1] == 0:
-        raise ValueError(f"{name} is an empty point set (N = 0)")
-    if n is not None and shape[1] != n:
-        raise ValueError(f"{name} must have {n} points to match, got {shape[1]}")
-    return jnp.asarray(x, jnp.float32)
+    return jnp.asarray(checks.points(x, name, n, lead=1), jnp.float32)       # (B, N, 3)
 
 
 def _check_mask(mask, shape, name: str):

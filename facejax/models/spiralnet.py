@@ -46,6 +46,7 @@ import numpy as np
 import scipy.sparse as sp
 from jaxtyping import Array, Float, Int
 
+from facejax import checks
 from facejax.geometry import _igl
 from facejax.geometry import mesh as mesh_lib
 from facejax.nn import dense
@@ -337,10 +338,7 @@ def _check(x, tail: tuple[int, ...], what: str, expected: str) -> Array:
         raise ValueError(f"{what} is empty (shape {x.shape})")
     if not jnp.issubdtype(x.dtype, jnp.floating):
         raise ValueError(f"{what} must be floating point, got dtype {x.dtype}")
-    # Finiteness only on concrete values; inside a jit trace it cannot be checked.
-    if not isinstance(x, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(x))):
-        raise ValueError(f"{what} contains NaN or inf")
-    return x
+    return checks.finite(x, what)          # concrete values only: skipped inside a jit trace
 
 
 def encode(params: dict, cfg: Config, hier: Hierarchy, offsets: Float[Array, "B V 3"]) -> Float[Array, "B D"]:

@@ -32,10 +32,11 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
+
+from facejax import checks
 
 __all__ = ["Camera", "intrinsics", "look_at", "camera", "project", "check_camera", "check_sees",
            "orbit", "rig", "RIGS", "to_mitsuba", "fov_x_deg"]
@@ -70,23 +71,17 @@ class Camera(NamedTuple):
 
 # ---------------------------------------------------------------------------------------------- checks
 
-def _concrete(*xs) -> bool:
-    return not any(isinstance(x, jax.core.Tracer) for x in xs)
-
-
 def _float(x, name: str, shape: tuple[int, ...]):
     x = jnp.asarray(x)
     if x.shape != shape:
         raise ValueError(f"{name} must have shape {shape}, got {x.shape}")
     if not jnp.issubdtype(x.dtype, jnp.floating):
         x = x.astype(jnp.float32)
-    if _concrete(x) and not bool(jnp.all(jnp.isfinite(x))):
-        raise ValueError(f"{name} must be finite, found NaN or inf")
-    return x
+    return checks.finite(x, name)
 
 
 def _size(x, name: str) -> int:
-    if isinstance(x, jax.core.Tracer):
+    if not checks.is_concrete(x):
         return x
     if isinstance(x, (bool, np.bool_)) or not float(x).is_integer() or int(x) <= 0:
         raise ValueError(f"{name} must be a positive integer number of pixels, got {x!r}")
@@ -103,13 +98,13 @@ def check_camera(cam: Camera) -> Camera:
     K = _float(cam.K, "K", (3, 3))
     w2c = _float(cam.world_to_camera, "world_to_camera", (4, 4))
     width, height = _size(cam.width, "width"), _size(cam.height, "height")
-    if _concrete(K):
+    if checks.is_concrete(K):
         k = np.asarray(K, np.float64)
         if not (k[0, 0] > 0 and k[1, 1] > 0):
             raise ValueError(f"focal lengths must be positive, got fx={k[0, 0]}, fy={k[1, 1]}")
         if not (np.allclose(k[2], [0, 0, 1]) and k[1, 0] == 0):
             raise ValueError(f"K must be upper triangular with last row (0, 0, 1), got {k.tolist()}")
-    if _concrete(w2c):
+    if checks.is_concrete(w2c):
         m = np.asarray(w2c, np.float64)
         r = m[:3, :3]
         if not np.allclose(m[3], [0, 0, 0, 1]):
@@ -159,7 +154,7 @@ def look_at(eye, target, up=(0.0, 1.0, 0.0)) -> Float[Array, "4 4"]:
     eye, target, up = (_float(a, n, (3,)) for a, n in ((eye, "eye"), (target, "target"), (up, "up")))
     fwd = target - eye
     right = jnp.cross(fwd, up)
-    if _concrete(fwd, right):
+    if checks.is_concrete(fwd, right):
         if float(jnp.linalg.norm(fwd)) < _DEGENERATE:
             raise ValueError("look_at: eye and target coincide, the view direction is undefined")
         if float(jnp.linalg.norm(right)) < _DEGENERATE * float(jnp.linalg.norm(fwd)) * max(
@@ -205,8 +200,7 @@ def project(points: Float[Array, "n 3"], cam: Camera) -> tuple[Float[Array, "n 2
         raise ValueError(f"points must be an (n, 3) array, got shape {pts.shape}")
     if not jnp.issubdtype(pts.dtype, jnp.floating):
         pts = pts.astype(jnp.float32)
-    if _concrete(pts) and not bool(jnp.all(jnp.isfinite(pts))):
-        raise ValueError("points must be finite, found NaN or inf")
+    checks.finite(pts, "points")
     cam = check_camera(cam)
     R, t = cam.world_to_camera[:3, :3], cam.world_to_camera[:3, 3]
     pc = pts @ R.T + t

@@ -64,6 +64,7 @@ from jaxtyping import Float
 from tqdm.auto import tqdm
 
 from facejax import atomic
+from facejax import checks
 from facejax import io as _fio
 from facejax.data import synthfaces as sf
 from facejax.data.synthfaces.landmarks import landmark_uv
@@ -113,19 +114,13 @@ def item_seed(seed: int, index: int) -> int:
     return int(np.random.SeedSequence([int(seed), int(index)]).generate_state(1, np.uint32)[0])
 
 
-def _check_int(x, name: str, lo: int = 0) -> int:
-    if isinstance(x, (bool, np.bool_)) or not isinstance(x, (int, np.integer)) or x < lo:
-        raise ValueError(f"{name} must be an integer >= {lo}, got {x!r}")
-    return int(x)
-
-
 def _check_shard(shard) -> tuple[int, int]:
     try:
         i, n = shard
     except (TypeError, ValueError):
         raise ValueError(f"shard must be a pair (i, n) with 0 <= i < n, got {shard!r}") from None
-    n = _check_int(n, "shard count n", 1)
-    i = _check_int(i, "shard index i", 0)
+    n = checks.integer(n, "shard count n", 1)
+    i = checks.integer(i, "shard index i", 0)
     if i >= n:
         raise ValueError(f"shard must be (i, n) with 0 <= i < n, got {shard!r}")
     return i, n
@@ -146,7 +141,7 @@ def _check_items(items) -> list[Item]:
             if not (isinstance(f, str) and _NAME.fullmatch(f) and not f.startswith(".")
                     and os.path.splitext(f)[1] in FORMATS):
                 raise ValueError(f"item {it.name!r}: file {f!r} must be a plain name ending in one of {FORMATS}")
-        _check_int(it.index, f"item {it.name!r} index")
+        checks.integer(it.index, f"item {it.name!r} index")
         if it.name in names:
             raise ValueError(f"duplicate item name {it.name!r}")
         if it.index in indices:
@@ -288,7 +283,7 @@ def build(items: Sequence[Item], render_one: Callable[[Item, int], Mapping[str, 
     stay, and rerunning resumes. Returns a :class:`BuildResult`.
     """
     i, n = _check_shard(shard)
-    seed = _check_int(seed, "seed")
+    seed = checks.integer(seed, "seed")
     items = _check_items(items)
     if not callable(render_one):
         raise ValueError("render_one must be callable as render_one(item, seed)")
@@ -355,7 +350,7 @@ def subject_identity(subject: int, seed: int = 0) -> dict:
     """SynthFaceDB identity of ``subject``: identity ``subject`` of ``build_database`` with this ``seed``
     (``split(split(PRNGKey(seed), 3)[0], n)[subject]``; JAX's partitionable threefry makes ``split``
     prefix-consistent, so splitting ``subject + 1`` keys gives the same key as any larger ``n``)."""
-    subject, seed = _check_int(subject, "subject"), _check_int(seed, "seed")
+    subject, seed = checks.integer(subject, "subject"), checks.integer(seed, "seed")
     key_id = jax.random.split(jax.random.PRNGKey(seed), 3)[0]
     return sf.sample_identity(jax.random.split(key_id, subject + 1)[subject])
 
@@ -364,10 +359,10 @@ def split_subjects(n: int = 47, train: int = 24, seed: int = 0) -> tuple[tuple[i
     """The thesis's random subject split of its in-house 4K landmark set (spec 02 Sec. 4.1: 47
     subjects, 24 for training, 23 for testing): a permutation of ``range(n)`` drawn with ``seed``;
     returns the sorted ``(train ids, test ids)``."""
-    n, train = _check_int(n, "n", 2), _check_int(train, "train", 1)
+    n, train = checks.integer(n, "n", 2), checks.integer(train, "train", 1)
     if train >= n:
         raise ValueError(f"need 1 <= train < n, got train={train}, n={n}")
-    order = np.random.default_rng(_check_int(seed, "seed")).permutation(n)
+    order = np.random.default_rng(checks.integer(seed, "seed")).permutation(n)
     return tuple(sorted(int(s) for s in order[:train])), tuple(sorted(int(s) for s in order[train:]))
 
 
@@ -376,7 +371,7 @@ def split_subjects(n: int = 47, train: int = 24, seed: int = 0) -> tuple[tuple[i
 def _check_subjects(subjects) -> tuple[int, ...]:
     if isinstance(subjects, (int, np.integer, str)) or subjects is None:
         raise ValueError(f"subjects must be a sequence of non-negative integers, got {subjects!r}")
-    s = tuple(_check_int(x, "subject") for x in subjects)
+    s = tuple(checks.integer(x, "subject") for x in subjects)
     if not s or len(set(s)) != len(s):
         raise ValueError(f"subjects must be a non-empty sequence of distinct integers, got {subjects!r}")
     return s
@@ -444,8 +439,8 @@ def _studio() -> np.ndarray:
 
 
 def _render_settings(spp, irradiance_samples, envmap, light_yaw_deg, specular, exposure) -> tuple[np.ndarray, dict]:
-    spp = _check_int(spp, "spp", 1)
-    irradiance_samples = _check_int(irradiance_samples, "irradiance_samples", 2)
+    spp = checks.integer(spp, "spp", 1)
+    irradiance_samples = checks.integer(irradiance_samples, "irradiance_samples", 2)
     for name, x, lo, hi in (("light_yaw_deg", light_yaw_deg, 0.0, 180.0), ("specular", specular, 0.0, 1.0),
                             ("exposure", exposure, 1e-12, math.inf)):
         if isinstance(x, bool) or not (isinstance(x, (int, float, np.floating, np.integer)) and math.isfinite(x)
@@ -631,7 +626,7 @@ def landmark_images(out_dir, *, subjects: Sequence[int], expressions: Sequence[s
     subjects, expressions = _check_subjects(subjects), _check_expressions(expressions)
     if not (isinstance(occlusion_tol_mm, (int, float)) and math.isfinite(occlusion_tol_mm) and occlusion_tol_mm >= 0):
         raise ValueError(f"occlusion_tol_mm must be >= 0, got {occlusion_tol_mm!r}")
-    seed, extras_name = _check_int(seed, "seed"), _fn_name(extras_fn)
+    seed, extras_name = checks.integer(seed, "seed"), _fn_name(extras_fn)
     env, st = _render_settings(spp, irradiance_samples, envmap, light_yaw_deg, specular, exposure)
     cams = _views(views, resolution)
     top = _topology(vertices)
@@ -692,7 +687,7 @@ def aligned_camera(cam: _camera.Camera, transform: Float[np.ndarray, "3 3"], siz
     k = np.asarray(cam.K, np.float64)
     if abs(k[0, 1]) > 1e-9 * k[0, 0] or abs(k[0, 0] - k[1, 1]) > 1e-6 * k[0, 0]:
         raise ValueError("aligned_camera needs square pixels without skew (fx == fy)")
-    size = _check_int(size, "size", 1)
+    size = checks.integer(size, "size", 1)
     rot = a / s
     c = a @ (k[:2, 2] - 0.5) + off + 0.5
     k2 = np.array([[s * k[0, 0], 0.0, c[0]], [0.0, s * k[0, 0], c[1]], [0.0, 0.0, 1.0]])
@@ -735,7 +730,7 @@ def projection_pairs(out_dir, *, subjects: Sequence[int], expressions: Sequence[
         raise ValueError(f"resolution must be one of {_PROJECTION_SIZES}, got {resolution!r}")
     _check_shard(shard)
     subjects, expressions = _check_subjects(subjects), _check_expressions(expressions)
-    seed, extras_name = _check_int(seed, "seed"), _fn_name(extras_fn)
+    seed, extras_name = checks.integer(seed, "seed"), _fn_name(extras_fn)
     env, st = _render_settings(spp, irradiance_samples, envmap, light_yaw_deg, specular, exposure)
     cams = _views(views, resolution if isinstance(views, str) else None)
     top = _topology(vertices)
@@ -798,10 +793,10 @@ def multiview(out_dir, *, subjects: Sequence[int], expressions: Sequence[str] = 
     :func:`landmark_images`.
     """
     if resolution is not None:
-        _check_int(resolution, "resolution", 1)
+        checks.integer(resolution, "resolution", 1)
     _check_shard(shard)
     subjects, expressions = _check_subjects(subjects), _check_expressions(expressions)
-    seed, extras_name = _check_int(seed, "seed"), _fn_name(extras_fn)
+    seed, extras_name = checks.integer(seed, "seed"), _fn_name(extras_fn)
     env, st = _render_settings(spp, irradiance_samples, envmap, 0.0, specular, exposure)
     cams = _views(rig, resolution)
     top = _topology(vertices)

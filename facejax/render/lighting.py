@@ -34,6 +34,8 @@ from typing import NamedTuple, Sequence
 import numpy as np
 from jaxtyping import Float
 
+from facejax import checks
+
 __all__ = ["Softbox", "KEY", "FILL", "RIM", "direction_from_angles", "direction_to_pixel",
            "pixel_to_direction", "texel_directions", "texel_solid_angles", "lookup", "irradiance",
            "uniform", "studio", "outdoor", "from_file", "rotate", "envmap_emitter", "point_light",
@@ -57,9 +59,7 @@ def _check_envmap(envmap, name: str = "envmap") -> np.ndarray:
         raise ValueError(f"{name} must be at least 3 rows by 2 columns, got {e.shape[:2]}")
     if not np.issubdtype(e.dtype, np.number):
         raise ValueError(f"{name} must be numeric, got dtype {e.dtype}")
-    e = e.astype(np.float32)
-    if not np.all(np.isfinite(e)):
-        raise ValueError(f"{name} contains NaN or infinite values")
+    e = checks.finite(e.astype(np.float32), name)
     if np.any(e < 0):
         raise ValueError(f"{name} has negative radiance (min {float(e.min()):.3g}); radiance must be >= 0")
     return e
@@ -79,8 +79,7 @@ def _check_vectors(x, name: str, normalise: bool = True) -> np.ndarray:
     a = np.asarray(x, np.float64)
     if a.ndim != 2 or a.shape[1] != 3:
         raise ValueError(f"{name} must have shape (N, 3), got {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name} contains NaN or infinite values")
+    checks.finite(a, name)
     if normalise:
         n = np.linalg.norm(a, axis=1, keepdims=True)
         if np.any(n < 1e-12):

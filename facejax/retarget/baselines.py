@@ -45,6 +45,7 @@ import scipy.sparse as sp
 from jax.experimental import sparse as jsparse
 from jaxtyping import Array, Float, Int
 
+from facejax import checks
 from facejax.geometry import mesh as _mesh
 from facejax.geometry import rigid as _rigid
 from facejax.geometry import sparse as _sparse
@@ -61,24 +62,11 @@ def _dtype(*dtypes):
     return jax.dtypes.canonicalize_dtype(np.result_type(*dtypes, np.float32))
 
 
-def _is_concrete(*xs) -> bool:
-    return not any(isinstance(x, jax.core.Tracer) for x in xs)
-
-
 def _float_array(x, name: str):
     x = x if isinstance(x, jax.Array) else np.asarray(x)
     if not (np.issubdtype(x.dtype, np.floating) or np.issubdtype(x.dtype, np.integer)):
         raise ValueError(f"{name} must be a real array, got dtype {x.dtype}")
     return x if np.issubdtype(x.dtype, np.floating) else x.astype(np.float32)
-
-
-def _first_nonfinite(x, name: str, what: str) -> None:
-    """Raise naming the first entry along axis 0 of concrete ``x`` that holds NaN or inf."""
-    if not _is_concrete(x):
-        return
-    bad = ~np.isfinite(np.asarray(x)).reshape(x.shape[0], -1).all(1)
-    if bad.any():
-        raise ValueError(f"{name} must be finite, but {what} {int(np.argmax(bad))} holds NaN or inf")
 
 
 def _check_shapes(S, name: str):
@@ -90,19 +78,14 @@ def _check_shapes(S, name: str):
         raise ValueError(f"{name} must hold the neutral and at least one expression (N >= 2), got N = {S.shape[0]}")
     if S.shape[1] < 3:
         raise ValueError(f"{name} must have at least 3 vertices, got {S.shape[1]}")
-    _first_nonfinite(S, name, "shape")
+    checks.finite(S, name, what="shape")
     return S
 
 
 def _check_points(x, name: str, n_verts: int | None = None):
-    x = _float_array(x, name)
-    if x.ndim != 2 or x.shape[1] != 3:
-        raise ValueError(f"{name} must be (V, 3) points, got shape {x.shape}")
+    x = checks.points(x, name)
     if n_verts is not None and x.shape[0] != n_verts:
         raise ValueError(f"{name} has {x.shape[0]} vertices, expected {n_verts} (vertex correspondence)")
-    if _is_concrete(x) and not np.isfinite(np.asarray(x)).all():
-        raise ValueError(f"{name} must be finite, but vertex {int(np.argmax(~np.isfinite(np.asarray(x)).all(1)))} "
-                         "holds NaN or inf")
     return x
 
 
@@ -117,7 +100,7 @@ def _check_frames(X, n_verts: int, name: str = "X_src"):
         raise ValueError(f"{name} has {Xb.shape[1]} vertices but the source has {n_verts}")
     if Xb.shape[0] == 0:
         raise ValueError(f"{name} is an empty sequence (T = 0)")
-    _first_nonfinite(Xb, name, "frame")
+    checks.finite(Xb, name, what="frame")
     return Xb, single
 
 
@@ -195,7 +178,7 @@ def build_global_blendshapes(S: Float[Array, "N V 3"], lam_reg: float = 35.0) ->
     """
     S = _check_shapes(S, "S")
     lam = _check_nonneg(lam_reg, "lam_reg")
-    if not _is_concrete(S):
+    if not checks.is_concrete(S):
         raise ValueError("build_global_blendshapes needs concrete shapes (host precomputation); call it outside jit")
     S64 = np.asarray(S, np.float64)
     n, nv = S.shape[0] - 1, S.shape[1]
@@ -378,7 +361,7 @@ def _check_neutrals(S0, T0, faces):
     if S0.shape != T0.shape:
         raise ValueError(f"S0 and T0 must have the same vertex count (shared topology), got {S0.shape[0]} and "
                          f"{T0.shape[0]}")
-    if not _is_concrete(S0, T0):
+    if not checks.is_concrete(S0, T0):
         raise ValueError("prepare_deformation_transfer needs concrete neutrals (host factorisation); call it "
                          "outside jit")
     for name, v in (("source neutral S0", S0), ("target neutral T0", T0)):

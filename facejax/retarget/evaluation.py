@@ -10,20 +10,14 @@ from __future__ import annotations
 import numbers
 from collections.abc import Sequence
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
+from facejax import checks
+
 __all__ = ["leave_out_split", "per_vertex_error", "error_summary", "error_heatmap_colors",
            "select_shapes_by_deformation"]
-
-
-def _check_int(x, name: str, lo: int, hi: int | None = None) -> int:
-    if not isinstance(x, numbers.Integral) or isinstance(x, bool) or x < lo or (hi is not None and x > hi):
-        rng = f">= {lo}" if hi is None else f"in [{lo}, {hi}]"
-        raise ValueError(f"{name} must be an int {rng}, got {x!r}")
-    return int(x)
 
 
 def _check_shapes(x, name: str, n: int | None = None) -> np.ndarray:
@@ -31,8 +25,7 @@ def _check_shapes(x, name: str, n: int | None = None) -> np.ndarray:
     if a.ndim != 3 or a.shape[2] != 3 or a.shape[0] < 1 or (n is not None and a.shape[0] != n):
         want = f"({n if n is not None else 'N'}, V, 3)"
         raise ValueError(f"{name} must have shape {want}, got {a.shape}")
-    if not np.issubdtype(a.dtype, np.number) or not np.isfinite(a).all():
-        raise ValueError(f"{name} must be finite, found NaN, inf or a non-numeric dtype")
+    checks.finite(a, name, what="shape")
     return a.astype(np.float64)
 
 
@@ -48,9 +41,9 @@ def leave_out_split(n_shapes: int = 20, n_out: int = 4, seed: int = 0) -> tuple[
     so ``1 <= n_out <= n_shapes - 2``. The held-out set is a uniform random subset of ``1..n_shapes-1``,
     deterministic for ``seed`` (numpy's default generator).
     """
-    n_shapes = _check_int(n_shapes, "n_shapes", 3)
-    n_out = _check_int(n_out, "n_out", 1, n_shapes - 2)
-    seed = _check_int(seed, "seed", 0)
+    n_shapes = checks.integer(n_shapes, "n_shapes", 3)
+    n_out = checks.integer(n_out, "n_out", 1, n_shapes - 2)
+    seed = checks.integer(seed, "seed", 0)
     val = np.sort(np.random.default_rng(seed).choice(np.arange(1, n_shapes), n_out, replace=False))
     train = np.setdiff1d(np.arange(n_shapes), val)
     return train.astype(np.int64), val.astype(np.int64)
@@ -65,8 +58,7 @@ def per_vertex_error(A: Float[Array, "... V 3"], B: Float[Array, "... V 3"]) -> 
     if A.shape != B.shape or A.ndim < 2 or A.shape[-1] != 3:
         raise ValueError(f"A and B must have the same shape (..., V, 3), got {A.shape} and {B.shape}")
     d = A - B
-    if not isinstance(d, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(d))):
-        raise ValueError("A and B must be finite, found NaN or inf")
+    checks.finite(d, "A and B")
     if not jnp.issubdtype(d.dtype, jnp.floating):
         d = d.astype(jnp.float32)
     return jnp.sqrt(jnp.sum(d * d, -1))
@@ -76,8 +68,7 @@ def _check_err(err, name: str = "err") -> np.ndarray:
     e = np.asarray(err)
     if e.ndim < 1 or e.size == 0:
         raise ValueError(f"{name} must be a non-empty (..., V) array, got shape {e.shape}")
-    if not np.issubdtype(e.dtype, np.number) or not np.isfinite(e).all():
-        raise ValueError(f"{name} must be finite, found NaN, inf or a non-numeric dtype")
+    checks.finite(e, name)
     if e.min() < 0:
         raise ValueError(f"{name} holds distances and must be >= 0, got a minimum of {e.min():.4g}")
     return e.astype(np.float64)
@@ -163,7 +154,7 @@ def select_shapes_by_deformation(S: Float[np.ndarray, "N V 3"], budget: int,
     """
     S = _check_shapes(S, "S")
     N = S.shape[0]
-    budget = _check_int(budget, "budget", 1, N)
+    budget = checks.integer(budget, "budget", 1, N)
     energy = np.sum((S[1:] - S[:1]) ** 2, (1, 2))
     if T is not None:
         T = _check_shapes(T, "T", N)

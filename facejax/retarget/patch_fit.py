@@ -51,6 +51,7 @@ import numpy as np
 import scipy.sparse as sp
 from jaxtyping import Array, Float
 
+from facejax import checks
 from facejax.geometry import rigid as _rigid
 from facejax.geometry import sparse as _sparse
 from facejax.retarget import patches as _patches
@@ -149,16 +150,6 @@ class PatchFit(NamedTuple):
 
 # ---------------------------------------------------------------------------------------------- checks
 
-def _is_concrete(*xs) -> bool:
-    return not any(isinstance(x, jax.core.Tracer) for x in xs)
-
-
-def _check_finite(name: str, x) -> None:
-    if _is_concrete(x) and not bool(jnp.all(jnp.isfinite(x))):
-        bad = np.argwhere(~np.isfinite(np.asarray(x)))
-        raise ValueError(f"{name} must be finite, found NaN or inf (first at index {bad[0].tolist()})")
-
-
 def _check_frames(model: PatchModel, X, name: str = "X_src"):
     X = jnp.asarray(X)
     V = model.neutral.shape[0]
@@ -166,7 +157,7 @@ def _check_frames(model: PatchModel, X, name: str = "X_src"):
         raise ValueError(f"{name} must be (V, 3) or (B, V, 3) with V = {V}, got shape {X.shape}")
     if not jnp.issubdtype(X.dtype, jnp.floating):
         X = X.astype(jnp.float32)
-    _check_finite(name, X)
+    checks.finite(X, name, what="frame" if X.ndim == 3 else "vertex")
     return X.astype(model.base.dtype)
 
 
@@ -186,10 +177,8 @@ def _check_per_patch(name: str, x, P: int, M: int | None, lo: float, hi: float |
     if not ok:
         want = f"({P},)" if M is None else f"({M},) per shape or ({P}, {M}) per patch and shape"
         raise ValueError(f"{name} must have shape {want}, got {a.shape}")
-    if _is_concrete(a):
-        an = np.asarray(a)
-        if not np.isfinite(an).all():
-            raise ValueError(f"{name} must be finite, found NaN or inf")
+    if checks.is_concrete(a):
+        an = np.asarray(checks.finite(a, name))
         if an.min() < lo or (hi is not None and an.max() > hi):
             rng = f"[{lo}, {hi}]" if hi is not None else f">= {lo}"
             raise ValueError(f"{name} must lie in {rng}, got range [{an.min():.4g}, {an.max():.4g}]")
@@ -207,7 +196,7 @@ def build_patch_blendshape_model(shapes: Float[Array, "N V 3"], layout: PatchLay
     if S.shape[1] != layout.n_verts:
         raise ValueError(f"shapes have {S.shape[1]} vertices but the layout has {layout.n_verts}")
     S = S.astype(jnp.float32)
-    _check_finite("shapes", S)
+    checks.finite(S, "shapes", what="shape")
     lay = PatchLayout(*(jnp.asarray(a) for a in layout))
     base = _patches.gather(lay, S[0])
     deltas = jax.vmap(lambda s: _patches.gather(lay, s - S[0]))(S[1:])       # (M, P, K, 3)
@@ -400,8 +389,8 @@ def fit_patch_blendshapes(model: PatchModel, X_src: Float[Array, "V 3"] | Float[
         rigid_weights = jnp.asarray(rigid_weights, X.dtype)
         if rigid_weights.shape != (X.shape[-2],):
             raise ValueError(f"rigid_weights must have shape ({X.shape[-2]},), got {rigid_weights.shape}")
-        _check_finite("rigid_weights", rigid_weights)
-        if _is_concrete(rigid_weights) and (float(jnp.min(rigid_weights)) < 0 or float(jnp.sum(rigid_weights)) <= 0):
+        checks.finite(rigid_weights, "rigid_weights")
+        if checks.is_concrete(rigid_weights) and (float(jnp.min(rigid_weights)) < 0 or float(jnp.sum(rigid_weights)) <= 0):
             raise ValueError("rigid_weights must be >= 0 with a positive sum")
     if system is None:
         system = prepare_fit(model, gamma, lam_fit=lam_fit, lam_reg=lam_reg, lam_o=lam_o)
@@ -429,7 +418,7 @@ def transfer_coefficients(alpha: Float[Array, "... P M"], gamma=None, global_str
         raise ValueError(f"alpha must be (..., P, N-1), got shape {alpha.shape}")
     P, M = alpha.shape[-2:]
     s = jnp.asarray(global_strength)
-    if s.ndim != 0 or not jnp.issubdtype(s.dtype, jnp.number) or (_is_concrete(s) and not np.isfinite(float(s))):
+    if s.ndim != 0 or not jnp.issubdtype(s.dtype, jnp.number) or (checks.is_concrete(s) and not np.isfinite(float(s))):
         raise ValueError(f"global_strength must be a finite scalar, got {global_strength!r}")
     g = _check_per_patch("gamma", gamma, P, M, 0.0, 1.0)
     sp_ = _check_per_patch("patch_strength", patch_strength, P, None, 0.0, None)
@@ -445,7 +434,7 @@ def check_compatible(src: PatchModel, tgt: PatchModel) -> None:
         raise ValueError(f"source and target layouts differ: {src.deltas.shape[0]} vs {tgt.deltas.shape[0]} patches")
     if src.n_shapes != tgt.n_shapes:
         raise ValueError(f"source and target rigs differ: {src.n_shapes} vs {tgt.n_shapes} shapes")
-    if src.neutral.shape == tgt.neutral.shape and _is_concrete(src.layout.core, tgt.layout.core) \
+    if src.neutral.shape == tgt.neutral.shape and checks.is_concrete(src.layout.core, tgt.layout.core) \
             and not np.array_equal(np.asarray(src.layout.core), np.asarray(tgt.layout.core)):
         raise ValueError("source and target share a vertex count but their patch cores differ; build both "
                          "models on one layout (or use patches.transfer_patch_layout for another topology)")

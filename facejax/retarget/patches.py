@@ -21,10 +21,8 @@ Everything is stored padded to the largest patch with a mask, so per-patch maths
 
 from __future__ import annotations
 
-import numbers
 from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
@@ -32,6 +30,7 @@ from jaxtyping import Array, Float, Int
 from scipy.sparse import csgraph
 from scipy.spatial import cKDTree
 
+from facejax import checks
 from facejax.geometry import mesh as _mesh
 
 __all__ = ["PatchLayout", "build_patch_layout", "layout", "transfer_patch_layout", "gather",
@@ -86,22 +85,9 @@ class PatchLayout(NamedTuple):
 
 # ---------------------------------------------------------------------------------------------- checks
 
-def _check_int(x, name: str, lo: int) -> int:
-    if not isinstance(x, numbers.Integral) or isinstance(x, bool) or x < lo:
-        raise ValueError(f"{name} must be an int >= {lo}, got {x!r}")
-    return int(x)
-
-
 def _check_points(x, name: str, n: int | None, dim: int) -> np.ndarray:
-    if isinstance(x, jax.core.Tracer):
-        raise ValueError(f"{name} must be concrete (layouts are built on the host), got a traced value")
-    a = np.asarray(x)
-    if a.ndim != 2 or a.shape[1] != dim or (n is not None and a.shape[0] != n):
-        want = f"({n if n is not None else 'V'}, {dim})"
-        raise ValueError(f"{name} must have shape {want}, got {a.shape}")
-    if not np.issubdtype(a.dtype, np.number) or not np.isfinite(a).all():
-        raise ValueError(f"{name} must hold finite numbers, found non-finite values or dtype {a.dtype}")
-    return a.astype(np.float64)
+    a = checks.require_concrete(x, name, "layouts are built on the host")
+    return checks.points(a, name, n, dim).astype(np.float64)
 
 
 # ------------------------------------------------------------------------------------------ building
@@ -277,11 +263,11 @@ def build_patch_layout(verts: Float[Array, "V 3"], faces: Int[Array, "F 3"], n_p
     """
     v = _check_points(verts, "verts", None, 3)
     V = v.shape[0]
-    n_patches = _check_int(n_patches, "n_patches", 1)
-    overlap_rings = _check_int(overlap_rings, "overlap_rings", 0)
-    lloyd_iters = _check_int(lloyd_iters, "lloyd_iters", 0)
-    min_core = _check_int(min_core, "min_core", 1)
-    seed = _check_int(seed, "seed", 0)
+    n_patches = checks.integer(n_patches, "n_patches", 1)
+    overlap_rings = checks.integer(overlap_rings, "overlap_rings", 0)
+    lloyd_iters = checks.integer(lloyd_iters, "lloyd_iters", 0)
+    min_core = checks.integer(min_core, "min_core", 1)
+    seed = checks.integer(seed, "seed", 0)
     if n_patches > V:
         raise ValueError(f"n_patches must be at most the vertex count {V}, got {n_patches}")
     if method not in METHODS:
@@ -334,7 +320,7 @@ def transfer_patch_layout(layout_src: PatchLayout, uv_src: Float[Array, "Vs 2"],
     P = layout_src.n_patches
     us = _check_points(uv_src, "uv_src", layout_src.n_verts, 2)
     ut = _check_points(uv_tgt, "uv_tgt", None, 2)
-    R = layout_src.overlap_rings if overlap_rings is None else _check_int(overlap_rings, "overlap_rings", 0)
+    R = layout_src.overlap_rings if overlap_rings is None else checks.integer(overlap_rings, "overlap_rings", 0)
     Vt = ut.shape[0]
     e = _mesh.edges(_mesh.Mesh(np.zeros((Vt, 3), np.float32), faces_tgt).faces).astype(np.int64)
     tree = cKDTree(us)

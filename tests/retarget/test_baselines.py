@@ -307,7 +307,7 @@ def test_bad_inputs_raise(data, dt):
                  lambda x: rb.delta_transfer(S[0], T[0], x)):
         with pytest.raises(ValueError, match="finite"):
             call(nan)
-        with pytest.raises(ValueError, match="frame 1 holds NaN"):
+        with pytest.raises(ValueError, match="NaN or inf in frame 1"):
             call(seq)
     bad = S[0].copy()
     bad[f[0, 2]] = bad[f[0, 0]]

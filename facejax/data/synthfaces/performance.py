@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from facejax import checks
 from facejax.data.synthfaces.expressions import EXPRESSIONS, INDEX, N_EXPRESSIONS
 
 __all__ = ["KINDS", "FPS", "MAX_STEP", "BLINK_MAX_STEP", "performance", "head_motion", "rotation_matrix",
@@ -77,29 +78,11 @@ _COMBOS = (
 )
 
 
-def _check_key(key):
-    """Raise ValueError unless ``key`` is one PRNG key (typed ``jax.random.key`` or raw ``PRNGKey``)."""
-    dtype, shape = getattr(key, "dtype", None), getattr(key, "shape", None)
-    if dtype is not None and jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key):
-        ok = shape == ()
-    else:
-        ok = dtype is not None and np.dtype(dtype) == np.uint32 and shape == (2,)
-    if not ok:
-        raise ValueError(f"expected one PRNG key (jax.random.key(i) or jax.random.PRNGKey(i)), got "
-                         f"{type(key).__name__} with shape {shape} and dtype {dtype}")
-
-
 def _rngs(key, n: int) -> list[np.random.Generator]:
     """``n`` independent numpy generators seeded from a JAX key, one per track, so that one track's
     length (which depends on n_frames) never shifts another's draws."""
     bits = np.asarray(jax.random.bits(key, (4,), jnp.uint32)).tolist()
     return [np.random.default_rng([*bits, stream]) for stream in range(n)]
-
-
-def _check_frames(n_frames):
-    if isinstance(n_frames, bool) or not isinstance(n_frames, (int, np.integer)) or n_frames < 0:
-        raise ValueError(f"n_frames must be a non-negative int, got {n_frames!r}")
-    return int(n_frames)
 
 
 def _limit(times: np.ndarray, values: np.ndarray, step: float) -> np.ndarray:
@@ -239,8 +222,8 @@ def performance(key, n_frames: int, kind: str) -> Float[Array, "T 24"]:
     ``kind`` is one of :data:`KINDS` (see the module docstring). Deterministic for ``key``; the first
     m frames do not depend on ``n_frames``. Host-side construction (not jittable).
     """
-    _check_key(key)
-    n_frames = _check_frames(n_frames)
+    checks.prng_key(key)
+    n_frames = checks.integer(n_frames, "n_frames", 0)
     builders = {"dialogue": _dialogue, "workout": _workout, "keyframes": _keyframes}
     if kind not in builders:
         raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
@@ -261,8 +244,8 @@ def head_motion(key, n_frames: int, *, max_rotation_deg: float = 15.0, max_trans
     translation component stays within ``+-max_translation_mm``. Deterministic for ``key``; a shorter
     sequence is a prefix of a longer one.
     """
-    _check_key(key)
-    n_frames = _check_frames(n_frames)
+    checks.prng_key(key)
+    n_frames = checks.integer(n_frames, "n_frames", 0)
     for name, value in (("max_rotation_deg", max_rotation_deg), ("max_translation_mm", max_translation_mm)):
         if not np.isfinite(value) or value < 0:
             raise ValueError(f"{name} must be finite and >= 0, got {value!r}")

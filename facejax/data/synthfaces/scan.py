@@ -21,11 +21,12 @@ import numpy as np
 from jaxtyping import Array, Float
 from scipy.spatial import cKDTree
 
+from facejax import checks
 from facejax.data import synthfaces as _sf
 from facejax.data.synthfaces import layout as L
 from facejax.data.synthfaces import topology as _topology
 from facejax.data.synthfaces.expressions import N_EXPRESSIONS
-from facejax.data.synthfaces.performance import _check_key, rotation_matrix
+from facejax.data.synthfaces.performance import rotation_matrix
 from facejax.geometry.mesh import vertex_normals
 
 __all__ = ["Scan", "scan", "in_feature_holes", "MOUTH_HOLE_HALF_HEIGHT", "BOUNDARY_FALLOFF_MM",
@@ -160,7 +161,7 @@ def scan(key, ident: dict, b: Float[Array, "24"], *, n_vertices: int = 20000, no
 
     Deterministic for ``key``. Returns a :class:`Scan` of numpy arrays. Host-side (not jittable).
     """
-    _check_key(key)
+    checks.prng_key(key)
     if not isinstance(ident, dict) or "head_width" not in ident:
         raise ValueError(f"ident must be an identity dict from sample_identity, got {type(ident).__name__}")
     if np.ndim(ident["head_width"]) != 0:
