@@ -40,7 +40,7 @@ from facejax.geometry._igl import SurfaceIndex
 __all__ = ["Mesh", "validate", "face_normals", "vertex_normals", "face_areas", "edges",
            "boundary_edges", "boundary_vertices", "boundary_loops", "vertex_adjacency", "k_ring",
            "uniform_laplacian", "cotangent_laplacian", "mass_matrix", "to_bcoo", "laplacian_apply",
-           "barycentric", "interpolate", "SurfaceIndex", "surface_index", "Location", "locate"]
+           "barycentric", "interpolate", "SurfaceIndex", "surface_index", "Location", "locate", "check_faces"]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -53,7 +53,7 @@ def _check_verts_array(shape, dtype) -> None:
         raise ValueError(f"verts must be a floating-point array, got dtype {dtype}")
 
 
-def _faces_np(faces, n_verts: int | None = None) -> np.ndarray:
+def check_faces(faces, n_verts: int | None = None) -> np.ndarray:
     """Check ``faces`` is a concrete (F, 3) integer array with indices in [0, n_verts); int32 copy."""
     if isinstance(faces, Mesh):
         faces = faces.faces
@@ -109,7 +109,7 @@ class Mesh:
             verts = np.asarray(verts)
         _check_verts_array(verts.shape, verts.dtype)
         object.__setattr__(self, "verts", verts)
-        object.__setattr__(self, "_faces", _Faces(_faces_np(faces, verts.shape[0])))
+        object.__setattr__(self, "_faces", _Faces(check_faces(faces, verts.shape[0])))
 
     def __setattr__(self, name, value):
         raise AttributeError("Mesh is immutable; use mesh.with_verts(new_verts)")
@@ -185,7 +185,7 @@ def validate(verts: Mesh | Float[Array, "V 3"], faces: Int[Array, "F 3"] | None 
     if bad.any():
         i = int(np.argmax(bad))
         raise ValueError(f"vertex {i} has non-finite coordinates {v[i].tolist()}; expected finite values")
-    f = _faces_np(faces, v.shape[0])
+    f = check_faces(faces, v.shape[0])
     rep = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2])
     if rep.any():
         i = int(np.argmax(rep))
@@ -247,14 +247,14 @@ def _edge_keys(f: np.ndarray) -> tuple[np.ndarray, int]:
 
 def edges(faces: Int[np.ndarray, "F 3"]) -> Int[np.ndarray, "E 2"]:
     """Unique undirected edges (E, 2) int32, each row ``i < j``, rows sorted lexicographically."""
-    keys, base = _edge_keys(_faces_np(faces))
+    keys, base = _edge_keys(check_faces(faces))
     u = np.unique(keys)
     return np.stack([u // base, u % base], axis=1).astype(np.int32)
 
 
 def boundary_edges(faces: Int[np.ndarray, "F 3"]) -> Int[np.ndarray, "B 2"]:
     """Edges used by exactly one face (B, 2) int32, rows ``i < j`` sorted; (0, 2) for a closed mesh."""
-    keys, base = _edge_keys(_faces_np(faces))
+    keys, base = _edge_keys(check_faces(faces))
     u, count = np.unique(keys, return_counts=True)
     u = u[count == 1]
     return np.stack([u // base, u % base], axis=1).astype(np.int32)
@@ -274,7 +274,7 @@ def boundary_loops(faces: Int[np.ndarray, "F 3"]) -> list[Int[np.ndarray, "L"]]:
     than two boundary edges (boundary loops touching there, as in a "bow-tie" of two fans sharing
     one vertex) or whose two boundary edges both leave or both enter it (faces oriented against
     each other beside the boundary). Interior non-manifold edges are not checked."""
-    f = _faces_np(faces)
+    f = check_faces(faces)
     keys, _ = _edge_keys(f)
     _, inverse, count = np.unique(keys, return_inverse=True, return_counts=True)
     directed = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])  # same order as keys
@@ -298,7 +298,7 @@ def boundary_loops(faces: Int[np.ndarray, "F 3"]) -> list[Int[np.ndarray, "L"]]:
 
 def vertex_adjacency(faces: Int[np.ndarray, "F 3"], n_verts: int) -> sp.csr_matrix:
     """Symmetric (V, V) CSR adjacency, int32 ones for each edge, empty diagonal, sorted indices."""
-    e = edges(_faces_np(faces, n_verts))
+    e = edges(check_faces(faces, n_verts))
     rows = np.concatenate([e[:, 0], e[:, 1]])
     cols = np.concatenate([e[:, 1], e[:, 0]])
     a = sp.csr_matrix((np.ones(len(rows), np.int32), (rows, cols)), shape=(n_verts, n_verts))
@@ -345,7 +345,7 @@ def _host_mesh(verts, faces) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError("host-side mesh functions need concrete verts, got a traced value")
     v = np.asarray(verts)
     _check_verts_array(v.shape, v.dtype)
-    return v.astype(np.float64), _faces_np(faces, v.shape[0])
+    return v.astype(np.float64), check_faces(faces, v.shape[0])
 
 
 def cotangent_laplacian(verts: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"]) -> sp.csr_matrix:
@@ -438,7 +438,7 @@ def interpolate(values: Float[Array, "V ..."], faces: Int[Array, "F 3"], face_id
     """Per-vertex ``values`` (V,) or (V, d) evaluated at surface points given by face ids and
     barycentrics: ``Σ_c bary[k, c] * values[faces[face_ids[k], c]]`` (JAX)."""
     values, face_ids, bary = jnp.asarray(values), jnp.asarray(face_ids), jnp.asarray(bary)
-    f = _faces_np(faces, values.shape[0])
+    f = check_faces(faces, values.shape[0])
     if bary.ndim != 2 or bary.shape[1] != 3:
         raise ValueError(f"bary must have shape (k, 3), got {tuple(bary.shape)}")
     _check_face_ids(face_ids, f.shape[0], bary.shape[0])

@@ -109,7 +109,7 @@ def spiral_indices(faces: Int[np.ndarray, "F 3"], n_verts: int, length: int = 9,
     n_verts = int(n_verts)
     if n_verts <= 0:
         raise ValueError(f"n_verts must be positive, got {n_verts}")
-    f = mesh_lib._faces_np(faces, n_verts)   # shape / dtype / index-range checks
+    f = mesh_lib.check_faces(faces, n_verts)   # shape / dtype / index-range checks
     if int(length) < 1:
         raise ValueError(f"spiral length must be >= 1, got {length}")
     if int(dilation) < 1:

@@ -26,7 +26,7 @@ from facejax.geometry import mesh as _mesh
 from facejax.geometry.texture import sample_texture
 
 __all__ = ["tangent_frames", "perturbed_normals", "displace", "normal_map_from_height", "encode_normals",
-           "pore_height_map"]
+           "pore_height_map", "check_image"]
 
 
 def _check(verts, faces, uv):
@@ -41,7 +41,9 @@ def _check(verts, faces, uv):
     return v, f, t
 
 
-def _image(name: str, x, channels: int | None) -> np.ndarray:
+def check_image(name: str, x, channels: int | None) -> np.ndarray:
+    """``x`` as a float64 map: (H, W) for ``channels=1`` (a trailing axis of 1 is dropped), else (H, W,
+    channels); finite and at least 2 x 2 texels, else ValueError naming ``name``."""
     a = np.asarray(x, np.float64)
     if channels == 1 and a.ndim == 3 and a.shape[2] == 1:
         a = a[..., 0]
@@ -85,7 +87,7 @@ def perturbed_normals(verts, faces, uv, normal_map: Float[np.ndarray, "H W 3"]) 
     """Unit shading normals (V, 3): the tangent-space ``normal_map`` (values in [0, 1], i.e. ``2 c - 1``
     in [-1, 1]; flat is (0.5, 0.5, 1)) sampled bilinearly at each vertex's ``uv``, in its frame
     :func:`tangent_frames`."""
-    nm = _image("normal_map", normal_map, 3)
+    nm = check_image("normal_map", normal_map, 3)
     s, t, n = tangent_frames(verts, faces, uv)
     c = 2.0 * sample_texture(nm, np.asarray(uv, np.float64)) - 1.0
     out = c[:, :1] * s + c[:, 1:2] * t + c[:, 2:3] * n
@@ -99,7 +101,7 @@ def displace(verts, faces, uv, height_map: Float[np.ndarray, "H W"], scale: floa
     """Vertices (V, 3) moved along their normals by ``scale`` times ``height_map`` (mm, (H, W) or
     (H, W, 1)) sampled bilinearly at their ``uv``."""
     v, f, t = _check(verts, faces, uv)
-    h = _image("height_map", height_map, 1)
+    h = check_image("height_map", height_map, 1)
     if not np.isfinite(scale):
         raise ValueError(f"scale must be finite, got {scale}")
     n = np.asarray(_mesh.vertex_normals(v, f), np.float64)
@@ -118,7 +120,7 @@ def normal_map_from_height(height_map: Float[np.ndarray, "H W"], texel_mm: tuple
     with ``texel_mm = (du, dv)`` the size of one texel along u and v on the surface, assuming the
     surface is locally flat and its UV map isometric up to those scales: ``n ~ (-dh/du, -dh/dv, 1)``.
     Rows run from v = 1 (top) down, as in :func:`facejax.geometry.texture.sample_texture`."""
-    h = _image("height_map", height_map, 1)
+    h = check_image("height_map", height_map, 1)
     du, dv = (float(x) for x in texel_mm)
     if not (du > 0 and dv > 0):
         raise ValueError(f"texel_mm must be two positive sizes, got {texel_mm}")

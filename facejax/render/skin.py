@@ -361,7 +361,7 @@ def render(verts: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"], cam: 
     if displacement is not None:
         v = _detail.displace(v, f, uv, displacement, displacement_scale)
     if normal_map is not None:
-        normal_map = _detail._image("normal_map", normal_map, 3)
+        normal_map = _detail.check_image("normal_map", normal_map, 3)
         if normal_map.min() < 0.0 or normal_map.max() > 1.0:
             raise ValueError("normal_map values must be in [0, 1] (2 c - 1 is the normal)")
     if np.ndim(albedo) == 3:
