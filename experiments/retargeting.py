@@ -67,7 +67,6 @@ from tqdm.auto import tqdm
 
 from facejax.data import synthfaces as sf
 from facejax.data.synthfaces import performance as perf
-from facejax.geometry import stabilization
 from facejax.retarget import alm as _alm
 from facejax.retarget import baselines as rb
 from facejax.retarget import evaluation as ev

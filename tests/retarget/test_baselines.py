@@ -15,7 +15,6 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from facejax.data import synthfaces as sf
-from facejax.geometry import stabilization
 from facejax.retarget import baselines as rb
 
 N_RIG = 20          # thesis Sec. 4.2.3: N <= 20 shapes per character; the rig is the first 20 expressions
