@@ -114,7 +114,7 @@ def check_face_model(fm) -> Any:
 
 def texel_uv(res: int) -> np.ndarray:
     """UV centres (res * res, 2) float32 of a ``res x res`` texture, row-major. Convention (OBJ / OpenGL,
-    as :func:`facejax.render.skin.sample_texture`): texel ``[i, j]`` has its centre at
+    as :func:`facejax.geometry.texture.sample_texture`): texel ``[i, j]`` has its centre at
     ``u = (j + 0.5) / res``, ``v = 1 - (i + 0.5) / res``, so row 0 is the top of the UV square."""
     if isinstance(res, bool) or not isinstance(res, (int, np.integer)) or res < 1:
         raise ValueError(f"res must be a positive int, got {res!r}")
