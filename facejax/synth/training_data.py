@@ -102,7 +102,7 @@ def frontal_landmarks(ident, bs: Float[Array, "T nb"], image_size: int = 512, *,
     ident = jax.tree.map(np.asarray, ident)
     bs = np.asarray(bs, np.float32).reshape(-1, len(fm.expressions))
     lm3 = _chunked(lambda c: landmarks_fn(fm)(ident, c), bs)
-    cam = cam_mod.camera(image_size, image_size, eye=(0.0, 0.0, FRONTALFRONTAL_DISTANCE_MM))
+    cam = cam_mod.camera(image_size, image_size, eye=(0.0, 0.0, FRONTAL_DISTANCE_MM))
     return np.asarray(_project_fn()(jnp.asarray(lm3, jnp.float32), cam)[0])
 
 
