@@ -64,6 +64,9 @@ def tiny(tmp_path_factory):
     return out, res
 
 
+# covered fast: tests/geometry/test_registration.py (test_stages_reduce_the_correspondence_error, ...) and the
+# helper tests above
+@pytest.mark.slow
 def test_tiny_preset_outputs(tiny):
     out, res = tiny
     saved = json.loads((out / "results.json").read_text())
@@ -84,6 +87,7 @@ def test_tiny_preset_outputs(tiny):
         assert ex.LABELS[m] in md
 
 
+@pytest.mark.slow     # the tiny preset: see test_tiny_preset_outputs
 def test_tiny_preset_claims(tiny):
     _, res = tiny
     s = res["summary"]
@@ -99,6 +103,7 @@ def test_tiny_preset_claims(tiny):
         pytest.skip(f"baselines not run: {res['baselines']['skipped']}")
 
 
+@pytest.mark.slow     # the tiny preset: see test_tiny_preset_outputs
 def test_tiny_preset_heatmap(tiny):
     import matplotlib.image as mpimg
 

@@ -69,6 +69,9 @@ def tiny(tmp_path_factory):
     return out, res, pb, (data, train, layout)
 
 
+# covered fast: tests/retarget/ (test_pipeline.py, test_alm.py, test_patch_fit.py, test_evaluation.py) and the
+# helper tests above
+@pytest.mark.slow
 def test_tiny_run_tables_and_files(tiny):
     out, res, pb, _ = tiny
     saved = json.loads((out / "results.json").read_text())
@@ -108,6 +111,7 @@ def test_tiny_run_tables_and_files(tiny):
         assert len(np.unique((img[..., :3] * 255).astype(np.uint8).reshape(-1, 3), axis=0)) > 200
 
 
+@pytest.mark.slow     # the tiny run: see test_tiny_run_tables_and_files
 def test_tiny_run_against_exact_answers(tiny):
     _, res, pb, _ = tiny
     lo = res["leave_out"]
@@ -121,6 +125,7 @@ def test_tiny_run_against_exact_answers(tiny):
     assert pb["summary"]["ours"]["jitter"] < 0.5 * pb["summary"]["delta"]["jitter"]
 
 
+@pytest.mark.slow     # the tiny run: see test_tiny_run_tables_and_files
 def test_training_shape_is_exact_without_regularisers(tiny):
     """lam_o = 0 and a vanishing ridge: the source patch fit of a training shape is exact (Eq. 4.10 at lam_o = 0),
     whatever its rigid motion, and the retarget lands close to the target's shape (not exactly: where a
@@ -143,6 +148,7 @@ def test_training_shape_is_exact_without_regularisers(tiny):
     assert err["ours_local"] < 0.2 * err["delta"], err
 
 
+@pytest.mark.slow     # the tiny run: see test_tiny_run_tables_and_files
 def test_target_rig_fit_is_a_best_case(tiny):
     """The target retargeted onto itself from its held-out shapes (a perfect source: no noise, no
     motion, no source/target mismatch) does better than the actual retargets from other sources, and

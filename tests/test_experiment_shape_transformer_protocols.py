@@ -21,6 +21,9 @@ from jax.experimental.compilation_cache import compilation_cache
 from experiments import shape_transformer_protocols as ex
 from facejax.data import formats as F
 
+# covered fast: tests/data/test_shape_protocols.py (the splits, the mm metric), test_train.py (resuming)
+pytestmark = pytest.mark.slow
+
 NX, NY = 6, 7
 V = NX * NY
 WIDTH = 16

@@ -73,36 +73,39 @@ def _imports() -> dict[str, set[str]]:
     return edges
 
 
-EDGES = _imports()
+@pytest.fixture(scope="module")
+def edges() -> dict[str, set[str]]:
+    """The import graph of the library, parsed once for the tests that read it (not at import time)."""
+    return _imports()
 
 
-def test_the_walk_sees_the_library():
+def test_the_walk_sees_the_library(edges):
     # Guards the test itself: the walk finds the layers and resolves relative and nested imports.
     assert {layer(m) for m in MODULES} == set(LAYERS)
-    assert "facejax.geometry.mesh" in EDGES["facejax.geometry.laplacian"]
-    assert "facejax.models.sdfm" in EDGES["facejax.synth.training_data"]
+    assert "facejax.geometry.mesh" in edges["facejax.geometry.laplacian"]
+    assert "facejax.models.sdfm" in edges["facejax.synth.training_data"]
 
 
-def test_imports_follow_the_layer_order():
+def test_imports_follow_the_layer_order(edges):
     rank = {name: i for i, name in enumerate(LAYERS)}
     bad = sorted(f"{m} ({layer(m)}) imports {t} ({layer(t)})"
-                 for m, ts in EDGES.items() for t in ts if rank[layer(t)] > rank[layer(m)])
+                 for m, ts in edges.items() for t in ts if rank[layer(t)] > rank[layer(m)])
     assert not bad, "imports against the layer order:\n" + "\n".join(bad)
 
 
-def test_general_layers_know_no_face_model():
-    bad = sorted(f"{m} imports {t}" for m, ts in EDGES.items() if layer(m) in ("geometry", "render", "models", "retarget")
+def test_general_layers_know_no_face_model(edges):
+    bad = sorted(f"{m} imports {t}" for m, ts in edges.items() if layer(m) in ("geometry", "render", "models", "retarget")
                  for t in ts if layer(t) in ("data", "synth"))
     assert not bad, "\n".join(bad)
 
 
-def test_retarget_uses_geometry_only():
-    bad = sorted(f"{m} imports {t}" for m, ts in EDGES.items() if layer(m) == "retarget"
+def test_retarget_uses_geometry_only(edges):
+    bad = sorted(f"{m} imports {t}" for m, ts in edges.items() if layer(m) == "retarget"
                  for t in ts if layer(t) not in ("core", "nn", "geometry", "retarget"))
     assert not bad, "\n".join(bad)
 
 
-def test_no_import_cycles():
+def test_no_import_cycles(edges):
     # Tarjan's strongly connected components over the module graph.
     index, low, stack, on, cycles = {}, {}, [], set(), []
 
@@ -110,7 +113,7 @@ def test_no_import_cycles():
         index[v] = low[v] = len(index)
         stack.append(v)
         on.add(v)
-        for w in sorted(EDGES[v]):
+        for w in sorted(edges[v]):
             if w not in index:
                 visit(w)
                 low[v] = min(low[v], low[w])
@@ -127,7 +130,7 @@ def test_no_import_cycles():
             if len(comp) > 1:
                 cycles.append(sorted(comp))
 
-    for v in sorted(EDGES):
+    for v in sorted(edges):
         if v not in index:
             visit(v)
     assert not cycles, f"import cycles: {cycles}"

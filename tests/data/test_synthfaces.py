@@ -53,6 +53,8 @@ def test_irregular_topology_is_a_valid_triangulation():
     assert (cross > 0).all()
 
 
+# covered fast: test_combinations_are_not_additive (nonlinearity), test_same_face_on_grid_... (topology)
+@pytest.mark.slow
 def test_linear_blendshapes_cannot_reproduce_combinations():
     res = figs.nonlinearity(3, 40)
     # Exact self-reproduction on another topology, so the residual below is the model's, not noise.
@@ -62,6 +64,8 @@ def test_linear_blendshapes_cannot_reproduce_combinations():
     assert res["avg_mean_mm"] > 100 * res["self_reproduction_max_mm"]
 
 
+# covered fast: test_expression_semantics_with_landmarks (chin drops > 15 mm, lips part > 10 mm, lid closes)
+@pytest.mark.slow
 def test_expression_magnitudes_are_anatomically_plausible():
     """The scale the nonlinearity residual is read against: a full jaw opening drops the chin by a few
     centimetres and moves the face most; eyelids travel about an eye opening (~10 mm)."""

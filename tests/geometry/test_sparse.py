@@ -270,6 +270,8 @@ def test_random_spd_property(n, data):
     np.testing.assert_allclose(x, ref, rtol=1e-8, atol=1e-8 * max(np.abs(ref).max(), 1e-300))
 
 
+# covered fast: test_solve_matches_spsolve_float64 and the other solve tests here; the harness by test_benchmarks.py
+@pytest.mark.slow
 def test_benchmark_main_tiny(tmp_path):
     sys.path.insert(0, str(ROOT))  # benchmarks/ is a top-level package of the repository
     from benchmarks import laplacian_solve

@@ -19,7 +19,6 @@ from facejax.geometry import stabilization as stab
 TOP = sf.topology.grid_for("5k")
 UV = jnp.asarray(TOP.uv)
 FX, FY = (np.asarray(a) for a in sf.layout.uv_to_face(TOP.uv))
-IDENT = sf.sample_identity(jax.random.PRNGKey(0))
 E = sf.N_EXPRESSIONS
 JAW_OPEN = sf.INDEX["jaw_open"]
 
@@ -44,17 +43,23 @@ _apply_rigid = jax.jit(apply_rigid)     # one compile for all the moved copies b
 
 
 @functools.lru_cache(maxsize=None)
+def ident():
+    """The identity of every test here (built on first use, not at import: see conftest.py)."""
+    return sf.sample_identity(jax.random.PRNGKey(0))
+
+
+@functools.lru_cache(maxsize=None)
 def data():
     """Ground truth: the neutral, the 24 one-hot expressions and a 30-frame keyframe performance (one
     jitted call), the skull, and the same shapes moved by known rigid motions."""
     b_perf = performance(jax.random.PRNGKey(1), 30, "keyframes")
-    faces = sf.faces_for(jax.tree.map(lambda a: a[None], IDENT), UV, jnp.concatenate([jnp.eye(E), b_perf]))[0]
+    faces = sf.faces_for(jax.tree.map(lambda a: a[None], ident()), UV, jnp.concatenate([jnp.eye(E), b_perf]))[0]
     X, P = np.asarray(faces[:E]), np.asarray(faces[E:])
     rv, tr = random_motion(0, E)
     rv_p, tr_p = head_motion(jax.random.PRNGKey(2), 30)
     return dict(X=X, ref=X[0], Xm=np.asarray(_apply_rigid(X, rv, tr)), Rm=np.asarray(rotation_matrix(rv)),
                 P=P, Pm=np.asarray(_apply_rigid(P, rv_p, tr_p)), Rp=np.asarray(rotation_matrix(rv_p)),
-                skull=np.asarray(jax.jit(sf.skull)(IDENT, UV)))
+                skull=np.asarray(jax.jit(sf.skull)(ident(), UV)))
 
 
 @functools.lru_cache(maxsize=None)
@@ -193,7 +198,7 @@ def sliding_forehead():
     shift = np.repeat([1.5, 3.0, 4.5], 8)[:, None] * np.asarray(
         stab._smoothstep(55.0, 65.0, FY) * (1.0 - stab._smoothstep(60.0, 80.0, np.abs(FX))))[None]
     uv = sf.layout.face_to_uv(np.broadcast_to(FX, shift.shape), FY - shift).reshape(-1, 2)
-    X = np.asarray(sf.face(IDENT, uv)).reshape(E, -1, 3)     # one call: the surface is a function of UV
+    X = np.asarray(sf.face(ident(), uv)).reshape(E, -1, 3)     # one call: the surface is a function of UV
     rv, tr = random_motion(3, E)
     return X, np.asarray(_apply_rigid(X, rv, tr)), np.asarray(rotation_matrix(rv))
 

@@ -105,6 +105,8 @@ def test_bad_input_raises(change, message):
         skin.render(**kw)
 
 
+# covered fast: the render tests here and in test_diffusion.py; the benchmark harness by test_benchmarks.py
+@pytest.mark.slow
 def test_skin_render_benchmark_quick(tmp_path):
     from benchmarks import skin_render
 

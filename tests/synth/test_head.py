@@ -18,8 +18,6 @@ from facejax.data.synthfaces import layout as L
 from facejax.render import _mitsuba, camera, lighting, skin
 from facejax.synth import head
 
-IDENT = sf.sample_identity(jax.random.PRNGKey(0))
-JAW = sf.one_hot("jaw_open")
 GRID = sf.topology.grid_for("5k")
 ENV = {"type": "constant", "radiance": {"type": "rgb", "value": [1.0, 1.0, 1.0]}}
 _face = jax.jit(sf.face)                 # one compile per uv shape: pad every query to one size
@@ -27,16 +25,21 @@ _albedo = jax.jit(sf.albedo)
 _rig = jax.jit(ex.rig)
 
 
-def _verts(top, b=None, pad: int = 16384):
+@pytest.fixture(scope="module")
+def jaw():
+    return sf.one_hot("jaw_open")
+
+
+def _verts(ident, top, b=None, pad: int = 16384):
     uv = np.concatenate([top.uv, np.full((-len(top.uv) % pad, 2), 0.5, np.float32)])
-    p = _face(IDENT, jnp.asarray(uv), jnp.zeros(sf.N_EXPRESSIONS) if b is None else b)
+    p = _face(ident, jnp.asarray(uv), jnp.zeros(sf.N_EXPRESSIONS) if b is None else b)
     return np.asarray(p, np.float64)[:len(top.uv)]
 
 
-def _points(fx, fy, b=None):
+def _points(ident, fx, fy, b=None):
     """Skin points (n, 3) at canonical (fx, fy) mm."""
     uv = L.face_to_uv(np.ravel(fx), np.ravel(fy))
-    return _verts(sf.topology.Topology(uv, None), b)
+    return _verts(ident, sf.topology.Topology(uv, None), b)
 
 
 @functools.lru_cache(maxsize=None)
@@ -92,11 +95,11 @@ def _write_ply(path, verts, faces, uv) -> str:
 
 # --------------------------------------------------------------------------------------- labels, API
 
-def test_labels_cover_every_shape_and_match_the_renderer():
+def test_labels_cover_every_shape_and_match_the_renderer(ident0, jaw):
     assert head.LABEL_NAMES == ("background", "skin", "brows", "eyes", "inner_mouth", "hair", "clothing")
     if hasattr(skin, "LABEL_NAMES"):
         assert head.LABEL_NAMES == skin.LABEL_NAMES
-    extras = head.scene(IDENT, JAW)
+    extras = head.scene(ident0, jaw)
     assert set(extras) <= set(head.LABELS)
     names = head.extra_labels(extras)
     expected = {"eyeball_left": "eyes", "cornea_right": "eyes", "eye_lining_left": "eyes", "teeth_lower": "inner_mouth",
@@ -105,14 +108,14 @@ def test_labels_cover_every_shape_and_match_the_renderer():
     assert {k: names[k] for k in expected} == expected
     assert all(head.LABEL_NAMES[head.LABELS[k]] == v for k, v in names.items())
     # switches: each component adds exactly its own shapes
-    assert set(head.scene(IDENT, eyes=False, mouth=False, hair=False, shoulders=False)) == {"background"}
-    assert set(head.scene(IDENT, eyes=True, mouth=False, hair=False, shoulders=False, background=False)) == {
+    assert set(head.scene(ident0, eyes=False, mouth=False, hair=False, shoulders=False)) == {"background"}
+    assert set(head.scene(ident0, eyes=True, mouth=False, hair=False, shoulders=False, background=False)) == {
         f"{p}_{s}" for p in ("eyeball", "cornea", "eye_lining") for s in ("left", "right")}
 
 
-def test_every_shape_loads_in_mitsuba_where_the_head_is():
+def test_every_shape_loads_in_mitsuba_where_the_head_is(ident0, jaw):
     mi = _mitsuba.mi()
-    extras = head.scene(IDENT, JAW)
+    extras = head.scene(ident0, jaw)
     for name, d in extras.items():
         shape = mi.load_dict(d)
         box = shape.bbox()
@@ -125,40 +128,40 @@ def test_every_shape_loads_in_mitsuba_where_the_head_is():
             if "lining" not in name:         # closed and facing outward, so no camera sees a back face
                 m = trimesh.load(d["filename"], process=False)
                 assert m.is_watertight and m.is_winding_consistent and m.volume > 0, name
-    c = np.asarray(_rig(IDENT).eye_centres)
+    c = np.asarray(_rig(ident0).eye_centres)
     for k, side in enumerate(("left", "right")):     # a sphere of radius 12 at the rig's eye centre
         box = mi.load_dict(extras[f"eyeball_{side}"]).bbox()
         np.testing.assert_allclose(np.asarray(box.min), c[k] - 12.0, atol=1e-3)
         np.testing.assert_allclose(np.asarray(box.max), c[k] + 12.0, atol=1e-3)
 
 
-def test_deterministic_and_seeded():
-    a, b = head.scene(IDENT, JAW), head.scene(IDENT, JAW)
+def test_deterministic_and_seeded(ident0, jaw):
+    a, b = head.scene(ident0, jaw), head.scene(ident0, jaw)
     assert {k: d.get("filename") for k, d in a.items()} == {k: d.get("filename") for k, d in b.items()}
-    assert head.style(IDENT) == head.style(IDENT, seed=0)
-    styles = {head.style(IDENT, seed=s) for s in range(4)}
+    assert head.style(ident0) == head.style(ident0, seed=0)
+    styles = {head.style(ident0, seed=s) for s in range(4)}
     assert len({s.hair_colour for s in styles}) == 4 and len({s.hair_length_mm for s in styles}) == 4
     other = head.style(sf.sample_identity(jax.random.PRNGKey(7)))
-    assert other != head.style(IDENT)
+    assert other != head.style(ident0)
     for st in styles | {other}:
         assert all(0 <= c <= 1 for c in st.hair_colour + st.cloth_colour + st.backdrop_colour)
         assert 10 < st.hair_length_mm < 250
     # the iris is the identity's own colour, as in SynthFaceDB's albedo map
-    np.testing.assert_allclose(head.style(IDENT).iris_colour,
-                               [0.06, 0.03, 0.015] + float(IDENT["iris"]) * np.array([0.05, 0.12, 0.25]), rtol=1e-6)
+    np.testing.assert_allclose(head.style(ident0).iris_colour,
+                               [0.06, 0.03, 0.015] + float(ident0["iris"]) * np.array([0.05, 0.12, 0.25]), rtol=1e-6)
 
 
 # ---------------------------------------------------------------------------------------- geometry
 
-def test_lower_teeth_move_rigidly_with_the_chin_upper_teeth_stay():
-    closed, opened = head.mouth(IDENT), head.mouth(IDENT, JAW)
+def test_lower_teeth_move_rigidly_with_the_chin_upper_teeth_stay(ident0, jaw):
+    closed, opened = head.mouth(ident0), head.mouth(ident0, jaw)
     lo0, lo1 = (_ply_vertices(m["teeth_lower"]["filename"]) for m in (closed, opened))
     up0, up1 = (_ply_vertices(m["teeth_upper"]["filename"]) for m in (closed, opened))
     np.testing.assert_allclose(up0, up1, atol=1e-4)
     assert lo1[:, 1].mean() < lo0[:, 1].mean() - 8.0                       # mm: the jaw drops them
     # independent reference: the chin (jaw skinning weight 1) moves rigidly; fit that motion (Kabsch)
     fx, fy = np.meshgrid(np.linspace(-15, 15, 7), np.linspace(-75, -58, 6))
-    p0, p1 = _points(fx, fy), _points(fx, fy, JAW)
+    p0, p1 = _points(ident0, fx, fy), _points(ident0, fx, fy, jaw)
     m0, m1 = p0.mean(0), p1.mean(0)
     U, _, Vt = np.linalg.svd((p0 - m0).T @ (p1 - m1))
     R = (U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt).T
@@ -171,23 +174,23 @@ def test_lower_teeth_move_rigidly_with_the_chin_upper_teeth_stay():
     assert c1[:, 1].min() < c0[:, 1].min() - 5.0 and abs(c1[:, 1].max() - c0[:, 1].max()) < 0.5
 
 
-def test_hair_length_sets_extent_and_thickness():
-    short, long = (_ply_vertices(head.hair(IDENT, length_mm=n)["hair"]["filename"]) for n in (25.0, 180.0))
+def test_hair_length_sets_extent_and_thickness(ident0):
+    short, long = (_ply_vertices(head.hair(ident0, length_mm=n)["hair"]["filename"]) for n in (25.0, 180.0))
     assert long[:, 1].min() < short[:, 1].min() - 45.0                       # long hair comes further down
     low = long[long[:, 1] < long[:, 1].min() + 5.0]                          # ... and hangs clear of the neck
-    assert np.abs(low[:, 0]).max() > float(IDENT["neck_radius"]) + 15.0
+    assert np.abs(low[:, 0]).max() > float(ident0["neck_radius"]) + 15.0
     # crown: the shell stands thickness above the base head's top (15 + head_height) * height_scale... ~
-    top = (15.0 + float(IDENT["head_height"]))
+    top = (15.0 + float(ident0["head_height"]))
     assert short[:, 1].max() - top == pytest.approx(4.0 + 0.05 * 25.0, abs=0.6)
     assert long[:, 1].max() - top == pytest.approx(4.0 + 0.05 * 180.0, abs=0.6)
     # the front hairline sits on the forehead, above the brows (fy ~ 44) and below the top of the skin
     front = short[(np.abs(short[:, 0]) < 10) & (short[:, 2] > 0)]
-    brow = _points([0.0], [50.0])[0]
+    brow = _points(ident0, [0.0], [50.0])[0]
     assert brow[1] < front[:, 1].min() < brow[1] + 40.0
 
 
 @pytest.mark.parametrize("length", [25.0, 180.0])
-def test_hair_covers_the_scalp_above_its_hairline(length):
+def test_hair_covers_the_scalp_above_its_hairline(ident0, length):
     """Skin points 3-20 mm above the hairline, densely all along it (and above fy = 15, where long hair
     starts to hang free of the head), see the hair shell along their outward normals: no skin pokes
     through, not even where the hairline is steep (temples, behind the ears)."""
@@ -197,12 +200,12 @@ def test_hair_covers_the_scalp_above_its_hairline(length):
     keep = (fy > 15.0) & (fy < L.FY_MAX)
     fx, fy = fx[keep], fy[keep]
     h = 0.25                                     # normals by central differences of the surface (mm)
-    p = _points(np.concatenate([fx, fx + h, fx - h, fx, fx]), np.concatenate([fy, fy, fy, fy + h, fy - h]))
+    p = _points(ident0, np.concatenate([fx, fx + h, fx - h, fx, fx]), np.concatenate([fy, fy, fy, fy + h, fy - h]))
     p, px, mx, py, my = np.split(p, 5)
     n = np.cross(px - mx, py - my)
     n /= np.linalg.norm(n, axis=1, keepdims=True)
     assert (np.sum(n * p, 1) > 0).mean() > 0.95                                  # outward
-    shell = mi.load_dict({"type": "scene", **head.hair(IDENT, length_mm=length)})
+    shell = mi.load_dict({"type": "scene", **head.hair(ident0, length_mm=length)})
     si = shell.ray_intersect(mi.Ray3f(mi.Point3f((p + 0.01 * n).T), mi.Vector3f(n.T)))
     covered = np.asarray(si.is_valid())
     assert len(p) > 1000 and covered.all(), np.c_[fx, fy][~covered][:5]
@@ -214,7 +217,7 @@ def test_hair_covers_the_scalp_above_its_hairline(length):
     assert np.median(t_out[deep]) == pytest.approx(4.0 + 0.05 * length, rel=0.15)  # the hair's thickness
 
 
-def test_open_topology_cuts_exactly_the_lid_apertures_and_the_mouth_slit():
+def test_open_topology_cuts_exactly_the_lid_apertures_and_the_mouth_slit(ident0):
     top = _open()
     q = np.stack(L.uv_to_face(top.uv.astype(np.float64)), -1)
     tri = q[top.faces]
@@ -237,7 +240,7 @@ def test_open_topology_cuts_exactly_the_lid_apertures_and_the_mouth_slit():
     from facejax.geometry import mesh
     assert len(mesh.boundary_loops(top.faces)) == 4
     # the renderer accepts it as a mesh (no zero-area faces, every vertex used)
-    mesh.validate(_verts(top), top.faces)
+    mesh.validate(_verts(ident0, top), top.faces)
     assert len(np.unique(top.faces)) == len(top.uv)
 
 
@@ -249,16 +252,19 @@ def _hits(shapes: dict, origins, dirs):
     return t, np.asarray(si.uv).T
 
 
-@pytest.mark.parametrize("b", [None, JAW], ids=["neutral", "jaw_open"])
-def test_parts_show_only_through_their_openings(tmp_path, b):
+@pytest.mark.parametrize("expression", [None, "jaw_open"], ids=["neutral", "jaw_open"])
+def test_parts_show_only_through_their_openings(tmp_path, ident0, expression):
     """Ray-cast the cut skin and all parts, with and without each part, from five views: wherever a part
     is the first surface hit, the ray crosses the *uncut* sheet inside that part's opening (eyes, mouth), or not on
     the face (hair: above the forehead or at the sides; clothing: at the bottom of the neck)."""
+    b = None if expression is None else sf.one_hot(expression)
     top = _open()
-    cut = {"skin": {"type": "ply", "filename": _write_ply(tmp_path / "cut.ply", _verts(top, b), top.faces, top.uv)}}
+    cut = {"skin": {"type": "ply",
+                    "filename": _write_ply(tmp_path / "cut.ply", _verts(ident0, top, b), top.faces, top.uv)}}
     ref = _face_region()
-    full = {"skin": {"type": "ply", "filename": _write_ply(tmp_path / "full.ply", _verts(ref, b), ref.faces, ref.uv)}}
-    extras = head.scene(IDENT, b, background=False)
+    full = {"skin": {"type": "ply",
+                     "filename": _write_ply(tmp_path / "full.ply", _verts(ident0, ref, b), ref.faces, ref.uv)}}
+    extras = head.scene(ident0, b, background=False)
     groups = {"eyes": [k for k in extras if "eye" in k or "cornea" in k],
               "mouth": ["mouth_cavity", "teeth_upper", "teeth_lower", "tongue"], "hair": ["hair"],
               "shoulders": ["shoulders"]}
@@ -305,13 +311,13 @@ def test_parts_show_only_through_their_openings(tmp_path, b):
 
 # ------------------------------------------------------------------------------------------ renders
 
-def _render(cam, extras, b=None, **kw):
+def _render(ident, cam, extras, b=None, **kw):
     top = _open()
-    albedo = np.asarray(_albedo(IDENT, jnp.asarray(top.uv), jnp.zeros(sf.N_EXPRESSIONS) if b is None else b))
+    albedo = np.asarray(_albedo(ident, jnp.asarray(top.uv), jnp.zeros(sf.N_EXPRESSIONS) if b is None else b))
     extra = {}
     if "extra_labels" in inspect.signature(skin.render).parameters:
         extra["extra_labels"] = head.extra_labels(extras)
-    return skin.render(_verts(top, b), top.faces, cam, albedo=albedo, uv=top.uv, envmap=ENV, spp=4,
+    return skin.render(_verts(ident, top, b), top.faces, cam, albedo=albedo, uv=top.uv, envmap=ENV, spp=4,
                        irradiance_samples=8, diffusion=False, extras=extras, **extra, **kw)
 
 
@@ -334,19 +340,19 @@ def _lum(img, px):
     return img[px[:, 1], px[:, 0]] @ np.array([0.2126, 0.7152, 0.0722])
 
 
-def test_front_render_reads_as_a_head(tmp_path):
+def test_front_render_reads_as_a_head(tmp_path, ident0):
     cam = camera.camera(96, 96, eye=(0.0, 0.0, 1300.0), target=(0.0, -40.0, 0.0), fov_deg=22.0)
-    on = _render(cam, head.scene(IDENT))
-    off = _render(cam, head.scene(IDENT, hair=False, shoulders=False))
+    on = _render(ident0, cam, head.scene(ident0))
+    off = _render(ident0, cam, head.scene(ident0, hair=False, shoulders=False))
     _save(tmp_path / "head.png", on, off)
-    r = _rig(IDENT)
+    r = _rig(ident0)
     eyes = _pixel(np.asarray(r.eye_centres), cam)
     assert (on.mask[eyes[:, 1], eyes[:, 0]] < 0.5).all()                    # the eyes are not skin
     # hair over the top of the skin sheet (fy 82-88 mm, above the hairline); without hair it is skin
-    crown = _pixel(_points([0.0, 0.0], [82.0, 88.0]), cam)
+    crown = _pixel(_points(ident0, [0.0, 0.0], [82.0, 88.0]), cam)
     assert (on.mask[crown[:, 1], crown[:, 0]] < 0.2).all() and (off.mask[crown[:, 1], crown[:, 0]] > 0.8).all()
     # shoulders below the chin and beside the neck: a surface ~1150-1250 mm away, not the backdrop
-    neck_y = float(_points([0.0], [L.FY_MIN])[0, 1])
+    neck_y = float(_points(ident0, [0.0], [L.FY_MIN])[0, 1])
     sh = _pixel(np.array([[-120.0, neck_y - 70.0, 0.0], [120.0, neck_y - 70.0, 0.0]]), cam)
     d_on, d_off = on.depth[sh[:, 1], sh[:, 0]], off.depth[sh[:, 1], sh[:, 0]]
     assert (on.mask[sh[:, 1], sh[:, 0]] == 0).all() and (d_on > 1100).all() and (d_on < 1350).all()
@@ -366,16 +372,16 @@ def test_front_render_reads_as_a_head(tmp_path):
         assert (lab[corners[:, 0], corners[:, 1]] == ids["background"]).all()
 
 
-def test_eyes_show_sclera_iris_and_pupil_and_leave_an_opening_when_off(tmp_path):
+def test_eyes_show_sclera_iris_and_pupil_and_leave_an_opening_when_off(tmp_path, ident0):
     cam = camera.camera(128, 48, eye=(0.0, 30.0, 600.0), target=(0.0, 29.0, 60.0), fov_deg=10.6)   # 0.8 mm/px
     # hair on: it closes the back of the head, so an empty eye opening looks into a dark head
-    on = _render(cam, head.scene(IDENT, mouth=False, shoulders=False, background=False))
-    off = _render(cam, head.scene(IDENT, eyes=False, mouth=False, shoulders=False, background=False))
+    on = _render(ident0, cam, head.scene(ident0, mouth=False, shoulders=False, background=False))
+    off = _render(ident0, cam, head.scene(ident0, eyes=False, mouth=False, shoulders=False, background=False))
     _save(tmp_path / "eyes.png", on, off)
-    c = np.asarray(_rig(IDENT).eye_centres, np.float64)
+    c = np.asarray(_rig(ident0).eye_centres, np.float64)
     # independent gaze reference: the line from the eyeball centre to the skin point at the canonical
     # eye centre (where SynthFaceDB paints its pupil and puts its pupil landmark)
-    g = _points([L.EYE[0], -L.EYE[0]], [L.EYE[1]] * 2) - c
+    g = _points(ident0, [L.EYE[0], -L.EYE[0]], [L.EYE[1]] * 2) - c
     g /= np.linalg.norm(g, axis=1, keepdims=True)
     medial = np.cross(g, [[0.0, 1.0, 0.0]]) * np.array([[1.0], [-1.0]])      # horizontal, towards the nose
     medial /= np.linalg.norm(medial, axis=1, keepdims=True)
@@ -395,30 +401,30 @@ def test_eyes_show_sclera_iris_and_pupil_and_leave_an_opening_when_off(tmp_path)
 # --------------------------------------------------------------------------------------- bad input
 
 @pytest.mark.parametrize("call, message", [
-    (lambda: head.scene({"head_width": 1.0}), "identity"),
-    (lambda: head.scene({k: jnp.stack([v, v]) for k, v in IDENT.items()}), "single identity"),
-    (lambda: head.scene(IDENT, jnp.zeros(5)), "blendweight"),
-    (lambda: head.mouth(IDENT, jnp.full(sf.N_EXPRESSIONS, jnp.nan)), "blendweight"),
-    (lambda: head.hair(IDENT, length_mm=-5.0), "length_mm"),
-    (lambda: head.hair(IDENT, colour=(1.5, 0.0, 0.0)), "colour"),
-    (lambda: head.hair(IDENT, n_around=3), "n_around"),
-    (lambda: head.eyes(IDENT, gaze=(0.0, 0.0, 0.0)), "gaze"),
-    (lambda: head.eyes(IDENT, pupil_mm=7.0), "pupil_mm"),
-    (lambda: head.eyes(IDENT, iris=(0.1, 0.2)), "iris"),
-    (lambda: head.shoulders(IDENT, width_mm=0.0), "width_mm"),
-    (lambda: head.background(colour=-0.1), "colour"),
-    (lambda: head.background(facing=(0.0, 0.0, 0.0)), "facing"),
-    (lambda: head.background(distance_mm=float("nan")), "distance_mm"),
-    (lambda: head.scene(IDENT, seed=-1), "seed"),
-    (lambda: head.style(IDENT, seed=1.5), "seed"),
-    (lambda: head.extra_labels({"hat": {"type": "sphere"}}), "no label"),
-    (lambda: head.open_topology(sf.topology.Topology(GRID.uv, GRID.faces + len(GRID.uv))), "faces"),
-    (lambda: head.open_topology(sf.topology.Topology(GRID.uv[:, :1], GRID.faces)), "uv"),
-    (lambda: head.open_topology(GRID, mouth_half_height_mm=0.0), "mouth_half_height_mm"),
+    (lambda ident: head.scene({"head_width": 1.0}), "identity"),
+    (lambda ident: head.scene({k: jnp.stack([v, v]) for k, v in ident.items()}), "single identity"),
+    (lambda ident: head.scene(ident, jnp.zeros(5)), "blendweight"),
+    (lambda ident: head.mouth(ident, jnp.full(sf.N_EXPRESSIONS, jnp.nan)), "blendweight"),
+    (lambda ident: head.hair(ident, length_mm=-5.0), "length_mm"),
+    (lambda ident: head.hair(ident, colour=(1.5, 0.0, 0.0)), "colour"),
+    (lambda ident: head.hair(ident, n_around=3), "n_around"),
+    (lambda ident: head.eyes(ident, gaze=(0.0, 0.0, 0.0)), "gaze"),
+    (lambda ident: head.eyes(ident, pupil_mm=7.0), "pupil_mm"),
+    (lambda ident: head.eyes(ident, iris=(0.1, 0.2)), "iris"),
+    (lambda ident: head.shoulders(ident, width_mm=0.0), "width_mm"),
+    (lambda ident: head.background(colour=-0.1), "colour"),
+    (lambda ident: head.background(facing=(0.0, 0.0, 0.0)), "facing"),
+    (lambda ident: head.background(distance_mm=float("nan")), "distance_mm"),
+    (lambda ident: head.scene(ident, seed=-1), "seed"),
+    (lambda ident: head.style(ident, seed=1.5), "seed"),
+    (lambda ident: head.extra_labels({"hat": {"type": "sphere"}}), "no label"),
+    (lambda ident: head.open_topology(sf.topology.Topology(GRID.uv, GRID.faces + len(GRID.uv))), "faces"),
+    (lambda ident: head.open_topology(sf.topology.Topology(GRID.uv[:, :1], GRID.faces)), "uv"),
+    (lambda ident: head.open_topology(GRID, mouth_half_height_mm=0.0), "mouth_half_height_mm"),
 ])
-def test_bad_input_raises(call, message):
+def test_bad_input_raises(ident0, call, message):
     with pytest.raises(ValueError, match=message):
-        call()
+        call(ident0)
 
 
 def _curves(d):
@@ -428,31 +434,32 @@ def _curves(d):
                      for block in text.strip().split("\n\n")])
 
 
-def test_strand_hair_is_seeded_sized_and_combed_down():
-    d = head.hair_strands(IDENT, n_strands=300, points=9, radius_mm=0.2)["hair"]
+def test_strand_hair_is_seeded_sized_and_combed_down(ident0):
+    d = head.hair_strands(ident0, n_strands=300, points=9, radius_mm=0.2)["hair"]
     assert d["type"] == "linearcurve" and d["bsdf"]["type"] == "hair"
     c = _curves(d)
     assert c.shape == (300, 9, 4)
     np.testing.assert_allclose(c[:, 0, 3], 0.2, atol=1e-4)
     np.testing.assert_allclose(c[:, -1, 3], 0.1, atol=1e-4)                 # tapering to the tip
-    assert head.hair_strands(IDENT, n_strands=300, points=9, radius_mm=0.2)["hair"]["filename"] == d["filename"]
-    assert head.hair_strands(IDENT, n_strands=300, points=9, radius_mm=0.2, seed=1)["hair"]["filename"] != d["filename"]
+    assert head.hair_strands(ident0, n_strands=300, points=9, radius_mm=0.2)["hair"]["filename"] == d["filename"]
+    assert (head.hair_strands(ident0, n_strands=300, points=9, radius_mm=0.2, seed=1)["hair"]["filename"]
+            != d["filename"])
     assert (c[:, -1, 1] <= c[:, 0, 1] + 1e-6).mean() > 0.95                 # combed down (or hanging)
-    short, long = (_curves(head.hair_strands(IDENT, n_strands=300, length_mm=n)["hair"]) for n in (25.0, 180.0))
+    short, long = (_curves(head.hair_strands(ident0, n_strands=300, length_mm=n)["hair"]) for n in (25.0, 180.0))
     assert long[..., 1].min() < short[..., 1].min() - 45.0
     # darker hair absorbs more, in every channel
     s_dark, s_fair = head._hair_sigma_a([0.05, 0.04, 0.03]), head._hair_sigma_a([0.7, 0.55, 0.35])
     assert (s_dark > s_fair).all() and (s_fair > 0).all()
 
 
-def test_strand_labels_and_mask_follow_the_curves_themselves():
+def test_strand_labels_and_mask_follow_the_curves_themselves(ident0):
     """The mask and label passes use a tube stand-in for curves (curves cannot emit): its hair pixels
     must be where the curves really are (a depth AOV of the curves alone), and strands hide skin."""
     mi = _mitsuba.mi()
     top = head.open_topology(sf.topology.grid_for("5k"))
-    v, alb = _verts(top), np.asarray(_albedo(IDENT, jnp.asarray(top.uv)))
+    v, alb = _verts(ident0, top), np.asarray(_albedo(ident0, jnp.asarray(top.uv)))
     cam = camera.camera(96, 96, eye=(0.0, 0.0, 700.0), target=(0.0, 10.0, 0.0), fov_deg=28)
-    ex = head.scene(IDENT, hair="strands", eyes=False, mouth=False, shoulders=False, background=False)
+    ex = head.scene(ident0, hair="strands", eyes=False, mouth=False, shoulders=False, background=False)
     r = skin.render(v, top.faces, cam, albedo=alb, uv=top.uv, spp=4, irradiance_samples=8, envmap=ENV,
                     extras=ex, extra_labels=head.extra_labels(ex), diffusion=False)
     bare = skin.render(v, top.faces, cam, albedo=alb, uv=top.uv, spp=4, irradiance_samples=8, envmap=ENV,
@@ -473,11 +480,11 @@ def test_strand_labels_and_mask_follow_the_curves_themselves():
 
 
 @pytest.mark.parametrize("call, message", [
-    (lambda: head.hair_strands(IDENT, n_strands=0), "n_strands"),
-    (lambda: head.hair_strands(IDENT, points=1), "points"),
-    (lambda: head.hair_strands(IDENT, radius_mm=-1.0), "radius_mm"),
-    (lambda: head.scene(IDENT, hair="wig"), "hair must be"),
+    (lambda ident: head.hair_strands(ident, n_strands=0), "n_strands"),
+    (lambda ident: head.hair_strands(ident, points=1), "points"),
+    (lambda ident: head.hair_strands(ident, radius_mm=-1.0), "radius_mm"),
+    (lambda ident: head.scene(ident, hair="wig"), "hair must be"),
 ])
-def test_bad_strand_input_raises(call, message):
+def test_bad_strand_input_raises(ident0, call, message):
     with pytest.raises(ValueError, match=message):
-        call()
+        call(ident0)
