@@ -181,3 +181,14 @@ def test_sdfm_dataset_of_a_stand_in_face_model():
     np.testing.assert_allclose(ds.normaliser.mean_neutral, expected[:, 0].mean(0), rtol=1e-5, atol=1e-4)
     with pytest.raises(ValueError, match="SynthFaceDB's performances"):
         training_data.sdfm_dataset(jax.random.PRNGKey(0), mesh.uv, 2, n_frames=3, face_model=DOME)
+
+
+def test_frontal_landmarks_of_a_stand_in_face_model():
+    ident = DOME.sample_identity(jax.random.PRNGKey(4))
+    bs = np.array([[1.0, 0.0], [0.0, 1.0], [0.5, 0.5]], np.float32)
+    got = training_data.frontal_landmarks(ident, bs, image_size=256, face_model=DOME)
+    cam = camera.camera(256, 256, eye=(0.0, 0.0, training_data.FRONTAL_DISTANCE_MM))
+    for b, px in zip(bs, got):
+        p3 = DOME.surface(ident, DOME.landmark_uv("ibug68"), jnp.asarray(b))
+        np.testing.assert_allclose(px, np.asarray(camera.project(p3, cam)[0]), rtol=1e-5, atol=1e-3)
+    assert got.shape == (3, 68, 2) and not np.allclose(got[0], got[1])      # the bump moves the landmarks
