@@ -38,7 +38,9 @@ def _data(seed, b=2, n=40, m=50):
                                              (64, "depthwise", 0.475e6), (96, "depthwise", 1.059e6),
                                              (128, "depthwise", 1.872e6)])
 def test_parameter_counts_of_spec_table(width, lpi, count):
-    p = st.init(jax.random.PRNGKey(0), st.Config(width=width, code=width, lpi=lpi))
+    # Shapes only (jax.eval_shape traces init without running it): an eager init of the 2 M-parameter
+    # model took up to 99 s on 2 busy cores, and the count depends on the shapes alone.
+    p = jax.eval_shape(lambda: st.init(jax.random.PRNGKey(0), st.Config(width=width, code=width, lpi=lpi)))
     assert abs(st.n_params(p) - count) / count < 1e-3
 
 
