@@ -4,10 +4,14 @@ transfer and delta transfer, with the thesis's ablations.
     python -m experiments.retargeting --out out/experiments/retargeting          # default: 5k, 5 x 6 pairs
     python -m experiments.retargeting --quick                                      # 2 x 2 pairs, no ablations
 
-SynthFaceDB knows the exact answer: the retarget of a source frame with blendweights ``b`` is the
-*target* identity evaluated with the same ``b`` (``sf.faces_for(target, uv, b)``), in the canonical
-frame (no head motion). Every character's rig is the first 20 expressions of ``sf.EXPRESSIONS``
-(neutral first); sources and targets are distinct identities of ``sf.sample_identities``.
+The characters come from a face model (:data:`FACE_MODEL`, SynthFaceDB; any
+:class:`facejax.data.face_model.FaceModel` with a skull and a ``stable_weights`` method), which knows
+the exact answer: the retarget of a source frame with blendweights ``b`` is the *target* identity
+evaluated with the same ``b`` (``face_model.surface(target, uv, b)``), in the canonical frame (no head
+motion). Every character's rig is the first 20 of the face model's expressions (neutral first); sources
+and targets are distinct identities of ``training_data.sample_identities``. The performances are
+SynthFaceDB's blendweight animations (:mod:`facejax.data.synthfaces.performance`), so another face
+model needs SynthFaceDB's expression names for protocol (b).
 
 Protocols.
 
@@ -33,8 +37,8 @@ onto the frame with temples-only weights (``stable_weights(uv, forehead=0, nose_
 cheekbones=0)``, see :mod:`facejax.retarget.baselines`); ours and the global rig then refine it in
 their fits, deformation and delta transfer use it as is (``rigid=True``); deformation transfer's
 translation anchor uses the same weights. Errors are per-vertex Euclidean distances (mm) over the face
-region (``facejax.data.synthfaces.layout.face_region``), pooled over frames; per-region means use
-``sf.layout.regions`` (skin, brows, eyes, inner mouth).
+region (the face model's ``"face"`` region), pooled over frames; per-region means use its ``brows``,
+``eyes`` and ``mouth`` regions, the rest of the face counting as ``skin``.
 
 Ablations (protocol A on the first ``ablation_sources`` x ``ablation_targets`` pairs): patch count,
 overlap rings, λ_O (source patch-fit error, patch disagreement, local-only and two-step retarget),
@@ -65,7 +69,8 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from facejax.data import synthfaces as sf
+from facejax.data.face_model import check_face_model
+from facejax.data.synthfaces.model import SYNTHFACES
 from facejax.data.synthfaces import performance as perf
 from facejax.retarget import alm as _alm
 from facejax.retarget import baselines as rb
@@ -74,13 +79,15 @@ from facejax.retarget import patch_fit as pf
 from facejax.retarget import patches as _patches
 from facejax.retarget import pipeline
 from facejax.synth import regions as synth_regions
+from facejax.synth import training_data
 
-RIG = 20                                       # shapes per character: the first 20 of sf.EXPRESSIONS
+FACE_MODEL = SYNTHFACES                        # where the characters come from
+RIG = 20                                       # shapes per character: the first 20 expressions
 METHODS = ("ours", "ours_local", "global", "deformation", "delta")
 BASELINES = ("global", "deformation", "delta")
 REFERENCE = "neutral"
 ABLATIONS = ("patches", "rings", "lam_o", "shapes", "local_vs_global", "rigid")
-REGIONS = sf.layout.REGIONS
+REGIONS = ("skin", "brows", "eyes", "mouth")   # per-region errors; "skin": the face outside the other three
 LABELS = {"ours": "ours (patch retarget + ALM)", "ours_local": "ours, local only (no ALM)",
           "global": "global blendshapes (same rig)", "deformation": "deformation transfer",
           "delta": "delta transfer", "alm_coef": "ALM-coefficient transfer (rigid separated)",
@@ -178,13 +185,23 @@ def make_data(cfg: Config) -> Data:
     """Sample ``cfg.sources + cfg.targets`` distinct identities from ``cfg.seed`` and evaluate their rigs."""
     if cfg.sources < 1 or cfg.targets < 1:
         raise ValueError(f"need at least one source and one target, got {cfg.sources} and {cfg.targets}")
-    top = sf.topology.grid_for(cfg.resolution)
+    fm = check_face_model(FACE_MODEL)
+    top = fm.mesh(cfg.resolution)
     uv = np.asarray(top.uv)
-    ids = sf.sample_identities(jax.random.PRNGKey(cfg.seed), cfg.sources + cfg.targets)
-    shapes = np.asarray(sf.faces_for(ids, uv, np.eye(sf.N_EXPRESSIONS, dtype=np.float32)[:RIG]), np.float32)
-    w = np.asarray(sf.layout.stable_weights(uv, forehead=0.0, nose_bridge=0.0, cheekbones=0.0), np.float32)
-    return Data(top, uv, np.asarray(top.faces), sf.layout.face_region(uv), np.asarray(sf.layout.regions(uv)), w,
-                shapes[:cfg.sources], shapes[cfg.sources:], ids)
+    ids = training_data.sample_identities(fm, jax.random.PRNGKey(cfg.seed), cfg.sources + cfg.targets)
+    data = Data(top, uv, np.asarray(top.faces), fm.region("face", uv), _labels(fm, uv),
+                np.asarray(fm.stable_weights(uv, forehead=0.0, nose_bridge=0.0, cheekbones=0.0), np.float32),
+                None, None, ids)
+    shapes = _faces(data, np.eye(len(fm.expressions), dtype=np.float32)[:RIG])
+    return data._replace(S=shapes[:cfg.sources], T=shapes[cfg.sources:])
+
+
+def _labels(fm, uv) -> np.ndarray:
+    """Region index (V,) into :data:`REGIONS` of every vertex (0, skin, where no other region claims it)."""
+    labels = np.zeros(len(uv), np.int32)
+    for k, name in enumerate(REGIONS[1:], 1):
+        labels[fm.region(name, uv)] = k
+    return labels
 
 
 def _ident(data: Data, i: int) -> dict:
@@ -194,7 +211,7 @@ def _ident(data: Data, i: int) -> dict:
 def skull(data: Data, who: str, i: int):
     """The cranium mesh of source or target ``i`` (``who`` ``"source"`` / ``"target"``)."""
     k = i if who == "source" else data.S.shape[0] + i
-    return synth_regions.skull_mesh(_ident(data, k), data.topology)
+    return synth_regions.skull_mesh(_ident(data, k), data.topology, FACE_MODEL)
 
 
 def _noise(cfg: Config, shape, *tag) -> np.ndarray:
@@ -216,13 +233,12 @@ def leave_out_frames(data: Data, cfg: Config, s: int, shapes) -> tuple[np.ndarra
 
 
 def _faces(data: Data, b: np.ndarray) -> np.ndarray:
-    """Every identity (sources, then targets) under blendweights ``b`` (E, 24): (I, E, V, 3) float32 mm.
-    Evaluated in zero-padded chunks of the rig's size, so the generator compiled for the rigs is reused
-    (each new (I, E) shape costs a compilation of several seconds)."""
-    bp = np.concatenate([b, np.zeros((-len(b) % RIG, sf.N_EXPRESSIONS), b.dtype)]).astype(np.float32)
-    chunks = [np.asarray(sf.faces_for(data.idents, data.uv, bp[i:i + RIG]), np.float32)
-              for i in range(0, len(bp), RIG)]
-    return np.concatenate(chunks, 1)[:, :len(b)]
+    """Every identity (sources, then targets) under blendweights ``b`` (E, nb): (I, E, V, 3) float32 mm.
+    Evaluated in zero-padded chunks of the rig's size, so the surface compiled for the rigs is reused."""
+    host = jax.tree.map(np.asarray, data.idents)
+    n = len(jax.tree.leaves(host)[0])
+    return np.stack([training_data.surfaces(FACE_MODEL, jax.tree.map(lambda a: a[i], host), data.uv, b, chunk=RIG)
+                     for i in range(n)]).astype(np.float32)
 
 
 def performance_frames(data: Data, cfg: Config, s: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -408,7 +424,7 @@ def run_leave_out(data: Data, cfg: Config, layout, sources, targets, methods=MET
             X, _ = leave_out_frames(data, cfg, s, val)
             G = data.T[t, val]
             Y, sec = retarget_methods(src, tgt, dt, X, w, methods, cfg.max_iters)
-            row = {"source": s, "target": t, "held_out": [sf.EXPRESSIONS[i] for i in val], "n_shapes": len(idx)}
+            row = {"source": s, "target": t, "held_out": [FACE_MODEL.expressions[i] for i in val], "n_shapes": len(idx)}
             for m in methods:
                 e = region_errors(Y[m], G, data.region)
                 errors[m].append(e)
@@ -432,7 +448,7 @@ def run_leave_out(data: Data, cfg: Config, layout, sources, targets, methods=MET
     return {"errors": errors, "summary": {m: summarise(e, data) for m, e in errors.items()}, "pairs": pairs,
             "spread": spread, "outputs": outputs, "val": vals, "target_models": target_split_models,
             "per_expression": {k: {"pairs": len(v[methods[0]]), **{m: float(np.mean(x)) for m, x in v.items()}}
-                               for k, v in sorted(per_expr.items(), key=lambda kv: sf.INDEX[kv[0]])},
+                               for k, v in sorted(per_expr.items(), key=lambda kv: FACE_MODEL.expressions.index(kv[0]))},
             "seconds_per_frame": {m: v / max(n_frames, 1) for m, v in secs.items()}}
 
 
@@ -582,10 +598,10 @@ def target_rig_fit(data: Data, cfg: Config, layout, targets, lam_reg_ls: float =
             e = region_errors(Y[m], G, data.region)
             err[m].append(e)
             for i, ek in zip(val, e):
-                per_expr.setdefault(sf.EXPRESSIONS[i], {k: [] for k in err})[m].append(float(ek.mean()))
+                per_expr.setdefault(FACE_MODEL.expressions[i], {k: [] for k in err})[m].append(float(ek.mean()))
     mean = {m: float(np.concatenate(v).mean()) for m, v in err.items()}
     per_expr = {k: {"thesis": float(np.mean(v["ours_local"])), "least_squares": float(np.mean(v["least_squares"]))}
-                for k, v in sorted(per_expr.items(), key=lambda kv: sf.INDEX[kv[0]])}
+                for k, v in sorted(per_expr.items(), key=lambda kv: FACE_MODEL.expressions.index(kv[0]))}
     return {"thesis": {"ours": mean["ours"], "ours_local": mean["ours_local"]},
             "least_squares": mean["least_squares"], "per_expression": per_expr}
 
@@ -847,9 +863,9 @@ def run(cfg: Config, out: Path | None = None, performances: bool = True) -> dict
     timer["leave_out"] = time.perf_counter() - t0
     leave_out = {"summary": lo["summary"], "spread": lo["spread"], "ratio": ratio_to_best_baseline(lo["summary"]),
                  "ratio_p95": ratio_to_best_baseline(lo["summary"], "p95"), "pairs": lo["pairs"],
-                 "held_out": {str(t): [sf.EXPRESSIONS[i] for i in v] for t, v in lo["val"].items()},
+                 "held_out": {str(t): [FACE_MODEL.expressions[i] for i in v] for t, v in lo["val"].items()},
                  "per_expression": lo["per_expression"],
-                 "training": training, "training_shapes": [sf.EXPRESSIONS[i] for i in tr],
+                 "training": training, "training_shapes": [FACE_MODEL.expressions[i] for i in tr],
                  "target_rig_fit": target_rig_fit(data, cfg, layout, targets,
                                                   target_split_models=lo["target_models"]),
                  "seconds_per_frame": lo["seconds_per_frame"]}
@@ -887,7 +903,7 @@ def run(cfg: Config, out: Path | None = None, performances: bool = True) -> dict
             # the held-out example of the first pair with the most target motion
             G, X = first["gt"], first["X"]
             k = int(np.argmax(np.linalg.norm(G - data.T[t0_, 0], axis=-1)[:, data.region].mean(1)))
-            name = sf.EXPRESSIONS[lo["val"][t0_][k]]
+            name = FACE_MODEL.expressions[lo["val"][t0_][k]]
             errs = {m: np.linalg.norm(first[m][k] - G[k], axis=-1) for m in METHODS}
             title = f"held-out '{name}': source {s0} -> target {t0_} (rig of {RIG - cfg.n_out} shapes)"
             vmax = heatmap(out / "heatmap.png", data, G[k], errs, title, cfg.figure_px)
