@@ -30,15 +30,20 @@ from pathlib import Path
 from typing import NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
 from facejax.data import synthfaces as sf
 from facejax.data.synthfaces import scan as scan_mod
-from facejax.data.synthfaces.landmarks import landmark_uv
+from facejax.data.face_model import check_face_model
+from facejax.data.synthfaces.model import SYNTHFACES
 from facejax.geometry import registration as reg
 from facejax.geometry import rigid
+from facejax.synth import training_data
+
+# The subjects' face model. The scans are SynthFaceDB's simulated scanner (data.synthfaces.scan), so the
+# cases need it; templates, shapes, landmarks and regions come through the face-model interface.
+FACE_MODEL = SYNTHFACES
 
 PRESETS = {
     "tiny": dict(identities=1, expressions=("jaw_open", "smile"), template_vertices=1500, scan_vertices=3000,
@@ -87,26 +92,30 @@ class Case(NamedTuple):
 def make_setup(template_vertices: int, identities: int, basis_identities: int, seed: int = 0) -> Setup:
     """Template grid of about ``template_vertices`` vertices, ``identities`` subjects and a generic basis
     from ``basis_identities`` further identities, all sampled from ``seed``."""
-    top = sf.topology.grid_for(int(template_vertices))
+    fm = check_face_model(FACE_MODEL)
+    top = fm.mesh(int(template_vertices))
     uv = np.asarray(top.uv)
-    ids = sf.sample_identities(jax.random.PRNGKey(seed), identities + basis_identities)
-    # one jitted call for everything: neutral (one-hot index 0) and all expressions of every identity
-    shapes = np.asarray(sf.faces_for(ids, uv, jnp.eye(sf.N_EXPRESSIONS)), np.float64)
+    ids = training_data.sample_identities(fm, jax.random.PRNGKey(seed), identities + basis_identities)
+    # neutral (one-hot index 0) and all expressions of every identity, one compilation for all
+    host = jax.tree.map(np.asarray, ids)
+    eye = np.eye(len(fm.expressions), dtype=np.float32)
+    shapes = np.stack([training_data.surfaces(fm, jax.tree.map(lambda a: a[i], host), uv, eye)
+                       for i in range(identities + basis_identities)]).astype(np.float64)
     basis = (shapes[identities:, 1:] - shapes[identities:, :1]).mean(0)
     fx, fy = sf.layout.uv_to_face(uv)
-    template_valid = (np.abs(fx) < 75) & (fy > -95) & (fy < 85)
-    landmark_index = np.argmin(((uv[None] - np.asarray(landmark_uv("ibug68"))[:, None]) ** 2).sum(-1), axis=1)
-    return Setup(np.asarray(top.faces), uv, sf.layout.face_region(uv), template_valid, landmark_index,
+    template_valid = (np.abs(fx) < 75) & (fy > -95) & (fy < 85)     # the area SynthFaceDB's scanner covers
+    landmark_index = np.argmin(((uv[None] - np.asarray(fm.landmark_uv("ibug68"))[:, None]) ** 2).sum(-1), axis=1)
+    return Setup(np.asarray(top.faces), uv, fm.region("face", uv), template_valid, landmark_index,
                  shapes[:identities], basis, jax.tree.map(lambda x: x[:identities], ids))
 
 
 def make_case(setup: Setup, subject: int, expression: str, scan_vertices: int, seed: int = 0) -> Case:
     """Scan subject ``subject`` under one-hot ``expression``; the scan's key is derived from
     ``(seed, subject, expression)``."""
-    e = sf.INDEX[expression]
+    e = FACE_MODEL.expressions.index(expression)
     key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed + 1), subject), e)
     ident = jax.tree.map(lambda x: x[subject], setup.idents)
-    sc = scan_mod.scan(key, ident, sf.one_hot(expression), n_vertices=int(scan_vertices))
+    sc = scan_mod.scan(key, ident, FACE_MODEL.blendweights(expression), n_vertices=int(scan_vertices))
     gt = setup.shapes[subject, e] @ np.asarray(sc.R, np.float64).T + np.asarray(sc.t, np.float64)
     return Case(setup.shapes[subject, 0], sc, gt[setup.landmark_index], gt)
 
@@ -283,7 +292,7 @@ def main(argv=None) -> dict:
         rows.append({"identity": i, "expression": e, "scan_vertices": len(case.scan.verts), "methods": stats})
         tqdm.write(f"id {i} {e:>18}: " + ", ".join(f"{m} {stats[m]['mean_mm']:.3f}" for m in methods[1:]))
         if i == 0 and e == (FIGURE_EXPRESSION if FIGURE_EXPRESSION in p["expressions"] else p["expressions"][0]):
-            figure = (setup.shapes[i, sf.INDEX[e]],
+            figure = (setup.shapes[i, FACE_MODEL.expressions.index(e)],
                       {m: np.linalg.norm(meshes[m] - case.gt, axis=1) for m in methods if m != "rigid"}, e)
 
     summary = summarise(rows, methods)
