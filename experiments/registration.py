@@ -97,10 +97,8 @@ def make_setup(template_vertices: int, identities: int, basis_identities: int, s
     uv = np.asarray(top.uv)
     ids = training_data.sample_identities(fm, jax.random.PRNGKey(seed), identities + basis_identities)
     # neutral (one-hot index 0) and all expressions of every identity, one compilation for all
-    host = jax.tree.map(np.asarray, ids)
     eye = np.eye(len(fm.expressions), dtype=np.float32)
-    shapes = np.stack([training_data.surfaces(fm, jax.tree.map(lambda a: a[i], host), uv, eye)
-                       for i in range(identities + basis_identities)]).astype(np.float64)
+    shapes = training_data.surfaces_of_all(fm, ids, uv, eye).astype(np.float64)
     basis = (shapes[identities:, 1:] - shapes[identities:, :1]).mean(0)
     fx, fy = sf.layout.uv_to_face(uv)
     template_valid = (np.abs(fx) < 75) & (fy > -95) & (fy < 85)     # the area SynthFaceDB's scanner covers

@@ -235,10 +235,7 @@ def leave_out_frames(data: Data, cfg: Config, s: int, shapes) -> tuple[np.ndarra
 def _faces(data: Data, b: np.ndarray) -> np.ndarray:
     """Every identity (sources, then targets) under blendweights ``b`` (E, nb): (I, E, V, 3) float32 mm.
     Evaluated in zero-padded chunks of the rig's size, so the surface compiled for the rigs is reused."""
-    host = jax.tree.map(np.asarray, data.idents)
-    n = len(jax.tree.leaves(host)[0])
-    return np.stack([training_data.surfaces(FACE_MODEL, jax.tree.map(lambda a: a[i], host), data.uv, b, chunk=RIG)
-                     for i in range(n)]).astype(np.float32)
+    return training_data.surfaces_of_all(FACE_MODEL, data.idents, data.uv, b, chunk=RIG).astype(np.float32)
 
 
 def performance_frames(data: Data, cfg: Config, s: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -448,7 +445,8 @@ def run_leave_out(data: Data, cfg: Config, layout, sources, targets, methods=MET
     return {"errors": errors, "summary": {m: summarise(e, data) for m, e in errors.items()}, "pairs": pairs,
             "spread": spread, "outputs": outputs, "val": vals, "target_models": target_split_models,
             "per_expression": {k: {"pairs": len(v[methods[0]]), **{m: float(np.mean(x)) for m, x in v.items()}}
-                               for k, v in sorted(per_expr.items(), key=lambda kv: FACE_MODEL.expressions.index(kv[0]))},
+                               for k, v in sorted(per_expr.items(),
+                                                   key=lambda kv: FACE_MODEL.expressions.index(kv[0]))},
             "seconds_per_frame": {m: v / max(n_frames, 1) for m, v in secs.items()}}
 
 

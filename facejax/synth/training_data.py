@@ -27,7 +27,7 @@ from facejax.models.landmark_net import N_LANDMARKS, LandmarkData, normalize_lan
 from facejax.render import camera as cam_mod
 
 __all__ = ["sdfm_dataset", "landmark_data", "frontal_landmarks", "landmarks_fn", "sr_data", "random_blendweights",
-           "sample_identities", "surfaces", "FRONTAL_DISTANCE_MM"]
+           "sample_identities", "surfaces", "surfaces_of_all", "FRONTAL_DISTANCE_MM"]
 
 FRONTAL_DISTANCE_MM = 700.0   # the landmark sets' frontal camera distance to the face centre (camera's default)
 
@@ -50,6 +50,14 @@ def surfaces(face_model: FaceModel, ident, uv: Float[Array, "V 2"], bs: Float[Ar
     fn = _surfaces_fn(face_model)
     uv = jnp.asarray(uv, jnp.float32)
     return _chunked(lambda c: fn(ident, uv, c), np.asarray(bs, np.float32), chunk)
+
+
+def surfaces_of_all(face_model: FaceModel, idents, uv: Float[Array, "V 2"], bs: Float[Array, "T E"],
+                    chunk: int = 24) -> np.ndarray:
+    """:func:`surfaces` of every identity of a batch (leading axis I): (I, T, V, 3) mm."""
+    host = jax.tree.map(np.asarray, idents)     # host slices: no device gather compiled per leaf
+    n = len(jax.tree.leaves(host)[0])
+    return np.stack([surfaces(face_model, jax.tree.map(lambda a: a[i], host), uv, bs, chunk) for i in range(n)])
 
 
 def _needs_synthfaces_expressions(fm, what: str) -> None:
@@ -184,7 +192,7 @@ def landmark_data(key, idents, uv: Float[Array, "V 2"], norm: sdfm.Normaliser, s
         rng.uniform(-1.0, 1.0, (N, 3)) * np.deg2rad(max_rotation_deg)).as_matrix()
     scale = rng.uniform(1.0 - scale_jitter, 1.0 + scale_jitter, N)
     t = np.concatenate([rng.uniform(-1.0, 1.0, (N, 2)) * max_translation_mm,
-                        (FRONTAL_DISTANCE_MM - FRONTAL_DISTANCE_MM / scale)[:, None]], -1)   # depth d -> d / s scales by s
+                        (FRONTAL_DISTANCE_MM - FRONTAL_DISTANCE_MM / scale)[:, None]], -1)   # d -> d / s scales by s
     posed = np.einsum("nij,nkj->nki", rot, lm3) + t[:, None, :]
     cam = cam_mod.camera(image_size, image_size, eye=(0.0, 0.0, FRONTAL_DISTANCE_MM))
     px, _, visible = _project_fn()(jnp.asarray(posed, jnp.float32), cam)
@@ -211,11 +219,7 @@ def sdfm_dataset(key, uv: Float[Array, "V 2"], n_identities: int, *, n_frames: i
     idents = sample_identities(fm, k_id, n_identities)
     eye = jnp.eye(len(fm.expressions))
     host = jax.tree.map(np.asarray, idents)
-
-    def meshes(s, bs):                                 # one compilation for statics and performances
-        return surfaces(fm, jax.tree.map(lambda a: a[s], host), uv, bs)
-
-    static = np.stack([meshes(s, eye) for s in range(n_identities)])
+    static = surfaces_of_all(fm, host, uv, eye)       # one compilation for statics and performances
     static_albedo = None
     if albedo:
         per_expr = jax.vmap(lambda b, i: fm.albedo(i, uv, b), in_axes=(0, None))
@@ -223,7 +227,8 @@ def sdfm_dataset(key, uv: Float[Array, "V 2"], n_identities: int, *, n_frames: i
     frames, subjects = None, None
     if n_frames:
         perf = [_perf.performance(k, n_frames, kind) for k in jax.random.split(k_perf, n_identities)]
-        frames = np.concatenate([meshes(s, p) for s, p in enumerate(perf)])
+        frames = np.concatenate([surfaces(fm, jax.tree.map(lambda a: a[s], host), uv, p)
+                                 for s, p in enumerate(perf)])
         subjects = np.repeat(np.arange(n_identities), n_frames)
     return sdfm.build_dataset(static, static_albedo, frames, subjects, bounds=bounds), idents
 
