@@ -24,8 +24,8 @@ import trimesh
 from jaxtyping import Float, Int
 
 __all__ = [
-    "Mesh", "read_mesh", "write_mesh", "load_coma", "load_facewarehouse", "load_dfaust",
-    "load_mano",
+    "Mesh", "read_mesh", "write_mesh", "ObjMesh", "read_obj", "split_seams", "load_coma",
+    "load_facewarehouse", "load_dfaust", "load_mano",
     "read_pts", "write_pts", "read_image", "read_video", "Sample300W", "load_300w",
     "Video300VW", "load_300vw",
 ]
@@ -38,7 +38,8 @@ class Mesh(NamedTuple):
     """A triangle mesh exactly as stored: vertex ``i`` is the file's ``i``-th vertex.
 
     verts (V, 3) float32; faces (F, 3) int32; uv (V, 2) float32 or None (None also when an OBJ
-    vertex carries several texture coordinates, since one per vertex would need splitting it);
+    vertex carries several texture coordinates, since one per vertex would need splitting it:
+    ``read_obj`` keeps them per corner and ``split_seams`` splits them);
     vertex_colors (V, 3) float32 RGB in [0, 1] (8-bit quantised by trimesh) or None.
     """
 
@@ -62,6 +63,10 @@ def read_mesh(path, *, triangulate: bool = False) -> Mesh:
     (or, for ASCII, has a different number of data lines), or an OBJ whose order trimesh cannot
     keep (faces with ``vt``/``vn`` indices that leave the last vertices unreferenced, which
     trimesh drops). Bytes that are not UTF-8 (a Latin-1 comment) are read as U+FFFD.
+
+    ``uv`` is None for an OBJ whose vertices carry several texture coordinates (a UV seam);
+    for those, ``read_obj(path)`` returns the per-corner UVs (and the polygons and materials),
+    and ``split_seams(obj.faces, obj.corner_uv)`` gives one UV per (split) vertex.
     """
     path = Path(path)
     if not path.is_file():
@@ -200,6 +205,309 @@ def _read_obj(path: Path, triangulate: bool) -> Mesh:
     one_uv_per_vertex = tex.size and (tex != 0).all() and len(pairs) == len(np.unique(corners))
     uv = getattr(mesh.visual, "uv", None) if one_uv_per_vertex else None
     return Mesh(verts, faces, _uv(uv, len(verts)), _colors(mesh))
+
+
+# ------------------------------------------------------------------ OBJ with seams and polygons
+
+class ObjMesh(NamedTuple):
+    """An OBJ as stored, with its polygons fanned into triangles and per-corner texture coords.
+
+    verts (V, 3) float32: the file's ``v`` lines in order (nothing merged, dropped or reordered).
+    faces (F, 3) int32: each polygon (p0, ..., pn) split into the fan (p0, pk, pk+1), in file
+    order. polygon (F,) int32: the polygon each triangle comes from; sizes (P,) int32: the corner
+    count of each polygon, so triangles ``polygon == p`` are the ``sizes[p] - 2`` of polygon p.
+    corner_uv (F, 3, 2) float32: the ``vt`` (u, v) of each triangle corner, or None when no face
+    refers to a ``vt``. material (F,) int16: index into ``materials`` (the names of the ``usemtl``
+    lines, in order of first appearance), -1 before any ``usemtl``. group (F,) int16 and
+    ``groups`` likewise for the latest ``g`` or ``o`` line (its whole name, so ``g a b`` is the
+    group ``"a b"``). A ``usemtl``, ``g`` or ``o`` line without a name sets -1.
+    """
+
+    verts: Float[np.ndarray, "v 3"]
+    faces: Int[np.ndarray, "f 3"]
+    polygon: Int[np.ndarray, " f"]
+    sizes: Int[np.ndarray, " p"]
+    corner_uv: Optional[Float[np.ndarray, "f 3 2"]]
+    material: Int[np.ndarray, " f"]
+    materials: tuple
+    group: Int[np.ndarray, " f"]
+    groups: tuple
+
+
+def read_obj(path) -> ObjMesh:
+    """Read an OBJ with its polygons and per-corner texture coordinates (UV seams kept).
+
+    Vertices are exactly the file's ``v`` lines; faces are fanned as ``read_mesh(path,
+    triangulate=True)`` fans them (the two agree on the files ``read_mesh`` accepts). Face
+    corners may be ``v``, ``v/vt``, ``v//vn`` or ``v/vt/vn``, with 1-based or negative
+    (relative: -1 is the latest ``v``/``vt`` so far) indices; normals, lines, points, smoothing
+    groups and ``mtllib`` are ignored, and a ``#`` on a ``v``, ``vt`` or ``f`` line starts a
+    comment. Use ``split_seams`` for one UV per vertex. Parsed with numpy, without trimesh.
+
+    Raises ValueError naming ``path`` (and the line, where there is one) for a missing file,
+    a ``v`` line without 3 to 7 numbers, a ``vt`` line without 2 or 3 numbers, NaN/inf in the
+    x y z of a ``v`` or the u v of a ``vt``, face indices that are not integers or point to no
+    ``v``/``vt`` line, a face with fewer than 3 corners, a file where some face corners carry a
+    ``vt`` and others do not, and a file with no faces.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: expected an OBJ file, found nothing there")
+    lines, numbers = _obj_lines(path.read_text(errors="replace"))
+    s = _obj_statements(lines)
+    lineno = (lambda row: row + 1) if numbers is None else numbers.__getitem__
+    verts = _obj_numbers(path, s.v_rows, s.v_text, "v", 3, 7, lines, lineno)
+    uv = _obj_numbers(path, s.t_rows, s.t_text, "vt", 2, 3, lines, lineno)
+    if not s.f_rows:
+        raise ValueError(f"{path}: expected faces (`f` lines), found none")
+    sizes, v_raw, t_raw = _obj_corners(path, s.f_rows, s.f_text, lines, lineno)
+    small = np.flatnonzero(sizes < 3)
+    if small.size:
+        row = s.f_rows[small[0]]
+        raise ValueError(f"{path}: line {lineno(row)}: expected a face with at least 3 corners, "
+                         f"found {sizes[small[0]]}: {lines[row].strip()!r}")
+    face_line = np.repeat(np.arange(len(sizes)), sizes)  # the `f` line of each corner
+    v_idx = _obj_resolve(path, v_raw, np.repeat(s.f_nv, sizes), len(verts), "v", face_line,
+                         s.f_rows, lines, lineno)
+    # fan (p0, pk, pk+1): polygon p gives sizes[p] - 2 triangles, k = 1 .. sizes[p] - 2
+    n_tri = sizes - 2
+    polygon = np.repeat(np.arange(len(sizes), dtype=np.int32), n_tri)
+    start = np.cumsum(sizes) - sizes  # first corner of each polygon
+    k = np.arange(len(polygon)) - np.repeat(np.cumsum(n_tri) - n_tri, n_tri) + 1
+    p0 = start[polygon]
+    corners = np.stack([p0, p0 + k, p0 + k + 1], axis=1)
+    faces = v_idx[corners].astype(np.int32)
+    corner_uv = None
+    if t_raw is not None:
+        t_idx = _obj_resolve(path, t_raw, np.repeat(s.f_nt, sizes), len(uv), "vt", face_line,
+                             s.f_rows, lines, lineno)
+        corner_uv = uv[t_idx[corners]].astype(np.float32)
+    material = _obj_labels(path, s.f_mat, s.materials, "materials")[polygon]
+    group = _obj_labels(path, s.f_grp, s.groups, "groups")[polygon]
+    return ObjMesh(verts.astype(np.float32), faces, polygon, sizes.astype(np.int32),
+                   corner_uv, material, tuple(s.materials), group, tuple(s.groups))
+
+
+def split_seams(faces: Int[np.ndarray, "f 3"], corner_uv: Float[np.ndarray, "f 3 2"]):
+    """Split vertices along UV seams: one new vertex per distinct (vertex, uv) pair.
+
+    Returns ``(faces_split (F, 3) int32, uv (V', 2) float32, vertex_of (V',) int32)`` with
+    ``uv[faces_split] == corner_uv`` and ``vertex_of[faces_split] == faces``, so
+    ``verts[vertex_of]`` are the positions of the split vertices. UVs are the same when their
+    float32 values are equal (0.0 and -0.0 are one UV). Split vertices are ordered by original
+    vertex, then by first use in ``faces``: a mesh without seams whose every vertex is in a face
+    comes back unchanged (``vertex_of == arange(V)``). Vertices that no face references are left
+    out (there is no UV to give them), so V' can be below V even without seams.
+    """
+    faces = np.asarray(faces)
+    corner_uv = np.asarray(corner_uv)
+    if faces.ndim != 2 or faces.shape[1] != 3 or not np.issubdtype(faces.dtype, np.integer):
+        raise ValueError(f"expected integer faces of shape (F, 3), found {faces.dtype} "
+                         f"{faces.shape}")
+    if corner_uv.shape != (len(faces), 3, 2):
+        raise ValueError(f"expected corner_uv of shape ({len(faces)}, 3, 2), found "
+                         f"{corner_uv.shape}")
+    if faces.size and faces.min() < 0:
+        raise ValueError(f"expected non-negative face indices, found {int(faces.min())}")
+    uv = corner_uv.reshape(-1, 2).astype(np.float32) + np.float32(0)  # -0.0 -> 0.0
+    if not np.isfinite(uv).all():
+        raise ValueError("expected finite corner_uv, found NaN/inf")
+    bits = uv.view(np.uint32).astype(np.uint64)
+    _, uv_id = np.unique((bits[:, 0] << np.uint64(32)) | bits[:, 1], return_inverse=True)
+    vertex = faces.reshape(-1).astype(np.int64)
+    key = vertex * (int(uv_id.max(initial=0)) + 1) + uv_id.reshape(-1)
+    _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+    order = np.lexsort((first, vertex[first]))  # by vertex, then first use
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    faces_split = rank[inverse.reshape(-1)].reshape(-1, 3).astype(np.int32)
+    keep = first[order]
+    return faces_split, uv[keep], vertex[keep].astype(np.int32)
+
+
+class _ObjStatements(NamedTuple):
+    v_rows: list   # row (index into the lines) of each `v` line, and its text after `v`
+    v_text: list
+    t_rows: list   # the same for `vt`
+    t_text: list
+    f_rows: list   # the same for `f`, with the `v` and `vt` counts so far (relative indices)
+    f_text: list
+    f_nv: list
+    f_nt: list
+    f_mat: list    # the material and group of each `f` line (-1: none)
+    f_grp: list
+    materials: list
+    groups: list
+
+
+def _obj_lines(text: str):
+    """Lines of ``text`` with backslash continuations merged, and each one's line number
+    (None when no line was merged: then row i is line i + 1)."""
+    lines = text.splitlines()
+    if "\\" not in text or not any(line.endswith("\\") for line in lines):
+        return lines, None
+    merged, numbers, pending, first = [], [], "", None
+    for number, line in enumerate(lines, 1):
+        if line.endswith("\\"):
+            pending += line[:-1]
+            first = number if first is None else first
+            continue
+        merged.append(pending + line)
+        numbers.append(number if first is None else first)
+        pending, first = "", None
+    if first is not None:
+        merged.append(pending)
+        numbers.append(first)
+    return merged, numbers
+
+
+def _obj_statements(lines) -> _ObjStatements:
+    s = _ObjStatements(*([] for _ in _ObjStatements._fields))
+    group_names = (s.groups, {})  # one namespace for groups and objects
+    names = {"usemtl": (s.materials, {}), "g": group_names, "o": group_names}
+    mat = grp = -1
+    for row, line in enumerate(lines):
+        words = line.split(None, 1)
+        if not words:
+            continue
+        key = words[0]
+        rest = words[1] if len(words) > 1 else ""
+        if key in ("v", "vt", "f") and "#" in rest:
+            rest = rest.split("#", 1)[0]
+        if key == "v":
+            s.v_rows.append(row)
+            s.v_text.append(rest)
+        elif key == "vt":
+            s.t_rows.append(row)
+            s.t_text.append(rest)
+        elif key == "f":
+            s.f_rows.append(row)
+            s.f_text.append(rest)
+            s.f_nv.append(len(s.v_rows))
+            s.f_nt.append(len(s.t_rows))
+            s.f_mat.append(mat)
+            s.f_grp.append(grp)
+        elif key in names:
+            known, ids = names[key]
+            name = rest.strip()
+            if name and name not in ids:
+                ids[name] = len(known)
+                known.append(name)
+            index = ids[name] if name else -1
+            if key == "usemtl":
+                mat = index
+            else:
+                grp = index
+    return s
+
+
+def _parse_numbers(text: str, dtype):
+    """Whitespace-separated numbers of ``text``, or None where numpy cannot read them all."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)  # numpy < 2.3 only warned
+        try:
+            return np.fromstring(text, dtype=dtype, sep=" ")
+        except (ValueError, DeprecationWarning):
+            return None
+
+
+def _obj_numbers(path, rows, texts, key, lo, hi, lines, lineno):
+    """(N, lo) float64: the first ``lo`` numbers of each line, checked for count and finiteness."""
+    counts = np.fromiter((len(t.split()) for t in texts), np.int64, len(texts))
+    wrong = np.flatnonzero((counts < lo) | (counts > hi))
+    if wrong.size:
+        row = rows[wrong[0]]
+        what = ("3 coordinates on a `v` line (then optionally w and/or r g b: 3 to 7 numbers)"
+                if key == "v" else "2 or 3 numbers on a `vt` line (u v, then optionally w)")
+        raise ValueError(f"{path}: line {lineno(row)}: expected {what}, found "
+                         f"{counts[wrong[0]]}: {lines[row].strip()!r}")
+    flat = _parse_numbers(" ".join(texts), np.float64)
+    if flat is None or flat.size != counts.sum():
+        for row, text in zip(rows, texts):
+            try:
+                [float(w) for w in text.split()]
+            except ValueError:
+                raise ValueError(f"{path}: line {lineno(row)}: expected numbers on a `{key}` "
+                                 f"line, found {lines[row].strip()!r}") from None
+        flat = np.array([float(w) for t in texts for w in t.split()], np.float64)
+    start = np.cumsum(counts) - counts
+    values = flat[start[:, None] + np.arange(lo)].reshape(-1, lo)
+    bad = np.flatnonzero(~np.isfinite(values).all(axis=1))
+    if bad.size:
+        row = rows[bad[0]]
+        what = "x y z" if key == "v" else "u v"
+        raise ValueError(f"{path}: line {lineno(row)}: expected finite {what} on a `{key}` line, "
+                         f"found {lines[row].strip()!r} ({bad.size} such lines in all)")
+    return values
+
+
+def _obj_corners(path, rows, texts, lines, lineno):
+    """Corner counts (P,) and the raw 1-based/negative ``v`` and ``vt`` index of each corner
+    (``vt`` None when no corner has one)."""
+    sizes = np.fromiter((len(t.split()) for t in texts), np.int64, len(texts))
+    joined = " ".join(texts)
+    n = int(sizes.sum())
+    slashes = set(map(str.count, joined.split(), ["/"] * n))
+    # one layout for every corner: read all indices at once (else, and on any error, go slowly)
+    fast = None
+    if slashes == {0}:
+        fast = _parse_numbers(joined, np.int64), 1, False
+    elif slashes == {1}:
+        fast = _parse_numbers(joined.replace("/", " "), np.int64), 2, True
+    elif slashes == {2} and joined.count("//") == n:
+        fast = _parse_numbers(joined.replace("//", " "), np.int64), 2, False
+    elif slashes == {2} and "//" not in joined:
+        fast = _parse_numbers(joined.replace("/", " "), np.int64), 3, True
+    if fast is not None and fast[0] is not None and fast[0].size == n * fast[1]:
+        values, width, has_vt = fast
+        values = values.reshape(n, width)
+        return sizes, values[:, 0], values[:, 1] if has_vt else None
+    v_raw, t_raw, has_t = [], [], []
+    for row, text in zip(rows, texts):
+        for corner in text.split():
+            refs = corner.split("/")
+            try:
+                if len(refs) > 3 or not refs[0]:
+                    raise ValueError
+                v_raw.append(int(refs[0]))
+                t = refs[1] if len(refs) > 1 else ""
+                t_raw.append(int(t) if t else 0)
+                if len(refs) > 2 and refs[2]:
+                    int(refs[2])
+            except ValueError:
+                raise ValueError(f"{path}: line {lineno(row)}: expected face corners v, v/vt, "
+                                 f"v//vn or v/vt/vn with integer indices, found {corner!r} in "
+                                 f"{lines[row].strip()!r}") from None
+            has_t.append(bool(t))
+    has_t = np.array(has_t, bool)
+    if not has_t.any():
+        return sizes, np.array(v_raw, np.int64), None
+    if not has_t.all():
+        row = rows[int(np.repeat(np.arange(len(sizes)), sizes)[np.argmin(has_t)])]
+        raise ValueError(f"{path}: line {lineno(row)}: expected a `vt` index on every face corner "
+                         f"(the file has some), found a corner without one: "
+                         f"{lines[row].strip()!r}")
+    return sizes, np.array(v_raw, np.int64), np.array(t_raw, np.int64)
+
+
+def _obj_resolve(path, raw, so_far, total, key, face_line, rows, lines, lineno):
+    """0-based indices from 1-based (or negative: relative to the ``so_far`` latest) ones."""
+    index = np.where(raw > 0, raw - 1, np.where(raw < 0, so_far + raw, -1))
+    bad = np.flatnonzero((index < 0) | (index >= total))
+    if bad.size:
+        row = rows[face_line[bad[0]]]
+        raise ValueError(f"{path}: line {lineno(row)}: expected `{key}` indices referring to one "
+                         f"of the {total} `{key}` lines (1 to {total}, or -1 back to "
+                         f"-{int(so_far[bad[0]])} for those so far), found {int(raw[bad[0]])} in "
+                         f"{lines[row].strip()!r}")
+    return index
+
+
+def _obj_labels(path, labels, names, what) -> np.ndarray:
+    if len(names) > np.iinfo(np.int16).max:
+        raise ValueError(f"{path}: expected at most {np.iinfo(np.int16).max} {what}, found "
+                         f"{len(names)}")
+    return np.array(labels, np.int16)
 
 
 _PLY_SIZES = {"char": 1, "int8": 1, "uchar": 1, "uint8": 1, "short": 2, "int16": 2, "ushort": 2,
