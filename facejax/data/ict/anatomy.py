@@ -1,0 +1,149 @@
+"""The ICT model's anatomy, fitted once from the generic shapes: the jaw as rigid motions about the
+condyles, the parts that ride on the jaw or the skull, the eyeballs as spheres, the eyelids' clearance
+over them. Identity-independent and host-side (numpy); :mod:`facejax.data.ict.rig` moves it onto each
+identity and :mod:`facejax.data.ict.model` applies it.
+
+What the upstream shapes say, and what is modelled on top of them:
+
+- ``jawOpen`` turns the lower teeth 25.3 deg as a rigid body (Procrustes residual 0.18 mm); ``jawLeft``,
+  ``jawRight`` and ``jawForward`` are rigid too (residuals <= 0.01 mm). Each becomes a twist (a screw
+  motion, :func:`twist_of`) so any blend of the four is the exponential of the blended twists: a rotation
+  about the condyle axis, not the straight-line motion of a linear blendshape.
+- Of the gums and tongue, 1690 vertices follow the lower teeth under ``jawOpen`` to 1 mm and 1287 stay
+  within 0.3 mm: the first ride on the jaw (with the lower teeth), the second on the skull (with the upper
+  teeth), which no expression moves.
+- The skin's jaw weight ``w`` is the least-squares share of each vertex's ``jawOpen`` offset explained
+  by the jaw's rigid motion, clipped to [0, 1]; what ``w`` does not explain stays a linear residual.
+- No upstream shape moves the eyeballs (``eyeLook*`` moves only the lids): the gaze rotation of the
+  eyeballs about their centres (a sphere fitted to each sclera) is ours, at :data:`GAZE_DEG` degrees for
+  a full-strength ``eyeLook*`` shape.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from facejax.data.ict.facekit import FaceKit, part_vertices
+
+__all__ = ["Anatomy", "fit", "twist_of", "rigid_fit", "JAW_SHAPES", "GAZE_DEG", "EYES"]
+
+JAW_SHAPES = ("jawOpen", "jawLeft", "jawRight", "jawForward")
+EYES = ("left", "right")          # the subject's left eye has x > 0
+# Gaze of a full-strength eyeLook shape, in degrees: the ICT shapes move the lids only, so this is a
+# modelling choice, inside the human oculomotor range (about 45 deg horizontally, 30-45 vertically)
+GAZE_DEG = {"Up": 25.0, "Down": 30.0, "In": 30.0, "Out": 35.0}
+_FOLLOW_MM, _STATIC_MM = 1.0, 0.3      # gum/tongue vertices within this of the jaw's motion / of rest
+_LID_REACH_MM = 4.0                    # skin within this of an eyeball's sphere slides over it
+
+
+class Anatomy(NamedTuple):
+    """Identity-independent anatomy of the generic ICT head (mm).
+
+    jaw_twists (4, 6): (omega, v) twists of :data:`JAW_SHAPES` (``exp`` of ``b_k * twist_k`` summed is
+    the jaw's rigid motion); jaw_pivot (3,): the condyle midpoint the ``jawOpen`` axis passes through;
+    on_jaw (V,) bool: rigid on the mandible (lower teeth, lower gums, tongue); on_skull (V,) bool: rigid
+    on the skull (upper teeth, upper gums); jaw_weight (V,) float in [0, 1] for the skin (1 on the jaw
+    parts, 0 elsewhere); eye_centre (2, 3), eye_radius (2,): spheres of the left, right sclera;
+    eyeball (2, V) bool; lid (2, V) bool: skin that slides over each eyeball; gaze (2, 53, 2) (yaw,
+    pitch) radians per expression for each eye.
+    """
+
+    jaw_twists: np.ndarray
+    jaw_pivot: np.ndarray
+    on_jaw: np.ndarray
+    on_skull: np.ndarray
+    jaw_weight: np.ndarray
+    eye_centre: np.ndarray
+    eye_radius: np.ndarray
+    eyeball: np.ndarray
+    lid: np.ndarray
+    gaze: np.ndarray
+
+
+def rigid_fit(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares rotation ``R`` and translation ``t`` with ``a @ R.T + t ~ b`` (Kabsch)."""
+    ca, cb = a.mean(0), b.mean(0)
+    u, _, vt = np.linalg.svd((a - ca).T @ (b - cb))
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    r = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    return r, cb - r @ ca
+
+
+def twist_of(r: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """The twist (omega, v) (6,) whose exponential is the rigid motion ``x -> R x + t`` (SE(3) log)."""
+    cos = np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0)
+    theta = np.arccos(cos)
+    if theta < 1e-9:
+        return np.concatenate([np.zeros(3), t])
+    w_hat = (r - r.T) * (theta / (2.0 * np.sin(theta)))
+    omega = np.array([w_hat[2, 1], w_hat[0, 2], w_hat[1, 0]])
+    # V^-1 of the SE(3) exponential: t = V v with V = I + (1 - cos)/theta^2 W + (theta - sin)/theta^3 W^2
+    v_mat = (np.eye(3) + (1.0 - cos) / theta**2 * w_hat + (theta - np.sin(theta)) / theta**3 * (w_hat @ w_hat))
+    return np.concatenate([omega, np.linalg.solve(v_mat, t)])
+
+
+def _sphere(p: np.ndarray) -> tuple[np.ndarray, float]:
+    a = np.c_[2.0 * p, np.ones(len(p))]
+    sol = np.linalg.lstsq(a, (p**2).sum(1), rcond=None)[0]
+    return sol[:3], float(np.sqrt(sol[3] + sol[:3] @ sol[:3]))
+
+
+def fit(kit: FaceKit) -> Anatomy:
+    """Fit the anatomy of the generic head from ``kit``'s neutral and expression shapes."""
+    names, x, n_v = kit.expression_names, kit.neutral, len(kit.neutral)
+    missing = [s for s in JAW_SHAPES if s not in names]
+    if missing:
+        raise ValueError(f"the ICT model lacks the jaw shapes {missing}")
+    lower = part_vertices("teeth_lower")
+    open_off = kit.expression[names.index("jawOpen")].astype(np.float64)
+    twists = []
+    for s in JAW_SHAPES:
+        r, t = rigid_fit(x[lower], x[lower] + kit.expression[names.index(s)][lower])
+        twists.append(twist_of(r, t))
+    twists = np.array(twists)
+    r_open, t_open = rigid_fit(x[lower], x[lower] + open_off[lower])
+    # the pivot: the point of the jawOpen axis nearest the lower teeth's centroid ((I - R) p = t on the axis)
+    omega = twists[0, :3] / np.linalg.norm(twists[0, :3])
+    p0 = np.linalg.lstsq(np.eye(3) - r_open, t_open, rcond=None)[0]
+    c = x[lower].mean(0)
+    pivot = p0 + omega * ((c - p0) @ omega)
+    moved = x @ r_open.T + t_open - x
+    gums = part_vertices("gums_tongue")
+    follow = np.linalg.norm(moved[gums] - open_off[gums], axis=1) < _FOLLOW_MM
+    static = np.linalg.norm(open_off[gums], axis=1) < _STATIC_MM
+    on_jaw = np.zeros(n_v, bool)
+    on_jaw[lower] = True
+    on_jaw[gums[follow]] = True
+    on_skull = np.zeros(n_v, bool)
+    on_skull[part_vertices("teeth_upper")] = True
+    on_skull[gums[static & ~follow]] = True
+    skin = part_vertices("skin")
+    w = np.zeros(n_v)
+    u = moved[skin]
+    w[skin] = np.clip((open_off[skin] * u).sum(1) / np.maximum((u * u).sum(1), 1e-12), 0.0, 1.0)
+    w[on_jaw] = 1.0
+    centres, radii, eyeball, lid = [], [], np.zeros((2, n_v), bool), np.zeros((2, n_v), bool)
+    for k, side in enumerate(EYES):
+        c_e, r_e = _sphere(x[part_vertices(f"sclera_{side}")])
+        centres.append(c_e)
+        radii.append(r_e)
+        eyeball[k, part_vertices(f"eyeball_{side}")] = True
+        d = np.linalg.norm(x[skin] - c_e, axis=1)
+        lid[k, skin[d < r_e + _LID_REACH_MM]] = True
+    gaze = np.zeros((2, len(names), 2))
+    for k, side in enumerate(EYES):
+        suffix = "_L" if side == "left" else "_R"
+        # +yaw turns the gaze toward +x; the subject's left eye looks out toward +x
+        out_sign = 1.0 if side == "left" else -1.0
+        for direction, deg in GAZE_DEG.items():
+            name = f"eyeLook{direction}{suffix}"
+            if name not in names:
+                continue
+            rad = np.radians(deg)
+            yaw_pitch = {"Up": (0.0, rad), "Down": (0.0, -rad), "Out": (out_sign * rad, 0.0),
+                         "In": (-out_sign * rad, 0.0)}[direction]
+            gaze[k, names.index(name)] = yaw_pitch
+    return Anatomy(twists, pivot, on_jaw, on_skull, w, np.array(centres), np.array(radii), eyeball, lid, gaze)
+
