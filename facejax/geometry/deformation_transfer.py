@@ -73,6 +73,7 @@ two shared AMD EPYC cores: ``prepare`` 0.10 s, the call 0.56 s (two thirds of it
 from __future__ import annotations
 
 import numbers
+from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
@@ -83,7 +84,8 @@ from facejax import checks
 from facejax.geometry import mesh as _mesh
 from facejax.geometry import sparse as _sparse
 
-__all__ = ["Transfer", "prepare", "transfer", "deformation_gradients", "FLAT_TOL"]
+__all__ = ["Transfer", "prepare", "transfer", "deformation_gradients", "stack_gradients", "StackedGradients",
+           "FLAT_TOL"]
 
 FLAT_TOL = 1e-7  # zero-area test, as facejax.geometry.mesh.validate's default
 
@@ -152,6 +154,23 @@ def deformation_gradients(rest: Float[np.ndarray, "V 3"], deformed: Float[np.nda
 
 
 # ----------------------------------------------------------------------------------------- transfer
+
+class StackedGradients(NamedTuple):
+    """K poses' gradients laid out for the solve: ``matrix`` (3F, 3K) with row ``3f + s`` and column
+    ``3k + d`` holding ``Q[k, f, d, s]``."""
+    matrix: np.ndarray
+    k: int
+
+
+def stack_gradients(Q) -> StackedGradients:
+    """Lay out gradients ``Q`` (K, F, 3, 3) (or (F, 3, 3)) for :meth:`Transfer.from_gradients`."""
+    q = np.asarray(Q)
+    q = q[None] if q.ndim == 3 else q
+    if q.ndim != 4 or q.shape[2:] != (3, 3):
+        raise ValueError(f"Q must be (K, F, 3, 3) deformation gradients, got {q.shape}")
+    k, f = q.shape[:2]
+    return StackedGradients(np.ascontiguousarray(q.transpose(1, 3, 0, 2).reshape(3 * f, 3 * k)), k)
+
 
 class Transfer:
     """A target mesh prepared for deformation transfer: the factorised normal matrix and what the
@@ -242,8 +261,11 @@ class Transfer:
         self.factor = _sparse.factorize(A, method="cholmod")
         self._face_ids, self._local_faces, self._g = face_ids, fl, g
         self._pins, self._n_comp, self._labels = pins, n_comp, labels
-        # (n, 3F) scatter of per-corner values onto the solved vertices
-        self._scatter = sp.csr_matrix((np.ones(fl.size), (fl.ravel(), np.arange(fl.size))), shape=(n, fl.size))
+        # Dᵀ as a sparse (n, 3F) matrix over the stacked gradient rows (f, s): entry (v, 3f + s) = g[f, c, s]
+        # where corner c of f is v, so Dᵀ q_d for every pose and coordinate is one sparse-dense product
+        cols = 3 * np.arange(len(fl))[:, None, None] + np.arange(3)[None, None, :]        # (F, 1, 3)
+        self._G = sp.csr_matrix((g.ravel(), (np.repeat(fl[:, :, None], 3, 2).ravel(),
+                                             np.broadcast_to(cols, g.shape).ravel())), shape=(n, 3 * len(fl)))
 
     def __repr__(self):
         return (f"Transfer(verts={len(self.target_rest)}, triangles={int(self.mask.sum())}/{len(self.faces)}, "
@@ -264,21 +286,27 @@ class Transfer:
 
     def from_gradients(self, Q, anchor_targets=None) -> np.ndarray:
         """Solve for the deformed solved vertices given gradients ``Q`` (K, Fm, 3, 3) on the masked
-        triangles (in mask order). Returns (K, n, 3) positions of ``solved``.
+        triangles (in mask order), or the same already laid out by :func:`stack_gradients` (to transfer one
+        source's shapes onto many targets without re-laying them out each time). Returns (K, n, 3)
+        positions of ``solved``.
 
         ``anchor_targets`` (K, A, 3) (or (A, 3)) are the positions for ``anchors`` (in the sorted,
         unique order of ``self.anchors``); default: their rest positions. With automatic anchors
         (``anchors=None``) each component's lowest vertex is held at its rest position instead (no
         least-moving rule: there is no source motion here). The result is linear in (Q,
         anchor_targets)."""
-        Q = np.asarray(Q, np.float64)
-        if Q.ndim == 3:
-            Q = Q[None]
         fm = len(self._face_ids)
-        if Q.ndim != 4 or Q.shape[1:] != (fm, 3, 3):
-            raise ValueError(f"Q must be (K, {fm}, 3, 3) deformation gradients of the masked triangles, got {Q.shape}")
-        checks.finite(Q, "Q", what=None)
-        k = len(Q)
+        if isinstance(Q, StackedGradients):
+            if Q.matrix.shape != (3 * fm, 3 * Q.k):
+                raise ValueError(f"stacked gradients are for {Q.matrix.shape[0] // 3} triangles; this target has {fm}")
+        else:
+            Q = np.asarray(Q, np.float64)
+            if Q.ndim == 3:
+                Q = Q[None]
+            if Q.ndim != 4 or Q.shape[1:] != (fm, 3, 3):
+                raise ValueError(f"Q must be (K, {fm}, 3, 3) deformation gradients of the masked triangles, got {Q.shape}")
+            checks.finite(Q, "Q", what=None)
+        k = Q.k if isinstance(Q, StackedGradients) else len(Q)
         pins_global = self.solved[self._pins]
         if anchor_targets is None:
             p = np.broadcast_to(self.target_rest[pins_global], (k, len(pins_global), 3))
@@ -299,12 +327,10 @@ class Transfer:
         loc = np.minimum(loc, len(self.solved) - 1)
         return np.flatnonzero(self.solved[loc] == self.anchors)
 
-    def _solve(self, Q: np.ndarray, p: np.ndarray) -> np.ndarray:
-        k, n = len(Q), len(self.solved)
-        # right-hand side Dᵀ q: per corner c of triangle j, g_jc · Q_j[d, :]   -> (3F, K*3)
-        per_corner = np.einsum("kfds,fcs->fckd", Q, self._g, optimize=True).reshape(-1, 3 * k)
-        b = self._scatter @ per_corner                                      # (n, 3K)
-        b = b.reshape(n, k, 3)
+    def _solve(self, Q, p: np.ndarray) -> np.ndarray:
+        st = Q if isinstance(Q, StackedGradients) else stack_gradients(Q)
+        k, n = st.k, len(self.solved)
+        b = (self._G @ st.matrix).reshape(n, k, 3)                         # Dᵀ q for all poses: (n, K, 3)
         np.add.at(b, self._pins, self.weight * np.moveaxis(p, 0, 1))
         x = _sparse.solve_host(self.factor, b.reshape(n, 3 * k))
         return np.moveaxis(x.reshape(n, k, 3), 1, 0)

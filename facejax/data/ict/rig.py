@@ -63,7 +63,7 @@ class _Static(NamedTuple):
     anchors: np.ndarray         # skin vertices no shape moves
     carried: np.ndarray         # vertex ids of parts carried by the skin
     carrier: np.ndarray         # nearest skin vertex of each carried vertex
-    gradients: np.ndarray       # (E, F_skin, 3, 3) float32 deformation gradients of the generic shapes
+    gradients: dt.StackedGradients  # the generic shapes' deformation gradients on the skin, laid out
 
 
 def static(kit: FaceKit) -> _Static:
@@ -77,20 +77,20 @@ def static(kit: FaceKit) -> _Static:
     corner = part_faces(kit, "skin")[loc.face_ids, np.argmax(loc.bary, 1)]
     faces = part_faces(kit, "skin")
     q = dt.deformation_gradients(kit.neutral[skin], kit.neutral[skin] + kit.expression[:, skin], faces)
-    return _Static(skin, faces, anchors, carried, corner.astype(np.int32), q.astype(np.float32))
+    return _Static(skin, faces, anchors, carried, corner.astype(np.int32), dt.stack_gradients(q))
 
 
 def build(kit: FaceKit, an: anat.Anatomy, st: _Static, shape_weights: np.ndarray, *, transfer: bool = True,
           jaw: bool = True) -> Rig:
     """The rig of the identity ``neutral + sum_i shape_weights[i] identity[i]``."""
-    w = np.asarray(shape_weights, np.float64)
+    w = np.asarray(shape_weights, np.float32)
     neutral = kit.neutral + np.tensordot(w, kit.identity, 1)
-    offsets = kit.expression.astype(np.float64)
+    offsets = kit.expression.copy()
     if transfer:
         # the skin is the vertex range [0, 14062): its global ids are its local ones
         # (the generic shapes' gradients are computed once per model: only the target side is per identity)
         solve = dt.prepare(neutral[st.skin], st.skin_faces, anchors=st.anchors)
-        held = np.broadcast_to(neutral[st.anchors], (len(offsets), len(st.anchors), 3))
+        held = np.broadcast_to(neutral[st.anchors], (len(offsets), len(st.anchors), 3))   # no shape moves them
         moved = np.zeros((len(offsets), len(st.skin), 3))
         moved[:, solve.solved] = solve.from_gradients(st.gradients, held)
         change = moved - neutral[st.skin] - offsets[:, st.skin]           # (E, S, 3) what transfer changed

@@ -1,0 +1,353 @@
+"""The ICT-FaceKit head behind the face-model interface (:class:`facejax.data.face_model.FaceModel`).
+
+:data:`ICT` is a real-anatomy face model built from light-stage scans: 100 identity modes with weights
+drawn from N(0, 1) (as the upstream scripts do), the 53 ARKit-style expression shapes by name, and a
+full head (eyes, teeth, gums, tongue, eyelashes). Mechanisms on top of the linear shapes
+(:class:`Mechanisms`, each switchable for ablation):
+
+- **(a) transfer**: expressions moved onto each identity by deformation transfer (:mod:`.rig`);
+- **(b) jaw**: the jaw shapes as rigid motions about the identity's condyles, the lower teeth, gums and
+  tongue rigid on the jaw, the upper teeth on the skull; the jaw moves the skin *after* the other
+  expressions, so a pucker rides on an opening jaw instead of adding to it (:mod:`.anatomy`);
+- **(c) eyes**: eyeballs rotating about their centres under ``eyeLook*``, and the skin around them
+  sliding over the eyeball instead of cutting into it.
+
+::
+
+    import jax
+    from facejax.data.ict.model import ICT as fm
+    mesh = fm.mesh()                                             # the skin, 14,062 vertices
+    ident = fm.sample_identity(jax.random.PRNGKey(0))
+    verts = fm.surface(ident, mesh.uv, fm.blendweights("jawOpen"))   # (V, 3) mm
+    head = fm.head(ident, fm.blendweights("smile"))               # (26719, 3): every part
+
+Surfaces are functions of UV (the interface's convention): the skin's UV layout spans the face tile
+``u`` in [0, 1] and the back of the head, neck and sockets in [1, 2]; a UV point is answered by
+barycentric interpolation on the head evaluated at its 14,062 skin vertices, so the model's own
+vertices come back exactly. Points in the gaps between UV islands take the nearest triangle.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from facejax.data.face_model import Mesh
+from facejax.data.ict import anatomy as anat
+from facejax.data.ict import facekit
+from facejax.data.ict import rig as _rig
+from facejax.geometry import mesh as gmesh
+from facejax.geometry import resample
+
+__all__ = ["ICTFaceModel", "ICT", "Mechanisms", "SYNTHFACES_MAP", "REGIONS"]
+
+REGIONS = ("face", "narrow_face", "skin", "eyes", "mouth", "mandible")
+N_IDENTITY = 100
+
+# SynthFaceDB's 24 named expressions as ICT shapes (the upstream README's FACS table, both sides where a
+# SynthFaceDB expression is symmetric). Documented in docs/ict.md.
+SYNTHFACES_MAP = {
+    "neutral": {},
+    "jaw_open": {"jawOpen": 1.0},
+    "smile": {"mouthSmile_L": 1.0, "mouthSmile_R": 1.0, "cheekSquint_L": 0.4, "cheekSquint_R": 0.4},
+    "kiss": {"mouthPucker": 1.0},
+    "funnel": {"mouthFunnel": 1.0, "jawOpen": 0.15},
+    "mouth_left": {"mouthLeft": 1.0},
+    "mouth_right": {"mouthRight": 1.0},
+    "stretch_wide": {"mouthStretch_L": 1.0, "mouthStretch_R": 1.0},
+    "compress": {"mouthPress_L": 1.0, "mouthPress_R": 1.0},
+    "cheek_puff": {"cheekPuff_L": 1.0, "cheekPuff_R": 1.0},
+    "brows_up": {"browInnerUp_L": 1.0, "browInnerUp_R": 1.0, "browOuterUp_L": 1.0, "browOuterUp_R": 1.0},
+    "brows_down": {"browDown_L": 1.0, "browDown_R": 1.0},
+    "eyes_closed_left": {"eyeBlink_L": 1.0},
+    "eyes_closed_right": {"eyeBlink_R": 1.0},
+    "sneer": {"noseSneer_L": 1.0, "noseSneer_R": 1.0},
+    "chin_raise": {"mouthShrugLower": 1.0},
+    "lip_roll": {"mouthRollLower": 1.0, "mouthRollUpper": 1.0},
+    "jaw_left": {"jawLeft": 1.0},
+    "jaw_right": {"jawRight": 1.0},
+    "jaw_forward": {"jawForward": 1.0},
+    "upper_lip_raise": {"mouthUpperUp_L": 1.0, "mouthUpperUp_R": 1.0},
+    "lower_lip_depress": {"mouthLowerDown_L": 1.0, "mouthLowerDown_R": 1.0},
+    "frown": {"mouthFrown_L": 1.0, "mouthFrown_R": 1.0},
+    "eyes_wide": {"eyeWide_L": 1.0, "eyeWide_R": 1.0},
+}
+
+
+@dataclass(frozen=True)
+class Mechanisms:
+    """Which anatomy runs on top of the linear shapes (all on by default; all off is the plain linear
+    ICT model). ``transfer`` (a), ``jaw`` (b), ``eyes`` (c): see the module docstring."""
+    transfer: bool = True
+    jaw: bool = True
+    eyes: bool = True
+
+
+class _Data(NamedTuple):
+    kit: facekit.FaceKit
+    anatomy: anat.Anatomy
+    static: object
+    skin_faces: np.ndarray          # (Fs, 3) skin triangles (vertex ids < 14062)
+    skin_uv: np.ndarray             # (Fs, 3, 2) their corner UVs
+    vertex_uv: np.ndarray           # (14062, 2) one UV per skin vertex (its first corner's)
+    uv_index: object                # AABB over the skin triangles laid out in UV (z = 0)
+    labels: dict                    # region name -> (14062,) bool
+
+
+@functools.lru_cache(maxsize=2)
+def _data(source) -> _Data:
+    kit = facekit.load(source)
+    an = anat.fit(kit)
+    st = _rig.static(kit)
+    skin_ids = np.flatnonzero((kit.faces < facekit.PARTS["skin"][1]).all(1))
+    faces, cuv = kit.faces[skin_ids], kit.corner_uv[skin_ids].astype(np.float64)
+    n_skin = facekit.PARTS["skin"][1]
+    vertex_uv = np.zeros((n_skin, 2))
+    first = np.full(n_skin, -1)
+    flat = faces.ravel()
+    order = np.arange(flat.size)[::-1]           # the last write wins: iterate reversed = first corner
+    first[flat[order]] = order
+    vertex_uv = cuv.reshape(-1, 2)[first]
+    tri3 = np.concatenate([cuv.reshape(-1, 2), np.zeros((flat.size, 1))], 1)
+    index = gmesh.surface_index(gmesh.Mesh(tri3, np.arange(flat.size).reshape(-1, 3)))
+    ids = np.arange(n_skin)
+    labels = {
+        "face": ids < facekit.PARTS["face"][1],
+        "narrow_face": ids < facekit.PARTS["narrow_face"][1],
+        "skin": ids < facekit.PARTS["mouth_socket"][0],
+        "eyes": (ids >= facekit.PARTS["eye_socket_left"][0]) | an.lid[:, :n_skin].any(0),
+        "mouth": (ids >= facekit.PARTS["mouth_socket"][0]) & (ids < facekit.PARTS["mouth_socket"][1]),
+        "mandible": an.jaw_weight[:n_skin] > 0.5,
+    }
+    return _Data(kit, an, st, faces.astype(np.int32), cuv.astype(np.float32), vertex_uv.astype(np.float32),
+                 index, labels)
+
+
+def _hat(w):
+    z = jnp.zeros_like(w[0])
+    return jnp.array([[z, -w[2], w[1]], [w[2], z, -w[0]], [-w[1], w[0], z]])
+
+
+def _se3_exp(xi):
+    """(R, t) of the exponential of a twist (omega, v) (6,), smooth through omega = 0."""
+    w, v = xi[:3], xi[3:]
+    th2 = jnp.sum(w * w)
+    th = jnp.sqrt(th2 + 1e-30)
+    small = th2 < 1e-10
+    a = jnp.where(small, 1.0 - th2 / 6.0, jnp.sin(th) / th)
+    b = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / (th2 + 1e-30))
+    c = jnp.where(small, 1.0 / 6.0 - th2 / 120.0, (th - jnp.sin(th)) / (th2 * th + 1e-30))
+    wh = _hat(w)
+    eye = jnp.eye(3, dtype=xi.dtype)
+    return eye + a * wh + b * wh @ wh, (eye + b * wh + c * wh @ wh) @ v
+
+
+def _gaze_rotation(yaw, pitch):
+    """Turn the eye's forward axis (+z) by ``yaw`` toward +x, then by ``pitch`` up (+y)."""
+    cy, sy, cp, sp = jnp.cos(yaw), jnp.sin(yaw), jnp.cos(pitch), jnp.sin(pitch)
+    ry = jnp.array([[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]])
+    rx = jnp.array([[1.0, 0.0, 0.0], [0.0, cp, sp], [0.0, -sp, cp]])      # +pitch takes +z toward +y
+    return ry @ rx
+
+
+@dataclass(frozen=True, eq=False)
+class ICTFaceModel:
+    """The ICT-FaceKit head as a face model. ``source``: None (the shipped compact model), a compact
+    ``.npz`` or an ICT ``FaceXModel`` folder; ``mechanisms``: the anatomy on top of the linear shapes."""
+
+    source: str | None = None
+    mechanisms: Mechanisms = field(default_factory=Mechanisms)
+    name: str = "ict"
+    version: str = "ict-1"
+    landmark_layouts: tuple[str, ...] = ("ibug68",)
+    regions: tuple[str, ...] = REGIONS
+    uv_domain: tuple = ((0.0, 0.0), (2.0, 1.0))
+    has_skull: bool = False
+    rig_cache: int = 16
+
+    # ---------------------------------------------------------------------------- data and rigs
+    @property
+    def data(self) -> _Data:
+        return _data(None if self.source is None else str(self.source))
+
+    @property
+    def expressions(self) -> tuple[str, ...]:
+        return self.data.kit.expression_names
+
+    @functools.cached_property
+    def _host_rig(self):
+        d, mech = self.data, self.mechanisms
+
+        @functools.lru_cache(maxsize=self.rig_cache)
+        def build(key: bytes):
+            w = np.frombuffer(key, np.float32)
+            return tuple(_rig.build(d.kit, d.anatomy, d.static, w, transfer=mech.transfer, jaw=mech.jaw))
+        return build
+
+    def rig(self, ident) -> _rig.Rig:
+        """The identity's :class:`facejax.data.ict.rig.Rig` (host work, cached per identity), usable under
+        ``jit`` and ``vmap`` (a ``jax.pure_callback``)."""
+        kit = self.data.kit
+        n_v, n_e = len(kit.neutral), len(kit.expression_names)
+        shapes = (jax.ShapeDtypeStruct((n_v, 3), jnp.float32), jax.ShapeDtypeStruct((n_e, n_v, 3), jnp.float32),
+                  jax.ShapeDtypeStruct((len(anat.JAW_SHAPES), 6), jnp.float32),
+                  jax.ShapeDtypeStruct((2, 3), jnp.float32))
+        w = jnp.asarray(ident["shape"], jnp.float32)
+        if w.shape[-1:] != (len(kit.identity),):
+            raise ValueError(f"ident['shape'] must have {len(kit.identity)} identity weights, got {w.shape}")
+        out = jax.pure_callback(lambda x: self._host_rig(np.asarray(x, np.float32).tobytes()), shapes, w,
+                                vmap_method="sequential")
+        return _rig.Rig(*out)
+
+    # ---------------------------------------------------------------------------- the interface
+    def sample_identity(self, key) -> dict:
+        """``{"shape": (100,) N(0, 1) identity weights}``; deterministic for the key."""
+        return {"shape": jax.random.normal(key, (len(self.data.kit.identity),), jnp.float32)}
+
+    def blendweights(self, expression: str) -> np.ndarray:
+        """One ICT shape at full strength, or one of SynthFaceDB's 24 names through :data:`SYNTHFACES_MAP`."""
+        names = self.expressions
+        out = np.zeros(len(names), np.float32)
+        if expression in names:
+            out[names.index(expression)] = 1.0
+        elif expression in SYNTHFACES_MAP:
+            for k, v in SYNTHFACES_MAP[expression].items():
+                out[names.index(k)] = v
+        else:
+            raise ValueError(f"unknown expression {expression!r}; the ICT model has {names} and SynthFaceDB's "
+                             f"names {tuple(SYNTHFACES_MAP)}")
+        return out
+
+    def from_synthfaces(self, b24) -> jnp.ndarray:
+        """SynthFaceDB blendweights (..., 24) as ICT blendweights (..., 53) (linear, :data:`SYNTHFACES_MAP`)."""
+        m = np.stack([self.blendweights(e) for e in SYNTHFACES_MAP])
+        return jnp.asarray(b24) @ m
+
+    def head(self, ident, b=None) -> jnp.ndarray:
+        """Every vertex of the head (26719, 3) mm for blendweights ``b`` (53,) (None: neutral)."""
+        d, mech = self.data, self.mechanisms
+        an = d.anatomy
+        neutral, offsets, twists, centres = self.rig(ident)
+        n_e = len(self.expressions)
+        b = jnp.zeros(n_e, jnp.float32) if b is None else jnp.asarray(b, jnp.float32)
+        if b.shape != (n_e,):
+            raise ValueError(f"b must be None or ({n_e},) blendweights over ICTFaceModel.expressions, got {b.shape}")
+        jaw_ids = np.array([self.expressions.index(s) for s in anat.JAW_SHAPES])
+        b_jaw = b[jaw_ids]
+        b_rest = b.at[jaw_ids].set(0.0) if mech.jaw else b
+        x = neutral + jnp.einsum("e,evc->vc", b_rest, offsets)
+        if mech.eyes:
+            x = self._eyes(x, neutral, centres, b)
+        if mech.jaw:
+            r, t = _se3_exp(jnp.einsum("k,kj->j", b_jaw, twists))
+            w = jnp.asarray(an.jaw_weight, jnp.float32)[:, None]
+            x = x + w * (x @ r.T + t - x) + jnp.einsum("k,kvc->vc", b_jaw, offsets[jaw_ids])
+        return x
+
+    def _eyes(self, x, neutral, centres, b):
+        an = self.data.anatomy
+        yaw_pitch = jnp.einsum("e,kec->kc", b, jnp.asarray(an.gaze, jnp.float32))       # (2 eyes, 2)
+        radius = jnp.asarray(an.eye_radius, jnp.float32)
+        for k in range(2):
+            c = centres[k]
+            r = _gaze_rotation(yaw_pitch[k, 0], yaw_pitch[k, 1])
+            x = jnp.where(jnp.asarray(an.eyeball[k])[:, None], (x - c) @ r.T + c, x)
+            # the skin in front of the eyeball keeps at least min(its rest distance, radius + 0.3 mm)
+            # from the centre: it slides over the eyeball instead of cutting through it
+            rest = jnp.linalg.norm(neutral - c, axis=1)
+            keep = jnp.minimum(rest, radius[k] + 0.3)
+            front = jnp.asarray(an.lid[k]) & ((neutral - c)[:, 2] > 0.0)
+            d = x - c
+            dist = jnp.linalg.norm(d, axis=1)
+            scale = jnp.where(front, jnp.maximum(1.0, keep / jnp.maximum(dist, 1e-6)), 1.0)
+            x = c + d * scale[:, None]
+        return x
+
+    def mesh(self, vertices=None) -> Mesh:
+        """The skin as a mesh over the UV layout. ``vertices``: None or ``"native"`` (all 14,062 skin
+        vertices, the model's own triangles), ``"face"`` (the face part, 9,409 vertices), an int vertex
+        count (the skin decimated, or midpoint-subdivided above the native count; each vertex is a UV point
+        of the surface, so every resolution is in exact correspondence), or a :class:`Mesh`, returned as given."""
+        d = self.data
+        if vertices is None or vertices == "native":
+            return Mesh(d.vertex_uv, d.skin_faces)
+        if isinstance(vertices, Mesh):
+            return vertices
+        if vertices == "face":
+            keep = (d.skin_faces < facekit.PARTS["face"][1]).all(1)
+            used = np.unique(d.skin_faces[keep])
+            remap = np.full(len(d.vertex_uv), -1, np.int32)
+            remap[used] = np.arange(len(used))
+            return Mesh(d.vertex_uv[used], remap[d.skin_faces[keep]])
+        if isinstance(vertices, (int, np.integer)) and not isinstance(vertices, bool) and vertices >= 100:
+            return self._resampled(int(vertices))
+        raise ValueError(f"vertices must be None, 'native', 'face', a vertex count >= 100 or a Mesh, got {vertices!r}")
+
+    @functools.lru_cache(maxsize=8)
+    def _resampled(self, n: int) -> Mesh:
+        d = self.data
+        x = d.kit.neutral[: len(d.vertex_uv)]
+        verts, faces = x, d.skin_faces
+        while len(verts) < n:           # midpoint subdivision until above the count, then decimate down
+            verts, faces = resample.subdivide(verts, faces, "midpoint")
+        if len(verts) > n:
+            verts, faces = resample.decimate(verts, faces, int(round(len(faces) * n / len(verts))))
+        # each vertex back onto the neutral skin: its UV is its closest point's, in that triangle's corners
+        loc = gmesh.locate(verts, gmesh.surface_index(gmesh.Mesh(x, d.skin_faces)))
+        uv = np.einsum("kc,kcd->kd", loc.bary, d.skin_uv[loc.face_ids])
+        return Mesh(uv.astype(np.float32), faces.astype(np.int32))
+
+    @functools.cached_property
+    def _locate_host(self):
+        d = self.data
+
+        @functools.lru_cache(maxsize=16)
+        def locate(key: bytes):
+            uv = np.frombuffer(key, np.float32).reshape(-1, 2).astype(np.float64)
+            loc = gmesh.locate(np.c_[uv, np.zeros(len(uv))], d.uv_index)
+            return loc.face_ids.astype(np.int32), loc.bary.astype(np.float32)
+        return locate
+
+    def locate_uv(self, uv):
+        """Skin triangle (K,) and barycentrics (K, 3) of UV points (K, 2); usable under ``jit``."""
+        uv = jnp.asarray(uv, jnp.float32)
+        if uv.ndim != 2 or uv.shape[1] != 2:
+            raise ValueError(f"uv must have shape (V, 2), got {uv.shape}")
+        shapes = (jax.ShapeDtypeStruct(uv.shape[:1], jnp.int32), jax.ShapeDtypeStruct(uv.shape[:1] + (3,), jnp.float32))
+        return jax.pure_callback(lambda u: self._locate_host(np.asarray(u, np.float32).tobytes()), shapes, uv,
+                                 vmap_method="sequential")
+
+    def _at_uv(self, values, uv):
+        tri, bary = self.locate_uv(uv)
+        corners = values[jnp.asarray(self.data.skin_faces)[tri]]               # (K, 3, C)
+        return jnp.einsum("kc,kcd->kd", bary, corners)
+
+    def surface(self, ident, uv, b=None):
+        return self._at_uv(self.head(ident, b)[: len(self.data.vertex_uv)], uv)
+
+    def landmark_uv(self, layout: str = "ibug68") -> np.ndarray:
+        if layout not in self.landmark_layouts:
+            raise ValueError(f"unknown landmark layout {layout!r}; the ICT model has {self.landmark_layouts}")
+        d = self.data
+        return d.vertex_uv[d.kit.landmarks]
+
+    def region(self, name: str, uv) -> np.ndarray:
+        if name not in REGIONS:
+            raise ValueError(f"unknown region {name!r}; the ICT model has {REGIONS}")
+        tri, bary = (np.asarray(a) for a in self.locate_uv(uv))
+        corner = self.data.skin_faces[tri, np.argmax(bary, 1)]
+        return self.data.labels[name][corner]
+
+    def albedo(self, ident, uv, b=None):
+        raise NotImplementedError("the ICT albedo comes in the next step")
+
+    def skull(self, ident, uv, b=None):
+        raise NotImplementedError("the ICT model has no skull (has_skull is False)")
+
+
+ICT = ICTFaceModel()
