@@ -14,6 +14,10 @@ What the upstream shapes say, and what is modelled on top of them:
   teeth), which no expression moves.
 - The skin's jaw weight ``w`` is the least-squares share of each vertex's ``jawOpen`` offset explained
   by the jaw's rigid motion, clipped to [0, 1]; what ``w`` does not explain stays a linear residual.
+- The lips (mechanism (d)): skin within :data:`_LIP_REACH_MM` of the mouth opening, split into the upper
+  and the lower lip by the inner lip corners (iBUG 60 and 64); each upper-lip vertex is paired with the
+  lower-lip vertex nearest it in (x, z) at rest. A pair whose upper vertex ends below its lower one has
+  passed through: :func:`facejax.data.ict.model` pushes both apart to contact.
 - No upstream shape moves the eyeballs (``eyeLook*`` moves only the lids): the gaze rotation of the
   eyeballs about their centres (a sphere fitted to each sclera) is ours, at :data:`GAZE_DEG` degrees for
   a full-strength ``eyeLook*`` shape.
@@ -25,7 +29,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from facejax.data.ict.facekit import FaceKit, part_vertices
+from facejax.data.ict.facekit import FaceKit, part_faces, part_vertices
 
 __all__ = ["Anatomy", "fit", "twist_of", "rigid_fit", "JAW_SHAPES", "GAZE_DEG", "EYES"]
 
@@ -36,6 +40,8 @@ EYES = ("left", "right")          # the subject's left eye has x > 0
 GAZE_DEG = {"Up": 25.0, "Down": 30.0, "In": 30.0, "Out": 35.0}
 _FOLLOW_MM, _STATIC_MM = 1.0, 0.3      # gum/tongue vertices within this of the jaw's motion / of rest
 _LID_REACH_MM = 4.0                    # skin within this of an eyeball's sphere slides over it
+_LIP_REACH_MM = 8.0                    # skin within this of the mouth opening takes part in lip contact
+_LIP_SPREAD_MM = 2.5                   # a contact correction spreads over the lip with this Gaussian width
 
 
 class Anatomy(NamedTuple):
@@ -47,7 +53,9 @@ class Anatomy(NamedTuple):
     on the skull (upper teeth, upper gums); jaw_weight (V,) float in [0, 1] for the skin (1 on the jaw
     parts, 0 elsewhere); eye_centre (2, 3), eye_radius (2,): spheres of the left, right sclera;
     eyeball (2, V) bool; lid (2, V) bool: skin that slides over each eyeball; gaze (2, 53, 2) (yaw,
-    pitch) radians per expression for each eye.
+    pitch) radians per expression for each eye; lip_pairs (P, 2) (upper, lower) vertex ids;
+    lip_vertices (C,) the lip vertices in contact handling, lip_side (C,) +1 upper / -1 lower,
+    lip_spread (C, C) row-normalised Gaussian weights (same lip only) that spread a correction.
     """
 
     jaw_twists: np.ndarray
@@ -60,6 +68,10 @@ class Anatomy(NamedTuple):
     eyeball: np.ndarray
     lid: np.ndarray
     gaze: np.ndarray
+    lip_pairs: np.ndarray
+    lip_vertices: np.ndarray
+    lip_side: np.ndarray
+    lip_spread: np.ndarray
 
 
 def rigid_fit(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -145,5 +157,39 @@ def fit(kit: FaceKit) -> Anatomy:
             yaw_pitch = {"Up": (0.0, rad), "Down": (0.0, -rad), "Out": (out_sign * rad, 0.0),
                          "In": (-out_sign * rad, 0.0)}[direction]
             gaze[k, names.index(name)] = yaw_pitch
-    return Anatomy(twists, pivot, on_jaw, on_skull, w, np.array(centres), np.array(radii), eyeball, lid, gaze)
+    pairs, lip_v, side, spread = _lips(kit)
+    return Anatomy(twists, pivot, on_jaw, on_skull, w, np.array(centres), np.array(radii), eyeball, lid, gaze,
+                   pairs, lip_v, side, spread)
+
+
+def _lips(kit: FaceKit):
+    """Lip contact pairs: see the module docstring."""
+    from facejax.geometry import mesh as gmesh
+    x = kit.neutral
+    loops = gmesh.boundary_loops(part_faces(kit, "face"))
+    inner = x[kit.landmarks[[62, 66]]].mean(0)
+    loop = min(loops, key=lambda lp: np.linalg.norm(x[lp].mean(0) - inner))       # the mouth opening
+    corners = [int(np.argmin(np.linalg.norm(x[loop] - x[kit.landmarks[i]], axis=1))) for i in (60, 64)]
+    a, b = sorted(corners)
+    half = np.zeros(len(loop), int)
+    half[a:b + 1] = 1
+    # the half holding the upper inner lip point (62) is the upper lip
+    upper_half = half[int(np.argmin(np.linalg.norm(x[loop] - x[kit.landmarks[62]], axis=1)))]
+    loop_side = np.where(half == upper_half, 1, -1)
+    cand = np.arange(facekit_skin_end(kit))
+    d = np.linalg.norm(x[cand, None] - x[loop][None], axis=2)
+    near = d.min(1) < _LIP_REACH_MM
+    cand = cand[near]
+    side = loop_side[np.argmin(d[near], axis=1)]
+    up, lo = cand[side > 0], cand[side < 0]
+    dxz = np.linalg.norm((x[up][:, None] - x[lo][None])[..., [0, 2]], axis=2)
+    pairs = np.stack([up, lo[np.argmin(dxz, axis=1)]], 1).astype(np.int32)
+    r = np.linalg.norm(x[cand][:, None] - x[cand][None], axis=2)
+    spread = np.exp(-0.5 * (r / _LIP_SPREAD_MM) ** 2) * (side[:, None] == side[None])
+    spread /= spread.sum(1, keepdims=True)
+    return pairs, cand.astype(np.int32), side.astype(np.float32), spread.astype(np.float32)
+
+
+def facekit_skin_end(kit: FaceKit) -> int:
+    return int(part_vertices("skin")[-1]) + 1
 

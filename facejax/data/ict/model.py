@@ -10,7 +10,17 @@ full head (eyes, teeth, gums, tongue, eyelashes). Mechanisms on top of the linea
   tongue rigid on the jaw, the upper teeth on the skull; the jaw moves the skin *after* the other
   expressions, so a pucker rides on an opening jaw instead of adding to it (:mod:`.anatomy`);
 - **(c) eyes**: eyeballs rotating about their centres under ``eyeLook*``, and the skin around them
-  sliding over the eyeball instead of cutting into it.
+  sliding over the eyeball instead of cutting into it;
+- **(d) lips**: the upper and the lower lip do not pass through each other: after everything else,
+  each lip pair (:mod:`.anatomy`) whose upper vertex ends below its lower one is pushed apart to contact
+  (each by half), the correction spread over the lip by a Gaussian; pairs apart at rest never pull;
+- **(e) correctives**: where shapes interact, their sum saturates: the combined displacement of a
+  vertex beyond the largest any single shape gives it (times its gain) is compressed smoothly,
+  ``L (1 + tanh(2 (s - 1)) / 2)`` for ``s = |d| / L > 1`` (at most 1.5 L), as tissue stiffens when
+  stretched; a single shape at full strength is unchanged. The jaw acting after the other shapes, (b),
+  is the other combination corrective (a pucker on an opening jaw turns with the jaw);
+- **gains**: each identity moves with its own amplitude per shape, ``exp(0.2 z)``, z ~ N(0, 1), drawn
+  with the identity (people differ in how far they move, not only in the shape they move).
 
 ::
 
@@ -46,6 +56,7 @@ from facejax.geometry import resample
 
 __all__ = ["ICTFaceModel", "ICT", "Mechanisms", "SYNTHFACES_MAP", "REGIONS"]
 
+GAIN_SIGMA = 0.2           # log-amplitude spread of an identity's expressions
 REGIONS = ("face", "narrow_face", "skin", "eyes", "mouth", "mandible")
 N_IDENTITY = 100
 
@@ -82,10 +93,14 @@ SYNTHFACES_MAP = {
 @dataclass(frozen=True)
 class Mechanisms:
     """Which anatomy runs on top of the linear shapes (all on by default; all off is the plain linear
-    ICT model). ``transfer`` (a), ``jaw`` (b), ``eyes`` (c): see the module docstring."""
+    ICT model). ``transfer`` (a), ``jaw`` (b), ``eyes`` (c), ``lips`` (d), ``correctives`` (e) and
+    ``gains`` (per-identity expression amplitudes): see the module docstring."""
     transfer: bool = True
     jaw: bool = True
     eyes: bool = True
+    lips: bool = True
+    correctives: bool = True
+    gains: bool = True
 
 
 class _Data(NamedTuple):
@@ -147,6 +162,26 @@ def _se3_exp(xi):
     return eye + a * wh + b * wh @ wh, (eye + b * wh + c * wh @ wh) @ v
 
 
+def _saturation(norm, reach):
+    """Factor on a displacement of length ``norm`` whose single-shape reach is ``reach`` (see (e))."""
+    s = norm / jnp.maximum(reach, 1e-6)
+    capped = (1.0 + 0.5 * jnp.tanh(2.0 * (s - 1.0))) / jnp.maximum(s, 1e-6)
+    return jnp.where((s > 1.0) & (reach > 1e-6), capped, 1.0)
+
+
+def _lip_contact(x, neutral, an):
+    """Push lip pairs that passed through each other apart to contact (mechanism (d))."""
+    up, lo = jnp.asarray(an.lip_pairs[:, 0]), jnp.asarray(an.lip_pairs[:, 1])
+    allowed = jnp.minimum(neutral[up, 1] - neutral[lo, 1], 0.0)          # pairs overlapping at rest keep it
+    depth = jnp.maximum(allowed - (x[up, 1] - x[lo, 1]), 0.0)               # how far each pair passed through
+    local = np.full(len(neutral), -1, np.int64)
+    local[an.lip_vertices] = np.arange(len(an.lip_vertices))
+    per = jnp.zeros(len(an.lip_vertices)).at[local[an.lip_pairs[:, 0]]].max(0.5 * depth)
+    per = per.at[local[an.lip_pairs[:, 1]]].max(0.5 * depth)
+    per = jnp.maximum(per, jnp.asarray(an.lip_spread) @ per)
+    return x.at[jnp.asarray(an.lip_vertices), 1].add(jnp.asarray(an.lip_side) * per)
+
+
 def _gaze_rotation(yaw, pitch):
     """Turn the eye's forward axis (+z) by ``yaw`` toward +x, then by ``pitch`` up (+y)."""
     cy, sy, cp, sp = jnp.cos(yaw), jnp.sin(yaw), jnp.cos(pitch), jnp.sin(pitch)
@@ -206,8 +241,11 @@ class ICTFaceModel:
 
     # ---------------------------------------------------------------------------- the interface
     def sample_identity(self, key) -> dict:
-        """``{"shape": (100,) N(0, 1) identity weights}``; deterministic for the key."""
-        return {"shape": jax.random.normal(key, (len(self.data.kit.identity),), jnp.float32)}
+        """``{"shape": (100,) N(0, 1) identity weights, "gain": (53,) N(0, 1) expression-amplitude
+        draws}``; deterministic for the key."""
+        k_shape, k_gain = jax.random.split(key)
+        return {"shape": jax.random.normal(k_shape, (len(self.data.kit.identity),), jnp.float32),
+                "gain": jax.random.normal(k_gain, (len(self.data.kit.expression_names),), jnp.float32)}
 
     def blendweights(self, expression: str) -> np.ndarray:
         """One ICT shape at full strength, or one of SynthFaceDB's 24 names through :data:`SYNTHFACES_MAP`."""
@@ -238,15 +276,23 @@ class ICTFaceModel:
         if b.shape != (n_e,):
             raise ValueError(f"b must be None or ({n_e},) blendweights over ICTFaceModel.expressions, got {b.shape}")
         jaw_ids = np.array([self.expressions.index(s) for s in anat.JAW_SHAPES])
-        b_jaw = b[jaw_ids]
-        b_rest = b.at[jaw_ids].set(0.0) if mech.jaw else b
-        x = neutral + jnp.einsum("e,evc->vc", b_rest, offsets)
+        gain = jnp.exp(GAIN_SIGMA * jnp.asarray(ident["gain"], jnp.float32)) if mech.gains else jnp.ones(n_e)
+        bg = b * gain
+        b_jaw = bg[jaw_ids]
+        b_rest = bg.at[jaw_ids].set(0.0) if mech.jaw else bg
+        d = jnp.einsum("e,evc->vc", b_rest, offsets)
+        if mech.correctives:
+            reach = jnp.max(jnp.linalg.norm(offsets, axis=-1) * (gain * (b_rest != 0))[:, None], axis=0)
+            d = d * _saturation(jnp.linalg.norm(d, axis=-1), reach)[:, None]
+        x = neutral + d
         if mech.eyes:
-            x = self._eyes(x, neutral, centres, b)
+            x = self._eyes(x, neutral, centres, bg)
         if mech.jaw:
             r, t = _se3_exp(jnp.einsum("k,kj->j", b_jaw, twists))
             w = jnp.asarray(an.jaw_weight, jnp.float32)[:, None]
             x = x + w * (x @ r.T + t - x) + jnp.einsum("k,kvc->vc", b_jaw, offsets[jaw_ids])
+        if mech.lips:
+            x = _lip_contact(x, neutral, an)
         return x
 
     def _eyes(self, x, neutral, centres, b):
