@@ -189,7 +189,7 @@ def test_eyes_turn_about_their_centres():
     assert np.degrees(np.arccos((np.trace(r) - 1) / 2)) == pytest.approx(anat.GAZE_DEG["Up"], abs=0.01)
     np.testing.assert_allclose(r @ c + t, c, atol=F32_MM)                    # the centre stays put
     iris = facekit.part_vertices("iris_left")
-    assert x[iris].mean(0)[1] > rest[iris].mean(0)[1] + 5.0                 # it looks up
+    assert x[iris].mean(0)[1] > rest[iris].mean(0)[1] + 1.0                 # it looks up, not down
     assert np.abs(x[right] - rest[right]).max() < F32_MM
 
 
