@@ -122,6 +122,10 @@ def test_uv_queries_return_the_model_vertices(kit):
     mesh = ICT.mesh()
     np.testing.assert_allclose(np.asarray(ICT.surface(ident, mesh.uv, b)), head[: len(mesh.uv)], atol=F32_MM)
     np.testing.assert_allclose(np.asarray(ICT.surface(ident, ICT.landmark_uv(), b)), head[kit.landmarks], atol=F32_MM)
+    from facejax.data.ict import landmarks
+    fid, bary = landmarks.studio89(kit)
+    np.testing.assert_allclose(np.asarray(ICT.surface(ident, ICT.landmark_uv("studio89"), b)),
+                               np.einsum("kc,kcd->kd", bary, head[kit.faces[fid]]), atol=F32_MM)
     assert ICT.region("face", mesh.uv).sum() == facekit.PARTS["face"][1]
 
 

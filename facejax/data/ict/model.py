@@ -50,6 +50,7 @@ import numpy as np
 from facejax.data.face_model import Mesh
 from facejax.data.ict import anatomy as anat
 from facejax.data.ict import facekit
+from facejax.data.ict import landmarks as _landmarks
 from facejax.data.ict import rig as _rig
 from facejax.geometry import mesh as gmesh
 from facejax.geometry import resample
@@ -199,7 +200,7 @@ class ICTFaceModel:
     mechanisms: Mechanisms = field(default_factory=Mechanisms)
     name: str = "ict"
     version: str = "ict-1"
-    landmark_layouts: tuple[str, ...] = ("ibug68",)
+    landmark_layouts: tuple[str, ...] = _landmarks.LAYOUTS
     regions: tuple[str, ...] = REGIONS
     uv_domain: tuple = ((0.0, 0.0), (2.0, 1.0))
     has_skull: bool = False
@@ -379,8 +380,8 @@ class ICTFaceModel:
     def landmark_uv(self, layout: str = "ibug68") -> np.ndarray:
         if layout not in self.landmark_layouts:
             raise ValueError(f"unknown landmark layout {layout!r}; the ICT model has {self.landmark_layouts}")
-        d = self.data
-        return d.vertex_uv[d.kit.landmarks]
+        kit = self.data.kit
+        return _landmarks.uv_of(kit, *_landmarks.layout(kit, layout)).astype(np.float32)
 
     def region(self, name: str, uv) -> np.ndarray:
         if name not in REGIONS:
