@@ -220,3 +220,14 @@ def test_correctives_saturate_sums_but_keep_single_shapes():
     rest = np.asarray(ICT.head(ident))
     on, off = np.asarray(ICT.head(ident, both)) - rest, np.asarray(fm_off.head(ident, both)) - rest
     assert np.linalg.norm(on, axis=1).max() < np.linalg.norm(off, axis=1).max()
+
+
+def test_albedo_at_uv_points():
+    ident = _ident(8)
+    mesh = ICT.mesh()
+    col = np.asarray(ICT.albedo(ident, mesh.uv))
+    assert col.shape == (len(mesh.uv), 3) and col.min() >= 0.0 and col.max() <= 1.0
+    lips = np.asarray(ICT.fields.lip)[: len(mesh.uv)] > 0.9
+    cheeks = np.asarray(ICT.fields.cheek)[: len(mesh.uv)] > 0.9
+    redness = col[:, 0] / col.sum(1)          # red chromaticity: lips are redder, and darker, than cheeks
+    assert redness[lips].mean() > redness[cheeks].mean()

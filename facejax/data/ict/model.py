@@ -48,6 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from facejax.data.face_model import Mesh
+from facejax.data.ict import albedo as _albedo
 from facejax.data.ict import anatomy as anat
 from facejax.data.ict import facekit
 from facejax.data.ict import landmarks as _landmarks
@@ -243,10 +244,12 @@ class ICTFaceModel:
     # ---------------------------------------------------------------------------- the interface
     def sample_identity(self, key) -> dict:
         """``{"shape": (100,) N(0, 1) identity weights, "gain": (53,) N(0, 1) expression-amplitude
-        draws}``; deterministic for the key."""
-        k_shape, k_gain = jax.random.split(key)
+        draws, "albedo": the painted albedo's parameters (:func:`facejax.data.ict.albedo.sample_params`)}``;
+        deterministic for the key."""
+        k_shape, k_gain, k_albedo = jax.random.split(key, 3)
         return {"shape": jax.random.normal(k_shape, (len(self.data.kit.identity),), jnp.float32),
-                "gain": jax.random.normal(k_gain, (len(self.data.kit.expression_names),), jnp.float32)}
+                "gain": jax.random.normal(k_gain, (len(self.data.kit.expression_names),), jnp.float32),
+                "albedo": _albedo.sample_params(k_albedo)}
 
     def blendweights(self, expression: str) -> np.ndarray:
         """One ICT shape at full strength, or one of SynthFaceDB's 24 names through :data:`SYNTHFACES_MAP`."""
@@ -390,8 +393,17 @@ class ICTFaceModel:
         corner = self.data.skin_faces[tri, np.argmax(bary, 1)]
         return self.data.labels[name][corner]
 
+    @functools.cached_property
+    def fields(self) -> _albedo.Fields:
+        """The albedo's per-vertex fields of the whole head (:func:`facejax.data.ict.albedo.fields`)."""
+        return _albedo.fields(self.data.kit)
+
     def albedo(self, ident, uv, b=None):
-        raise NotImplementedError("the ICT albedo comes in the next step")
+        """The painted albedo (:mod:`facejax.data.ict.albedo`) at UV points of the skin, (V, 3) linear RGB."""
+        tri, bary = self.locate_uv(uv)
+        corners = jnp.asarray(self.data.skin_faces)[tri]
+        at = _albedo.Fields(*(jnp.einsum("kc,kc...->k...", bary, jnp.asarray(a)[corners]) for a in self.fields))
+        return _albedo.albedo(ident["albedo"], at, b, self.expressions)
 
     def skull(self, ident, uv, b=None):
         raise NotImplementedError("the ICT model has no skull (has_skull is False)")
