@@ -34,7 +34,7 @@ from tqdm.auto import tqdm
 
 from facejax.data.ict.model import ICT
 from facejax.data.synthfaces.model import SYNTHFACES
-from facejax.synth.training_data import sample_identities
+from facejax.synth.training_data import sample_identities, surfaces_of_all
 
 MODELS = {"synthfaces": SYNTHFACES, "ict": ICT}
 MOVING_MM = 1.0
@@ -126,16 +126,16 @@ def identity_specificity(fm, key, n_pairs: int) -> dict:
 
 
 def speed(fm, key, n_ident: int, full: int = 224) -> dict:
-    """Seconds for ``n_ident`` identities x 24 expressions at about 5k vertices, scaled to ``full``."""
+    """Seconds for ``n_ident`` identities x 24 expressions at about 5k vertices through the library's
+    builder path (:func:`facejax.synth.training_data.surfaces_of_all`), scaled to ``full``."""
     mesh = fm.mesh("5k") if fm is SYNTHFACES else fm.mesh(5000)
     names = [e for e in fm.expressions if e != "neutral"][:24] if fm is SYNTHFACES else list(SYNTHFACES.expressions)
-    bs = jnp.asarray(np.stack([fm.blendweights(e) for e in names]))
+    bs = np.stack([fm.blendweights(e) for e in names])
     idents = sample_identities(fm, key, n_ident + 1)
-    surf = jax.jit(jax.vmap(lambda i, b: fm.surface(i, jnp.asarray(mesh.uv), b), in_axes=(None, 0)))
-    surf(_one(idents, n_ident), bs).block_until_ready()                      # compile on a spare identity
+    spare = jax.tree.map(lambda a: a[n_ident:], idents)
+    surfaces_of_all(fm, spare, mesh.uv, bs)                                  # compile on a spare identity
     t0 = time.perf_counter()
-    for i in range(n_ident):
-        surf(_one(idents, i), bs).block_until_ready()
+    surfaces_of_all(fm, jax.tree.map(lambda a: a[:n_ident], idents), mesh.uv, bs)
     dt = time.perf_counter() - t0
     out = {"vertices": len(mesh.uv), "identities": n_ident, "seconds": dt, "seconds_224": dt * full / n_ident}
     if fm is ICT:

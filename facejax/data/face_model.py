@@ -17,6 +17,9 @@ Conventions, shared by every implementation:
   address the surface; any two meshes over the same UV layout are in correspondence through UV. A model
   built on one fixed mesh answers UV queries by barycentric interpolation on it.
 - **Units** are millimetres for geometry and linear RGB in [0, 1] for albedo.
+- **Optional** ``prepare(ident)``: host work for one identity that later calls reuse (the ICT model's
+  deformation transfer fills its cache). Builders that loop over identities call it ahead, on worker
+  threads; a model without it is evaluated as is.
 """
 
 from __future__ import annotations

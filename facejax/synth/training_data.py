@@ -11,6 +11,7 @@ another face model they need the same expression names.
 from __future__ import annotations
 
 import functools
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
@@ -29,6 +30,7 @@ from facejax.render import camera as cam_mod
 __all__ = ["sdfm_dataset", "landmark_data", "frontal_landmarks", "landmarks_fn", "sr_data", "random_blendweights",
            "sample_identities", "surfaces", "surfaces_of_all", "FRONTAL_DISTANCE_MM"]
 
+PREPARE_WORKERS = 2          # identities a face model's optional ``prepare`` works on ahead
 FRONTAL_DISTANCE_MM = 700.0   # the landmark sets' frontal camera distance to the face centre (camera's default)
 
 
@@ -57,7 +59,21 @@ def surfaces_of_all(face_model: FaceModel, idents, uv: Float[Array, "V 2"], bs: 
     """:func:`surfaces` of every identity of a batch (leading axis I): (I, T, V, 3) mm."""
     host = jax.tree.map(np.asarray, idents)     # host slices: no device gather compiled per leaf
     n = len(jax.tree.leaves(host)[0])
-    return np.stack([surfaces(face_model, jax.tree.map(lambda a: a[i], host), uv, bs, chunk) for i in range(n)])
+    one = [jax.tree.map(lambda a: a[i], host) for i in range(n)]
+    prepare = getattr(face_model, "prepare", None)
+    if prepare is None:
+        return np.stack([surfaces(face_model, one[i], uv, bs, chunk) for i in range(n)])
+    # a model with per-identity host work (the ICT model's deformation transfer) prepares the next
+    # identities on worker threads while this one is evaluated
+    with ThreadPoolExecutor(PREPARE_WORKERS) as pool:
+        ahead = [pool.submit(prepare, one[i]) for i in range(min(n, PREPARE_WORKERS))]
+        out = []
+        for i in range(n):
+            ahead[i].result()
+            if i + PREPARE_WORKERS < n:
+                ahead.append(pool.submit(prepare, one[i + PREPARE_WORKERS]))
+            out.append(surfaces(face_model, one[i], uv, bs, chunk))
+    return np.stack(out)
 
 
 def _needs_synthfaces_expressions(fm, what: str) -> None:

@@ -19,7 +19,7 @@ from facejax.data.synthfaces.model import SYNTHFACES
 
 SHARED = Path(__file__).resolve().parents[2] / ".." / "shared" / "ict-facekit" / "FaceXModel"
 needs_shared = pytest.mark.skipif(not SHARED.is_dir(), reason="the ICT-FaceKit folder ../shared/ict-facekit is absent")
-PLAIN = Mechanisms(transfer=False, jaw=False, eyes=False, lips=False, correctives=False, gains=False)
+PLAIN = Mechanisms.none()
 # float32 positions of ~200 mm carry ~1e-5 mm of rounding per operation; a few hundred operations per vertex
 F32_MM = 1e-3
 
@@ -231,3 +231,24 @@ def test_albedo_at_uv_points():
     cheeks = np.asarray(ICT.fields.cheek)[: len(mesh.uv)] > 0.9
     redness = col[:, 0] / col.sum(1)          # red chromaticity: lips are redder, and darker, than cheeks
     assert redness[lips].mean() > redness[cheeks].mean()
+
+
+def test_composition_is_the_symmetric_product_of_local_rotations():
+    only = ICTFaceModel(mechanisms=Mechanisms(jaw=False, eyes=False, lips=False, correctives=False, gains=False))
+    plain = ICTFaceModel(mechanisms=Mechanisms(jaw=False, eyes=False, lips=False, correctives=False, gains=False,
+                                               compose=False))
+    ident = _ident(9)
+    k, l = ICT.expressions.index("mouthPucker"), ICT.expressions.index("mouthRollLower")
+    b = np.zeros(53, np.float32)
+    b[k], b[l] = 0.8, 0.6
+    got = np.asarray(only.head(ident, b)) - np.asarray(plain.head(ident, b))
+    turn = ICT.data.anatomy.turn
+    offsets = np.asarray(only.rig(ident).offsets)
+    n = turn.shape[1]
+    want = 0.5 * b[k] * b[l] * (np.einsum("sij,sj->si", turn[k], offsets[l, :n]) + np.einsum("sij,sj->si", turn[l], offsets[k, :n]))
+    np.testing.assert_allclose(got[:n], want, atol=F32_MM)
+    assert np.abs(want).max() > 1.0                     # the pucker turns with the rolled lip by millimetres
+    assert np.abs(got[n:]).max() == 0.0
+    one = np.zeros(53, np.float32)
+    one[k] = 1.0
+    np.testing.assert_allclose(np.asarray(only.head(ident, one)), np.asarray(plain.head(ident, one)), atol=F32_MM)

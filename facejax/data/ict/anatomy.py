@@ -41,6 +41,7 @@ GAZE_DEG = {"Up": 25.0, "Down": 30.0, "In": 30.0, "Out": 35.0}
 _FOLLOW_MM, _STATIC_MM = 1.0, 0.3      # gum/tongue vertices within this of the jaw's motion / of rest
 _LID_REACH_MM = 4.0                    # skin within this of an eyeball's sphere slides over it
 _LIP_REACH_MM = 8.0                    # skin within this of the mouth opening takes part in lip contact
+_TURN_CAP_DEG = 90.0                   # largest local rotation the multiplicative corrective uses
 _LIP_SPREAD_MM = 2.5                   # a contact correction spreads over the lip with this Gaussian width
 
 
@@ -55,7 +56,8 @@ class Anatomy(NamedTuple):
     eyeball (2, V) bool; lid (2, V) bool: skin that slides over each eyeball; gaze (2, 53, 2) (yaw,
     pitch) radians per expression for each eye; lip_pairs (P, 2) (upper, lower) vertex ids;
     lip_vertices (C,) the lip vertices in contact handling, lip_side (C,) +1 upper / -1 lower,
-    lip_spread (C, C) row-normalised Gaussian weights (same lip only) that spread a correction.
+    lip_spread (C, C) row-normalised Gaussian weights (same lip only) that spread a correction;
+    turn (53, S, 3, 3) float32: each shape's local rotation ``R - I`` at each skin vertex.
     """
 
     jaw_twists: np.ndarray
@@ -72,6 +74,7 @@ class Anatomy(NamedTuple):
     lip_vertices: np.ndarray
     lip_side: np.ndarray
     lip_spread: np.ndarray
+    turn: np.ndarray
 
 
 def rigid_fit(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -102,8 +105,9 @@ def _sphere(p: np.ndarray) -> tuple[np.ndarray, float]:
     return sol[:3], float(np.sqrt(sol[3] + sol[:3] @ sol[:3]))
 
 
-def fit(kit: FaceKit) -> Anatomy:
-    """Fit the anatomy of the generic head from ``kit``'s neutral and expression shapes."""
+def fit(kit: FaceKit, turns=None) -> Anatomy:
+    """Fit the anatomy of the generic head from ``kit``'s neutral and expression shapes (``turns``: the
+    shapes' local rotations if already known, e.g. stored with the compact model)."""
     names, x, n_v = kit.expression_names, kit.neutral, len(kit.neutral)
     missing = [s for s in JAW_SHAPES if s not in names]
     if missing:
@@ -159,7 +163,42 @@ def fit(kit: FaceKit) -> Anatomy:
             gaze[k, names.index(name)] = yaw_pitch
     pairs, lip_v, side, spread = _lips(kit)
     return Anatomy(twists, pivot, on_jaw, on_skull, w, np.array(centres), np.array(radii), eyeball, lid, gaze,
-                   pairs, lip_v, side, spread)
+                   pairs, lip_v, side, spread,
+                   local_rotations(kit) if turns is None else turns)
+
+
+def local_rotations(kit: FaceKit) -> np.ndarray:
+    """Each expression's rotation of the skin around each skin vertex, as ``R - I`` (E, S, 3, 3) float32:
+    the Kabsch rotation of the vertex's one-ring edges from the neutral to the shape, its angle capped
+    at :data:`_TURN_CAP_DEG` (folded one-rings in the sockets give meaningless large ones).
+    Identity-independent (taken on the generic head); 745k 3x3 SVDs, so about 10 s: the compact model
+    stores the result (:func:`facejax.data.ict.facekit.save_compact`)."""
+    import scipy.sparse as sp
+
+    from facejax.geometry import mesh as gmesh
+    n_skin = int(part_vertices("skin")[-1]) + 1
+    edges = gmesh.edges(part_faces(kit, "skin"))
+    a, b = np.concatenate([edges[:, 0], edges[:, 1]]), np.concatenate([edges[:, 1], edges[:, 0]])
+    gather = sp.csr_matrix((np.ones(len(a)), (a, np.arange(len(a)))), shape=(n_skin, len(a)))
+    x = kit.neutral[:n_skin]
+    e0 = x[b] - x[a]
+    cap = np.radians(_TURN_CAP_DEG)
+    out = np.zeros((len(kit.expression), n_skin, 3, 3), np.float32)
+    for k, off in enumerate(kit.expression):
+        e1 = e0 + (off[b] - off[a])
+        h = (gather @ (e0[:, :, None] * e1[:, None, :]).reshape(-1, 9)).reshape(n_skin, 3, 3)
+        u, _, vt = np.linalg.svd(h)
+        vt[np.linalg.det(u @ vt) < 0, 2] *= -1.0           # a proper rotation
+        r = np.swapaxes(vt, 1, 2) @ np.swapaxes(u, 1, 2)
+        theta = np.arccos(np.clip((np.trace(r, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0))
+        axis = np.stack([r[:, 2, 1] - r[:, 1, 2], r[:, 0, 2] - r[:, 2, 0], r[:, 1, 0] - r[:, 0, 1]], -1)
+        axis /= np.maximum(np.linalg.norm(axis, axis=-1, keepdims=True), 1e-12)
+        kx = np.zeros((n_skin, 3, 3))
+        kx[:, 0, 1], kx[:, 0, 2], kx[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
+        kx[:, 1, 0], kx[:, 2, 0], kx[:, 2, 1] = axis[:, 2], -axis[:, 1], axis[:, 0]
+        th = np.minimum(theta, cap)[:, None, None]
+        out[k] = np.sin(th) * kx + (1.0 - np.cos(th)) * (kx @ kx)                       # Rodrigues: R - I
+    return out
 
 
 def _lips(kit: FaceKit):

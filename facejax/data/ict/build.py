@@ -35,7 +35,8 @@ def main(argv=None) -> None:
     t0 = time.perf_counter()
     kit = facekit.load_folder(args.folder)
     t1 = time.perf_counter()
-    path = facekit.save_compact(kit, args.out)
+    from facejax.data.ict import anatomy
+    path = facekit.save_compact(kit, args.out, turns=anatomy.local_rotations(kit))
     back = facekit.load_compact(path)
     print(f"read {args.folder} in {t1 - t0:.2f} s: {len(kit.identity)} identities, {len(kit.expression)} expressions")
     print(f"wrote {path}: {path.stat().st_size / 1e6:.2f} MB; max deviation from the folder "

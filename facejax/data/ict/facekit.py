@@ -192,9 +192,10 @@ def _dequantise(q: np.ndarray) -> np.ndarray:
     return (q.transpose(0, 2, 1).astype(np.float32) * np.float32(QUANTUM_MM))
 
 
-def save_compact(kit: FaceKit, path) -> Path:
+def save_compact(kit: FaceKit, path, turns=None) -> Path:
     """Write ``kit`` as a compressed ``.npz``: offsets quantised to :data:`QUANTUM_MM` (error <= 0.002 mm),
-    neutral in float64, topology and UVs exact."""
+    neutral in float64, topology and UVs exact; ``turns`` (derived: the shapes' local rotations,
+    :func:`facejax.data.ict.anatomy.local_rotations`, 10 s to compute) in float16 when given."""
     path = Path(path)
     np.savez_compressed(
         path, format_version=np.int32(1), neutral=kit.neutral, faces=kit.faces, polygon=kit.polygon,
@@ -202,8 +203,17 @@ def save_compact(kit: FaceKit, path) -> Path:
         identity=_quantise(kit.identity), expression=_quantise(kit.expression),
         expression_names=np.array(kit.expression_names), extra=_quantise(kit.extra),
         extra_names=np.array(kit.extra_names, dtype="U32"), landmarks=kit.landmarks, rigid=kit.rigid,
-        fitting=kit.fitting, quantum_mm=np.float64(QUANTUM_MM))
+        fitting=kit.fitting, quantum_mm=np.float64(QUANTUM_MM), **({} if turns is None else {"turns": turns.astype(np.float16)}))
     return path
+
+
+def load_turns(path=None):
+    """The local rotations stored with a compact model (E, S, 3, 3) float32, or None."""
+    path = COMPACT_PATH if path is None else Path(path)
+    if path.suffix != ".npz" or not path.is_file():
+        return None
+    with np.load(path, allow_pickle=False) as z:
+        return z["turns"].astype(np.float32) if "turns" in z.files else None
 
 
 def load_compact(path) -> FaceKit:

@@ -14,6 +14,11 @@ full head (eyes, teeth, gums, tongue, eyelashes). Mechanisms on top of the linea
 - **(d) lips**: the upper and the lower lip do not pass through each other: after everything else,
   each lip pair (:mod:`.anatomy`) whose upper vertex ends below its lower one is pushed apart to contact
   (each by half), the correction spread over the lip by a Gaussian; pairs apart at rest never pull;
+- **(e) compose**: shapes compose as local rotations, not sums: each shape turns the skin around each
+  vertex by ``R_k`` (the Kabsch rotation of the vertex's one-ring, :func:`.anatomy.local_rotations`), so
+  two shapes together add the symmetric second-order term ``1/2 sum_{k != l} b_k b_l (R_k - I) D_l``
+  (applying one shape in the frame the other has turned, averaged over the order): a pucker on a rolled
+  lip points where the rolled lip points. Zero for any single shape;
 - **(e) correctives**: where shapes interact, their sum saturates: the combined displacement of a
   vertex beyond the largest any single shape gives it (times its gain) is compressed smoothly,
   ``L (1 + tanh(2 (s - 1)) / 2)`` for ``s = |d| / L > 1`` (at most 1.5 L), as tissue stiffens when
@@ -96,13 +101,20 @@ SYNTHFACES_MAP = {
 class Mechanisms:
     """Which anatomy runs on top of the linear shapes (all on by default; all off is the plain linear
     ICT model). ``transfer`` (a), ``jaw`` (b), ``eyes`` (c), ``lips`` (d), ``correctives`` (e) and
-    ``gains`` (per-identity expression amplitudes): see the module docstring."""
+    ``gains`` (per-identity expression amplitudes), ``compose`` (the multiplicative part of (e)): see the
+    module docstring."""
     transfer: bool = True
     jaw: bool = True
     eyes: bool = True
     lips: bool = True
     correctives: bool = True
+    compose: bool = True
     gains: bool = True
+
+    @classmethod
+    def none(cls) -> "Mechanisms":
+        """Every mechanism off: the upstream linear ICT model."""
+        return cls(**{f: False for f in cls.__dataclass_fields__})
 
 
 class _Data(NamedTuple):
@@ -119,7 +131,7 @@ class _Data(NamedTuple):
 @functools.lru_cache(maxsize=2)
 def _data(source) -> _Data:
     kit = facekit.load(source)
-    an = anat.fit(kit)
+    an = anat.fit(kit, facekit.load_turns(source))
     st = _rig.static(kit)
     skin_ids = np.flatnonzero((kit.faces < facekit.PARTS["skin"][1]).all(1))
     faces, cuv = kit.faces[skin_ids], kit.corner_uv[skin_ids].astype(np.float64)
@@ -162,6 +174,16 @@ def _se3_exp(xi):
     wh = _hat(w)
     eye = jnp.eye(3, dtype=xi.dtype)
     return eye + a * wh + b * wh @ wh, (eye + b * wh + c * wh @ wh) @ v
+
+
+def _composition(b, turn, offsets):
+    """The symmetric second-order term of composing the shapes as local rotations instead of adding
+    them: ``1/2 sum_{k != l} b_k b_l (R_k - I) D_l`` per skin vertex (mechanism (e)), written with sums
+    over single shapes (``A_b d_b - sum_k b_k^2 (R_k - I) D_k``, ``A_b = sum_k b_k (R_k - I)``)."""
+    a_b = jnp.einsum("e,esij->sij", b, turn)
+    d_b = jnp.einsum("e,esc->sc", b, offsets)
+    self_terms = jnp.einsum("e,esij,esj->si", b * b, turn, offsets)
+    return 0.5 * (jnp.einsum("sij,sj->si", a_b, d_b) - self_terms)
 
 
 def _saturation(norm, reach):
@@ -226,6 +248,18 @@ class ICTFaceModel:
             return tuple(_rig.build(d.kit, d.anatomy, d.static, w, transfer=mech.transfer, jaw=mech.jaw))
         return build
 
+    def prepare(self, ident) -> None:
+        """Build one (unbatched) identity's rig into the cache, on the host (thread-safe): the face-model
+        interface's optional hook, called ahead by :func:`facejax.synth.training_data.surfaces_of_all`."""
+        self._host_rig(np.asarray(ident["shape"], np.float32).tobytes())
+
+    def _turns(self):
+        # the shapes' local rotations (53, S, 3, 3), 27 MB: fetched at run time rather than closed over,
+        # which would embed them as a constant in every compiled function
+        turn = self.data.anatomy.turn
+        return jax.pure_callback(lambda: turn, jax.ShapeDtypeStruct(turn.shape, jnp.float32),
+                                 vmap_method="sequential")
+
     def rig(self, ident) -> _rig.Rig:
         """The identity's :class:`facejax.data.ict.rig.Rig` (host work, cached per identity), usable under
         ``jit`` and ``vmap`` (a ``jax.pure_callback``)."""
@@ -288,6 +322,9 @@ class ICTFaceModel:
         if mech.correctives:
             reach = jnp.max(jnp.linalg.norm(offsets, axis=-1) * (gain * (b_rest != 0))[:, None], axis=0)
             d = d * _saturation(jnp.linalg.norm(d, axis=-1), reach)[:, None]
+        if mech.compose:
+            n_skin = an.turn.shape[1]
+            d = d.at[:n_skin].add(_composition(b_rest, self._turns(), offsets[:, :n_skin]))
         x = neutral + d
         if mech.eyes:
             x = self._eyes(x, neutral, centres, bg)

@@ -95,7 +95,6 @@ def build(kit: FaceKit, an: anat.Anatomy, st: _Static, shape_weights: np.ndarray
         moved[:, solve.solved] = solve.from_gradients(st.gradients, held)
         change = moved - neutral[st.skin] - offsets[:, st.skin]           # (E, S, 3) what transfer changed
         change[:, np.setdiff1d(np.arange(len(st.skin)), solve.solved)] = 0.0
-        offsets = offsets.copy()
         offsets[:, st.skin] += change
         offsets[:, st.carried] += change[:, st.carrier]
     twists = an.jaw_twists.copy()
@@ -111,6 +110,6 @@ def build(kit: FaceKit, an: anat.Anatomy, st: _Static, shape_weights: np.ndarray
             offsets[e] -= an.jaw_weight[:, None] * u
         offsets[:, an.on_jaw | an.on_skull] = 0.0
     centre = an.eye_centre + np.stack([(neutral - kit.neutral)[m].mean(0) for m in an.eyeball])
-    return Rig(neutral.astype(np.float32), offsets.astype(np.float32), twists.astype(np.float32),
+    return Rig(neutral.astype(np.float32), offsets.astype(np.float32, copy=False), twists.astype(np.float32),
                centre.astype(np.float32))
 
