@@ -40,7 +40,7 @@ from facejax.geometry._igl import SurfaceIndex
 __all__ = ["Mesh", "validate", "face_normals", "vertex_normals", "face_areas", "edges",
            "boundary_edges", "boundary_vertices", "boundary_loops", "vertex_adjacency", "k_ring",
            "uniform_laplacian", "cotangent_laplacian", "mass_matrix", "to_bcoo", "laplacian_apply",
-           "barycentric", "interpolate", "SurfaceIndex", "surface_index", "Location", "locate", "check_faces"]
+           "barycentric", "interpolate", "SurfaceIndex", "surface_index", "Location", "locate", "check_faces", "host_mesh"]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -340,7 +340,8 @@ def uniform_laplacian(faces: Int[np.ndarray, "F 3"], n_verts: int) -> sp.csr_mat
     return sp.csr_matrix(a - sp.diags(np.asarray(a.sum(axis=1)).ravel()))
 
 
-def _host_mesh(verts, faces) -> tuple[np.ndarray, np.ndarray]:
+def host_mesh(verts, faces) -> tuple[np.ndarray, np.ndarray]:
+    """Checked host copies for host-side (numpy / libigl) work: float64 verts (V, 3), faces (F, 3)."""
     if not checks.is_concrete(verts):
         raise ValueError("host-side mesh functions need concrete verts, got a traced value")
     v = np.asarray(verts)
@@ -356,7 +357,7 @@ def cotangent_laplacian(verts: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, 
     (combine with :func:`mass_matrix` for ``M⁻¹L``) and not clamped (obtuse angles give negative
     weights). Raises if the result is not finite (run :func:`validate` to find degenerate faces).
     """
-    v, f = _host_mesh(verts, faces)
+    v, f = host_mesh(verts, faces)
     lap = _igl.cotmatrix(v, f)
     if not np.isfinite(lap.data).all():
         raise ValueError("cotangent Laplacian has non-finite entries; the mesh has degenerate "
@@ -372,7 +373,7 @@ def mass_matrix(verts: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"], 
     for triangles), ``"barycentric"`` (diagonal, a third of each incident face's area) or ``"full"``
     (the non-diagonal linear-FEM mass matrix).
     """
-    v, f = _host_mesh(verts, faces)
+    v, f = host_mesh(verts, faces)
     return _igl.massmatrix(v, f, kind)
 
 
@@ -457,7 +458,7 @@ class Location(NamedTuple):
 
 def surface_index(mesh: Mesh) -> SurfaceIndex:
     """Build the AABB tree of ``mesh`` once, to reuse across many :func:`locate` calls (ICP loops)."""
-    v, f = _host_mesh(mesh.verts, mesh.faces)
+    v, f = host_mesh(mesh.verts, mesh.faces)
     return SurfaceIndex.build(v, f)
 
 
