@@ -73,12 +73,14 @@ from facejax import checks
 from facejax import io as _fio
 from facejax.data.face_model import FaceModel, check_face_model
 from facejax.data.synthfaces.model import SYNTHFACES
+from facejax.geometry import contour as _contour
 from facejax.render import _mitsuba
 from facejax.render import align as _align
 from facejax.render import camera as _camera
 from facejax.render import diffusion as _diffusion
 from facejax.render import lighting as _lighting
 from facejax.render import skin as _skin
+from facejax.synth.contour_landmarks import camera_centre_of
 
 __all__ = ["Item", "BuildResult", "item_seed", "build", "to_uint8", "read_png", "read_npz", "read_manifest",
            "subject_identity", "split_subjects", "landmark_visibility", "aligned_camera", "landmark_images",
@@ -649,11 +651,19 @@ def landmark_images(out_dir, *, subjects: Sequence[int], expressions: Sequence[s
         px, z, in_view, dist = _landmarks_2d(p3, cam)
         dist_mesh = _landmarks_2d(face["landmarks_on_mesh"][layout], cam)[3]
         visible = landmark_visibility(px, dist_mesh, in_view, r.depth, float(cam.K[0, 0]), occlusion_tol_mm)
-        out = {"image.png": to_uint8(r.srgb), "mask.png": to_uint8(r.mask),
-               "landmarks.json": {"subject": s, "expression": e, "view": view, "layout": layout,
-                                  "pixel_convention": "camera.project: pixel centres at integer + 0.5",
-                                  "points": px, "points3d": p3, "camera_z_mm": z, "distance_mm": dist,
-                                  "in_view": in_view, "visible": visible, "camera": _camera_doc(cam)}}
+        labels = {"subject": s, "expression": e, "view": view, "layout": layout,
+                  "pixel_convention": "camera.project: pixel centres at integer + 0.5",
+                  "points": px, "points3d": p3, "camera_z_mm": z, "distance_mm": dist,
+                  "in_view": in_view, "visible": visible, "camera": _camera_doc(cam)}
+        if layout == "ibug68":
+            # the manual-annotation convention beside the surface points: the jaw line (0-16) on the
+            # occluding contour of this view (facejax.geometry.contour.jaw_contour)
+            jaw = _contour.jaw_contour(face["verts"], top.faces, face["landmarks_on_mesh"][layout][:17],
+                                       camera_centre_of(cam))
+            on_contour = np.where(jaw.moved[:, None], _landmarks_2d(jaw.points, cam)[0], px[:17])   # kept: exact
+            labels["points_contour"] = np.concatenate([on_contour, px[17:]])
+            labels["contour_moved"] = jaw.moved
+        out = {"image.png": to_uint8(r.srgb), "mask.png": to_uint8(r.mask), "landmarks.json": labels}
         if save_depth:
             out["depth.npz"] = {"depth": r.depth.astype(np.float32)}
         return out

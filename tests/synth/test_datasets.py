@@ -290,6 +290,16 @@ def test_landmark_images_outputs_and_exact_landmarks(lm_build):
         np.testing.assert_allclose(doc["points"], (pc @ K.T)[:, :2] / pc[:, 2:], atol=2e-3)
         np.testing.assert_allclose(doc["distance_mm"], np.linalg.norm(pc, axis=1), rtol=1e-6)
         assert len(doc["points"]) == 68 and doc["layout"] == "ibug68" and doc["view"] == v
+        # the jaw on the occluding contour: 17-67 are the surface points; a moved jaw point sits on the
+        # outline of the head's mask (within 1.5 px at 64 px: the mesh is rendered, the contour exact)
+        contour, moved = np.asarray(doc["points_contour"]), np.asarray(doc["contour_moved"], bool)
+        np.testing.assert_array_equal(contour[17:], np.asarray(doc["points"])[17:])
+        np.testing.assert_array_equal(contour[:17][~moved], np.asarray(doc["points"])[:17][~moved])
+        inside = mask > 127
+        edge = inside & ~(np.roll(inside, 1, 0) & np.roll(inside, -1, 0) & np.roll(inside, 1, 1) & np.roll(inside, -1, 1))
+        ys, xs = np.nonzero(edge)
+        for p in contour[:17][moved]:
+            assert np.hypot(xs + 0.5 - p[0], ys + 0.5 - p[1]).min() < 1.5
         depth = datasets.read_npz(root / name / "depth.npz")["depth"]
         assert depth.shape == (64, 64) and depth.dtype == np.float32
         # the depth is the distance along the ray: at the nose tip it agrees with the landmark's distance
