@@ -20,6 +20,9 @@ Conventions, shared by every implementation:
 - **Optional** ``prepare(ident)``: host work for one identity that later calls reuse (the ICT model's
   deformation transfer fills its cache). Builders that loop over identities call it ahead, on worker
   threads; a model without it is evaluated as is.
+- **Optional** ``from_synthfaces(b24) -> (..., E)``: SynthFaceDB's 24 expression weights as the model's own
+  (the ICT model has one); :func:`facejax.synth.training_data.performance_weights` plays SynthFaceDB's
+  performances on a model through it.
 """
 
 from __future__ import annotations

@@ -4,8 +4,9 @@ network's landmark -> code pairs (:func:`landmark_data`, :func:`frontal_landmark
 super-resolution pairs (:func:`sr_data`). The models themselves (``facejax.models``) take arrays only.
 
 Performances (``n_frames``, ``n_perf_frames``) are SynthFaceDB's blendweight animations
-(:func:`facejax.data.synthfaces.performance.performance`), defined over its 24 named expressions; with
-another face model they need the same expression names.
+(:func:`facejax.data.synthfaces.performance.performance`), defined over its 24 named expressions, and
+reach another face model through its optional ``from_synthfaces(b24) -> (..., E)`` mapping
+(:func:`performance_weights`; the ICT model has one).
 """
 
 from __future__ import annotations
@@ -27,8 +28,9 @@ from facejax.models import sdfm, uv_texture
 from facejax.models.landmark_net import N_LANDMARKS, LandmarkData, normalize_landmarks
 from facejax.render import camera as cam_mod
 
-__all__ = ["sdfm_dataset", "landmark_data", "frontal_landmarks", "landmarks_fn", "sr_data", "random_blendweights",
-           "sample_identities", "surfaces", "surfaces_of_all", "FRONTAL_DISTANCE_MM"]
+__all__ = ["sdfm_dataset", "landmark_data", "performance_weights", "frontal_landmarks", "landmarks_fn",
+           "sr_data", "random_blendweights", "sample_identities", "surfaces", "surfaces_of_all",
+           "FRONTAL_DISTANCE_MM"]
 
 PREPARE_WORKERS = 2          # identities a face model's optional ``prepare`` works on ahead
 FRONTAL_DISTANCE_MM = 700.0   # the landmark sets' frontal camera distance to the face centre (camera's default)
@@ -76,10 +78,38 @@ def surfaces_of_all(face_model: FaceModel, idents, uv: Float[Array, "V 2"], bs: 
     return np.stack(out)
 
 
-def _needs_synthfaces_expressions(fm, what: str) -> None:
-    if tuple(fm.expressions) != tuple(_SF_EXPRESSIONS):
-        raise ValueError(f"{what} are SynthFaceDB's performances over its 24 expressions; face model "
-                         f"{fm.name!r} has other expressions: pass 0 frames")
+def _from_synthfaces(fm, what: str = "performances"):
+    """``fm``'s map of SynthFaceDB blendweights (T, 24) to its own (T, E), as a host function: its
+    ``from_synthfaces`` when it has one, else the identity when its expressions are SynthFaceDB's; else
+    ValueError (``what`` names the request in the message)."""
+    n_e = len(fm.expressions)
+    to_model = getattr(fm, "from_synthfaces", None)
+    if to_model is None:
+        if tuple(fm.expressions) != tuple(_SF_EXPRESSIONS):
+            raise ValueError(f"{what} are SynthFaceDB's performances over its 24 expressions; face model "
+                             f"{fm.name!r} has other expressions and no from_synthfaces(b24) mapping to its "
+                             f"{n_e}: give it one, or pass 0 frames")
+        return lambda b24: np.asarray(b24)
+
+    def mapped(b24):
+        out = np.asarray(to_model(b24))
+        if out.shape != np.shape(b24)[:-1] + (n_e,) or not np.all(np.isfinite(out)):
+            raise ValueError(f"face model {fm.name!r}: from_synthfaces mapped blendweights of shape "
+                             f"{np.shape(b24)} to {out.shape}; expected finite (..., {n_e})")
+        return out
+    return mapped
+
+
+def performance_weights(face_model: FaceModel, key, n_frames: int, kind: str) -> np.ndarray:
+    """A ``kind`` performance of ``n_frames`` frames (SynthFaceDB's,
+    :func:`facejax.data.synthfaces.performance.performance`) as the face model's blendweights (T, E)
+    numpy: through the model's ``from_synthfaces`` when it has one, unchanged for a model with
+    SynthFaceDB's expressions (SynthFaceDB itself: exactly ``performance(key, n_frames, kind)``).
+    Deterministic for ``key``. A model with other expressions and no ``from_synthfaces`` raises
+    ValueError."""
+    fm = check_face_model(face_model)
+    to_model = _from_synthfaces(fm)
+    return to_model(np.asarray(_perf.performance(key, n_frames, kind)))
 
 
 def random_blendweights(rng: np.random.Generator, n: int, n_blend: int, static_fraction: float,
@@ -139,7 +169,8 @@ def landmark_data(key, idents, uv: Float[Array, "V 2"], norm: sdfm.Normaliser, s
 
     Per identity: ``n_samples`` random affine blendweight vectors (see ``static_fraction``,
     ``max_active``) plus ``n_perf_frames`` frames of a ``perf_kind`` performance
-    (:func:`facejax.data.synthfaces.performance.performance`, made affine). For each, the exact 3-D
+    (:func:`facejax.data.synthfaces.performance.performance`, made affine over SynthFaceDB's 24, then
+    mapped to the model's blendweights as :func:`performance_weights` does). For each, the exact 3-D
     iBUG-68 landmarks (mm, at the face model's landmark UV points) are moved by a random head pose -- rotation about the
     origin (face centre) with each rotation-vector component uniform in +-``max_rotation_deg``,
     x / y translation uniform in +-``max_translation_mm``, and a depth change that scales the image by a
@@ -154,8 +185,7 @@ def landmark_data(key, idents, uv: Float[Array, "V 2"], norm: sdfm.Normaliser, s
     if sdfm_cfg.n_blend != n_blend:
         raise ValueError(f"face model {fm.name!r} has {n_blend} blendweights but the SDFM has "
                          f"n_blend = {sdfm_cfg.n_blend}")
-    if n_perf_frames:
-        _needs_synthfaces_expressions(fm, "n_perf_frames")
+    to_model = _from_synthfaces(fm, "n_perf_frames") if n_perf_frames else None
     if int(n_samples) < 0 or int(n_perf_frames) < 0 or int(n_samples) + int(n_perf_frames) == 0:
         raise ValueError(f"need n_samples >= 0, n_perf_frames >= 0 and at least one sample, got {n_samples}, "
                          f"{n_perf_frames}")
@@ -191,7 +221,9 @@ def landmark_data(key, idents, uv: Float[Array, "V 2"], norm: sdfm.Normaliser, s
         if n_perf_frames:
             p = np.asarray(_perf.performance(perf_keys[s], int(n_perf_frames), perf_kind), np.float64)
             p[:, 0] = 1.0 - p[:, 1:].sum(1)                    # SynthFaceDB ignores b[0]; the SDFM is affine
-            b = np.concatenate([b, p])
+            # then the model's own (n, E) weights: the landmarks, the targets and the stored b all use
+            # them (the mapping drops SynthFaceDB's neutral weight where the model has no neutral entry)
+            b = np.concatenate([b, np.asarray(to_model(p), np.float64)])
         ident = jax.tree.map(lambda a: a[s], idents)
         bs.append(b)
         subject.append(np.full(len(b), s))
@@ -226,11 +258,13 @@ def sdfm_dataset(key, uv: Float[Array, "V 2"], n_identities: int, *, n_frames: i
                  face_model: FaceModel = SYNTHFACES) -> tuple[sdfm.Dataset, dict]:
     """An SDFM training set: ``n_identities`` sampled identities in all expressions at UV points
     ``uv`` (V, 2) (per-expression albedo when ``albedo``), plus ``n_frames`` frames per identity of a
-    ``kind`` performance (see :func:`facejax.data.synthfaces.performance.performance`). Returns the
+    ``kind`` performance (see :func:`facejax.data.synthfaces.performance.performance`; on another face
+    model through its ``from_synthfaces``, :func:`performance_weights`). The frames' blendweights are
+    refitted to each subject's statics (:func:`facejax.models.sdfm.build_dataset`), so ``n_blend`` is
+    the model's expression count throughout. Returns the
     :class:`facejax.models.sdfm.Dataset` and the identities (pytree with leading axis n_identities)."""
     fm = check_face_model(face_model)
-    if n_frames:
-        _needs_synthfaces_expressions(fm, "performance frames")
+    to_model = _from_synthfaces(fm, "performance frames") if n_frames else None
     k_id, k_perf = jax.random.split(key)
     idents = sample_identities(fm, k_id, n_identities)
     eye = jnp.eye(len(fm.expressions))
@@ -242,7 +276,8 @@ def sdfm_dataset(key, uv: Float[Array, "V 2"], n_identities: int, *, n_frames: i
         static_albedo = np.asarray(jax.lax.map(lambda i: per_expr(eye, i), idents))
     frames, subjects = None, None
     if n_frames:
-        perf = [_perf.performance(k, n_frames, kind) for k in jax.random.split(k_perf, n_identities)]
+        perf = [to_model(np.asarray(_perf.performance(k, n_frames, kind)))
+                for k in jax.random.split(k_perf, n_identities)]
         frames = np.concatenate([surfaces(fm, jax.tree.map(lambda a: a[s], host), uv, p)
                                  for s, p in enumerate(perf)])
         subjects = np.repeat(np.arange(n_identities), n_frames)
