@@ -176,13 +176,13 @@ def _se3_exp(xi):
     return eye + a * wh + b * wh @ wh, (eye + b * wh + c * wh @ wh) @ v
 
 
-def _composition(b, turn, offsets):
+def _composition(b, turn, offsets, turned):
     """The symmetric second-order term of composing the shapes as local rotations instead of adding
     them: ``1/2 sum_{k != l} b_k b_l (R_k - I) D_l`` per skin vertex (mechanism (e)), written with sums
     over single shapes (``A_b d_b - sum_k b_k^2 (R_k - I) D_k``, ``A_b = sum_k b_k (R_k - I)``)."""
     a_b = jnp.einsum("e,esij->sij", b, turn)
     d_b = jnp.einsum("e,esc->sc", b, offsets)
-    self_terms = jnp.einsum("e,esij,esj->si", b * b, turn, offsets)
+    self_terms = jnp.einsum("e,esi->si", b * b, turned)
     return 0.5 * (jnp.einsum("sij,sj->si", a_b, d_b) - self_terms)
 
 
@@ -267,7 +267,8 @@ class ICTFaceModel:
         n_v, n_e = len(kit.neutral), len(kit.expression_names)
         shapes = (jax.ShapeDtypeStruct((n_v, 3), jnp.float32), jax.ShapeDtypeStruct((n_e, n_v, 3), jnp.float32),
                   jax.ShapeDtypeStruct((len(anat.JAW_SHAPES), 6), jnp.float32),
-                  jax.ShapeDtypeStruct((2, 3), jnp.float32))
+                  jax.ShapeDtypeStruct((2, 3), jnp.float32),
+                  jax.ShapeDtypeStruct((n_e, self.data.anatomy.turn.shape[1], 3), jnp.float32))
         w = jnp.asarray(ident["shape"], jnp.float32)
         if w.shape[-1:] != (len(kit.identity),):
             raise ValueError(f"ident['shape'] must have {len(kit.identity)} identity weights, got {w.shape}")
@@ -308,7 +309,7 @@ class ICTFaceModel:
         """Every vertex of the head (26719, 3) mm for blendweights ``b`` (53,) (None: neutral)."""
         d, mech = self.data, self.mechanisms
         an = d.anatomy
-        neutral, offsets, twists, centres = self.rig(ident)
+        neutral, offsets, twists, centres, turned = self.rig(ident)
         n_e = len(self.expressions)
         b = jnp.zeros(n_e, jnp.float32) if b is None else jnp.asarray(b, jnp.float32)
         if b.shape != (n_e,):
@@ -324,7 +325,7 @@ class ICTFaceModel:
             d = d * _saturation(jnp.linalg.norm(d, axis=-1), reach)[:, None]
         if mech.compose:
             n_skin = an.turn.shape[1]
-            d = d.at[:n_skin].add(_composition(b_rest, self._turns(), offsets[:, :n_skin]))
+            d = d.at[:n_skin].add(_composition(b_rest, self._turns(), offsets[:, :n_skin], turned))
         x = neutral + d
         if mech.eyes:
             x = self._eyes(x, neutral, centres, bg)

@@ -35,11 +35,13 @@ CARRIED_PARTS = ("gums_tongue", "lacrimal_left", "lacrimal_right", "eye_blend_le
 
 class Rig(NamedTuple):
     """neutral (V, 3) float32 mm; offsets (E, V, 3) float32; jaw_twists (4, 6) float32 about this
-    identity's condyles; eye_centre (2, 3) float32."""
+    identity's condyles; eye_centre (2, 3) float32; turned (E, S, 3) float32: each shape's skin offsets
+    turned by its own local rotation minus them, ``(R_k - I) D_k`` (the composition's self terms)."""
     neutral: np.ndarray
     offsets: np.ndarray
     jaw_twists: np.ndarray
     eye_centre: np.ndarray
+    turned: np.ndarray
 
 
 def _hat(w: np.ndarray) -> np.ndarray:
@@ -110,6 +112,8 @@ def build(kit: FaceKit, an: anat.Anatomy, st: _Static, shape_weights: np.ndarray
             offsets[e] -= an.jaw_weight[:, None] * u
         offsets[:, an.on_jaw | an.on_skull] = 0.0
     centre = an.eye_centre + np.stack([(neutral - kit.neutral)[m].mean(0) for m in an.eyeball])
+    n_skin = an.turn.shape[1]
+    turned = np.einsum("esij,esj->esi", an.turn, offsets[:, :n_skin], optimize=True)
     return Rig(neutral.astype(np.float32), offsets.astype(np.float32, copy=False), twists.astype(np.float32),
-               centre.astype(np.float32))
+               centre.astype(np.float32), turned.astype(np.float32))
 
