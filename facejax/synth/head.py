@@ -35,11 +35,7 @@ process (removed at exit); the returned dicts reference them by file name.
 
 from __future__ import annotations
 
-import atexit
 import hashlib
-import shutil
-import tempfile
-from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -53,6 +49,11 @@ from facejax.data.synthfaces import layout as L
 from facejax.geometry import mesh as _mesh
 from facejax.render import _mitsuba
 from facejax.render.skin import LABEL_NAMES
+from facejax.synth.scene_files import check_rgb as _rgb
+from facejax.synth.scene_files import check_seed as _seed
+from facejax.synth.scene_files import mesh_shape as _shape
+from facejax.synth.scene_files import ply as _ply
+from facejax.synth.scene_files import write_once as _write_once
 
 __all__ = ["LABEL_NAMES", "LABELS", "EYEBALL_RADIUS", "CORNEA_RADIUS", "CORNEA_OFFSET", "Style", "style",
            "eyes", "mouth", "hair", "hair_strands", "hairline", "shoulders", "background", "scene", "extra_labels",
@@ -102,24 +103,10 @@ def _check_b(b):
     return jnp.asarray(a, jnp.float32)
 
 
-def _rgb(x, name: str) -> np.ndarray:
-    a = np.asarray(x, np.float64)
-    a = np.full(3, float(a)) if a.ndim == 0 else a
-    if a.shape != (3,) or not np.isfinite(a).all() or a.min() < 0.0 or a.max() > 1.0:
-        raise ValueError(f"{name} must be a scalar or RGB triple in [0, 1] (linear), got {x!r}")
-    return a
-
-
 def _positive(x, name: str, hi: float = np.inf) -> float:
     if isinstance(x, bool) or not np.isscalar(x) or not np.isfinite(x) or not 0.0 < x <= hi:
         raise ValueError(f"{name} must be a number in (0, {hi}] mm, got {x!r}")
     return float(x)
-
-
-def _seed(seed) -> int:
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
-    return int(seed)
 
 
 def _unit(x, name: str) -> np.ndarray:
@@ -130,51 +117,6 @@ def _unit(x, name: str) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------- mesh helpers
-
-_DIR: list[Path] = []
-
-
-def _mesh_dir() -> Path:
-    if not _DIR:
-        d = Path(tempfile.mkdtemp(prefix="facejax-head-"))
-        atexit.register(shutil.rmtree, d, True)
-        _DIR.append(d)
-    return _DIR[0]
-
-
-def _ply(verts, faces, uv=None) -> str:
-    """Write a binary PLY (float32 positions, optional UVs; int32 triangles) named by its content, so
-    the same mesh is written once per process. Returns the file name."""
-    cols = {"x": verts[:, 0], "y": verts[:, 1], "z": verts[:, 2]}
-    if uv is not None:
-        cols.update(u=uv[:, 0], v=uv[:, 1])
-    vert = np.empty(len(verts), dtype=[(k, "<f4") for k in cols])
-    for k, c in cols.items():
-        vert[k] = c
-    face = np.empty(len(faces), dtype=[("n", "u1"), ("i", "<i4", (3,))])
-    face["n"], face["i"] = 3, faces
-    header = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(verts)}\n"
-              + "".join(f"property float {k}\n" for k in cols)
-              + f"element face {len(faces)}\nproperty list uchar int vertex_indices\nend_header\n").encode()
-    return _write_once(header + vert.tobytes() + face.tobytes(), ".ply")
-
-
-def _write_once(data: bytes, suffix: str) -> str:
-    """``data`` in the process's folder under a name from its content (written once, atomically)."""
-    path = _mesh_dir() / f"{hashlib.sha1(data).hexdigest()[:20]}{suffix}"
-    if not path.exists():
-        tmp = path.with_suffix(".tmp")
-        tmp.write_bytes(data)
-        tmp.replace(path)
-    return str(path)
-
-
-def _shape(verts, faces, bsdf: dict, uv=None) -> dict:
-    v = np.asarray(verts, np.float64)
-    if not np.isfinite(v).all():
-        raise ValueError("a generated mesh has non-finite vertices (check the identity and blendweights)")
-    return {"type": "ply", "filename": _ply(v, np.asarray(faces, np.int64), uv), "bsdf": bsdf}
-
 
 def _grid_faces(n_u: int, n_v: int, periodic: bool) -> np.ndarray:
     """Two triangles per cell of an n_v x n_u vertex grid (vertex ``j * n_u + i``), counter-clockwise

@@ -71,12 +71,8 @@ process (removed at exit).
 
 from __future__ import annotations
 
-import atexit
 import functools
 import hashlib
-import shutil
-import tempfile
-from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -94,6 +90,11 @@ from facejax.render import lighting as _lighting
 from facejax.render import skin as _skin
 from facejax.render.skin import LABEL_NAMES
 from facejax.synth import head as _head
+from facejax.synth.scene_files import check_rgb as _rgb
+from facejax.synth.scene_files import check_seed as _seed
+from facejax.synth.scene_files import mesh_shape as _shape
+from facejax.synth.scene_files import ply as _ply
+from facejax.synth.scene_files import write_once as _write_once
 
 __all__ = ["LABELS", "PART_SHAPES", "Skin", "style", "skin", "eyes", "eyelashes", "mouth", "hair", "hair_strands",
            "shoulders", "scene", "extra_labels", "render", "portrait_camera", "TARGET"]
@@ -161,20 +162,6 @@ def _check_b(b, m: ICTFaceModel):
     return a.astype(np.float32)
 
 
-def _seed(seed) -> int:
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
-    return int(seed)
-
-
-def _rgb(x, name: str) -> np.ndarray:
-    a = np.asarray(x, np.float64)
-    a = np.full(3, float(a)) if a.ndim == 0 else a
-    if a.shape != (3,) or not np.isfinite(a).all() or a.min() < 0.0 or a.max() > 1.0:
-        raise ValueError(f"{name} must be a scalar or RGB triple in [0, 1] (linear), got {x!r}")
-    return a
-
-
 def _positive(x, name: str, hi: float = np.inf) -> float:
     if isinstance(x, bool) or not np.isscalar(x) or not np.isfinite(x) or not 0.0 < x <= hi:
         raise ValueError(f"{name} must be a number in (0, {hi}], got {x!r}")
@@ -205,48 +192,6 @@ def _head_verts(ident, b, head, m: ICTFaceModel) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------- mesh files
-
-_DIR: list[Path] = []
-
-
-def _write_once(data: bytes, suffix: str) -> str:
-    """``data`` in the process's folder under a name from its content (written once, atomically)."""
-    if not _DIR:
-        d = Path(tempfile.mkdtemp(prefix="facejax-ict-head-"))
-        atexit.register(shutil.rmtree, d, True)
-        _DIR.append(d)
-    path = _DIR[0] / f"{hashlib.sha1(data).hexdigest()[:20]}{suffix}"
-    if not path.exists():
-        tmp = path.with_suffix(".tmp")
-        tmp.write_bytes(data)
-        tmp.replace(path)
-    return str(path)
-
-
-def _ply(verts, faces, uv=None, normals=None) -> str:
-    """A binary PLY (float32 positions, optional normals and UVs; int32 triangles). Returns its file name."""
-    cols = {"x": verts[:, 0], "y": verts[:, 1], "z": verts[:, 2]}
-    if normals is not None:
-        cols.update(nx=normals[:, 0], ny=normals[:, 1], nz=normals[:, 2])
-    if uv is not None:
-        cols.update(u=uv[:, 0], v=uv[:, 1])
-    vert = np.empty(len(verts), dtype=[(k, "<f4") for k in cols])
-    for k, c in cols.items():
-        vert[k] = c
-    face = np.empty(len(faces), dtype=[("n", "u1"), ("i", "<i4", (3,))])
-    face["n"], face["i"] = 3, faces
-    header = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(verts)}\n"
-              + "".join(f"property float {k}\n" for k in cols)
-              + f"element face {len(faces)}\nproperty list uchar int vertex_indices\nend_header\n").encode()
-    return _write_once(header + vert.tobytes() + face.tobytes(), ".ply")
-
-
-def _shape(verts, faces, bsdf: dict, uv=None, normals=None) -> dict:
-    v = np.asarray(verts, np.float64)
-    if not np.isfinite(v).all():
-        raise ValueError("a generated mesh has non-finite vertices (check the identity and blendweights)")
-    return {"type": "ply", "filename": _ply(v, np.asarray(faces, np.int64), uv, normals), "bsdf": bsdf}
-
 
 def _part(name: str, verts: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The vertices of ICT part ``name`` and those of ``faces`` that lie in it, renumbered from 0."""
