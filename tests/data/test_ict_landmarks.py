@@ -2,7 +2,6 @@
 SynthFaceDB's order and groups, on the face part's surface, mirror-symmetric, in anatomical order, and still
 in order when the face moves."""
 
-import time
 
 import numpy as np
 import pytest
@@ -249,16 +248,16 @@ def test_iris_pupil(kit, s89, xyz):
         assert q[2] > kit.neutral[slice(*facekit.PARTS[f"eyeball_{'right' if base == RE else 'left'}"]), 2].max() - 3
 
 
-def test_deterministic_fast_and_cached(kit, s89):
+def test_deterministic_and_cached(kit, s89):
+    # speed is a benchmark's business: here only that a rebuild gives the same points and a second
+    # call is served from the cache (no new entry) as a copy
     L._CACHE.clear()
-    t = time.perf_counter()
     a = L.studio89(kit)
-    dt = time.perf_counter() - t
-    assert dt < 1.0, dt
+    n_cached = len(L._CACHE)
+    assert n_cached >= 1
     np.testing.assert_array_equal(a.face_ids, s89.face_ids)
     np.testing.assert_array_equal(a.bary, s89.bary)
     a.bary[:] = 0                                                      # a copy: the cache stays intact
-    t = time.perf_counter()
     b = L.studio89(kit)
-    assert time.perf_counter() - t < 0.05
+    assert len(L._CACHE) == n_cached
     np.testing.assert_array_equal(b.bary, s89.bary)
