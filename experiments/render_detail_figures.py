@@ -2,7 +2,7 @@
 
     python -m experiments.render_detail_figures --out docs/images
 
-Writes ``hair_strands.png`` (three SynthFaceDB subjects, front and three-quarter view, hair shell
+Writes ``synthfaces_hair_strands.png`` (three SynthFaceDB subjects, front and three-quarter view, hair shell
 then strands) and ``skin_pores.png`` (a cheek close-up, top row the full render, bottom row the
 specular layer alone: plain, with a procedural pore normal map, and with coarse pits displacing the
 mesh) into ``--out``, and prints each render's time.
@@ -49,7 +49,7 @@ def hair_sheet(out: Path, size: int, spp: int) -> None:
                 print(f"subject {i} hair={mode} azimuth {az:.0f}: {time.perf_counter() - t0:.1f} s")
                 row.append(r.srgb)
         rows.append(row)
-    _png(rows, out / "hair_strands.png")
+    _png(rows, out / "synthfaces_hair_strands.png")
 
 
 def pores_sheet(out: Path, size: int, spp: int) -> None:

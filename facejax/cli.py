@@ -10,6 +10,8 @@ import sys
 
 __all__ = ["main", "doctor"]
 
+from facejax.data.face_models import DEFAULT_FACE_MODEL, FACE_MODELS   # names only: loads no model
+
 _PACKAGES = ("jax", "jaxlib", "optax", "optimistix", "lineax", "jaxopt", "numpy", "scipy", "trimesh", "igl",
              "cv2", "mitsuba", "drjit", "cholespy", "safetensors", "tqdm", "matplotlib", "jaxtyping")
 
@@ -71,6 +73,13 @@ def resolution(text: str) -> str:
     return text
 
 
+def face_model_name(text: str) -> str:
+    """An argparse ``type``: a face model the package ships (:data:`facejax.data.face_models.FACE_MODELS`)."""
+    if text not in FACE_MODELS:
+        raise argparse.ArgumentTypeError(f"expected one of {', '.join(FACE_MODELS)}, got {text!r}")
+    return text
+
+
 def folder(text: str) -> str:
     """An argparse ``type``: a non-empty path."""
     if not text.strip():
@@ -82,8 +91,10 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="facejax", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("doctor", help="report versions, devices and the working Mitsuba variant")
-    p_demo = sub.add_parser("demo", help="build a small SynthFaceDB, draw it, train a tiny model")
+    p_demo = sub.add_parser("demo", help="sample faces of the default face model, draw and render them, train a tiny model")
     p_demo.add_argument("--out", type=folder, default="out/demo")
+    p_demo.add_argument("--face-model", type=face_model_name, default=DEFAULT_FACE_MODEL,
+                        help="ict (real anatomy, the default) or synthfaces (procedural)")
     p_demo.add_argument("--identities", type=_int_at_least(2, " (one is held out for validation)"), default=8)
     p_demo.add_argument("--steps", type=positive_int, default=300)
     p_gen = sub.add_parser("generate", help="build a SynthFaceDB database")
@@ -102,7 +113,8 @@ def main(argv=None) -> int:
         print(json.dumps(doctor(), indent=1))
     elif args.command == "demo":
         from facejax import demo
-        print(json.dumps(demo.run(args.out, n_identities=args.identities, steps=args.steps), indent=1))
+        print(json.dumps(demo.run(args.out, n_identities=args.identities, steps=args.steps,
+                                  face_model=args.face_model), indent=1))
     elif args.command == "generate":
         from facejax.data.synthfaces import database as sfdb
         cfg = sfdb.DatabaseConfig(n_identities=args.identities, resolution=args.resolution, seed=args.seed,

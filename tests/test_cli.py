@@ -23,6 +23,7 @@ def no_work(monkeypatch):
     (["demo", "--steps", "ten"], "--steps"),
     (["demo", "--identities", "1"], "--identities"),
     (["demo", "--out", ""], "--out"),
+    (["demo", "--face-model", "sfdb"], "--face-model"),
     (["generate", "--identities", "0"], "--identities"),
     (["generate", "--sequences", "-1"], "--sequences"),
     (["generate", "--seed", "-3"], "--seed"),
@@ -63,4 +64,6 @@ def test_demo_passes_validated_arguments(monkeypatch, capsys):
     seen = []
     monkeypatch.setattr(demo, "run", lambda out, **kw: seen.append((out, kw)) or {"ok": True})
     assert cli.main(["demo", "--out", "x", "--identities", "2", "--steps", "1"]) == 0
-    assert seen == [("x", {"n_identities": 2, "steps": 1})]
+    assert seen == [("x", {"n_identities": 2, "steps": 1, "face_model": "ict"})]
+    assert cli.main(["demo", "--face-model", "synthfaces"]) == 0
+    assert seen[-1] == ("out/demo", {"n_identities": 8, "steps": 300, "face_model": "synthfaces"})

@@ -2,8 +2,9 @@
 need from a face model, and nothing more.
 
 A face model is any object with the attributes and methods of :class:`FaceModel` (a
-``typing.Protocol``: no base class to inherit). SynthFaceDB is the first implementation
-(:data:`facejax.data.synthfaces.model.SYNTHFACES`); bring your own by writing a small class with these
+``typing.Protocol``: no base class to inherit). The package ships two, by name in
+:mod:`facejax.data.face_models` (the ICT-FaceKit model, the default, and SynthFaceDB,
+:data:`facejax.data.synthfaces.model.SYNTHFACES`); bring your own by writing a small class with these
 members, and pass it as ``face_model=`` to :mod:`facejax.synth`. Nothing in ``geometry``, ``render``,
 ``retarget`` or ``models`` knows about face models: they take meshes, masks and weights.
 

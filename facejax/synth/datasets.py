@@ -1,4 +1,4 @@
-"""Dataset builders for Mitsuba renders of any face model (SynthFaceDB by default): landmark images,
+"""Dataset builders for Mitsuba renders of any face model (the ICT-FaceKit model by default): landmark images,
 projection pairs and calibrated multi-view captures.
 
 **The builder core.** A dataset is a list of :class:`Item` s, deterministic named work units
@@ -34,9 +34,12 @@ Rendering is Mitsuba's (:func:`facejax.render.skin.render`); with a fixed seed i
 on a given machine and software stack (Mitsuba's variant and version are recorded in
 ``dataset.json``).
 
-**Face models.** Every builder takes ``face_model=`` (a :class:`facejax.data.face_model.FaceModel`,
-default :data:`facejax.data.synthfaces.model.SYNTHFACES`) and uses only that interface: identities,
+**Face models.** Every builder takes ``face_model=``: a :class:`facejax.data.face_model.FaceModel`, or a
+name (``"ict"``, ``"synthfaces"``), default the ICT-FaceKit model
+(:func:`facejax.data.face_models.get_face_model`), and uses only that interface: identities,
 blendweights of named expressions, the surface and albedo at UV points, landmark UV points.
+``vertices=None`` is the model's own default mesh (ICT: its 14,062-vertex skin; SynthFaceDB: the 5k
+grid, so pass ``"50k"`` for SynthFaceDB renders at 1024 px).
 
 **Subjects** are integers: subject ``s`` is the face model's identity from key
 ``split(split(PRNGKey(seed), 3)[0], s + 1)[s]`` (:func:`subject_identity`); for SynthFaceDB that is
@@ -71,8 +74,8 @@ from tqdm.auto import tqdm
 from facejax import atomic
 from facejax import checks
 from facejax import io as _fio
-from facejax.data.face_model import FaceModel, check_face_model
-from facejax.data.synthfaces.model import SYNTHFACES
+from facejax.data.face_model import FaceModel
+from facejax.data.face_models import get_face_model
 from facejax.geometry import contour as _contour
 from facejax.render import _mitsuba
 from facejax.render import align as _align
@@ -353,14 +356,14 @@ def build(items: Sequence[Item], render_one: Callable[[Item, int], Mapping[str, 
 
 # ------------------------------------------------------------------------------------------- subjects
 
-def subject_identity(subject: int, seed: int = 0, face_model: FaceModel = SYNTHFACES):
+def subject_identity(subject: int, seed: int = 0, face_model: FaceModel | str | None = None):
     """The face model's identity of ``subject`` (SynthFaceDB: identity ``subject`` of ``build_database``
     with this ``seed``)
     (``split(split(PRNGKey(seed), 3)[0], n)[subject]``; JAX's partitionable threefry makes ``split``
     prefix-consistent, so splitting ``subject + 1`` keys gives the same key as any larger ``n``)."""
     subject, seed = checks.integer(subject, "subject"), checks.integer(seed, "seed")
     key_id = jax.random.split(jax.random.PRNGKey(seed), 3)[0]
-    return check_face_model(face_model).sample_identity(jax.random.split(key_id, subject + 1)[subject])
+    return get_face_model(face_model).sample_identity(jax.random.split(key_id, subject + 1)[subject])
 
 
 def split_subjects(n: int = 47, train: int = 24, seed: int = 0) -> tuple[tuple[int, ...], tuple[int, ...]]:
@@ -590,10 +593,10 @@ def _landmarks_2d(points3d: np.ndarray, cam: _camera.Camera):
 def landmark_images(out_dir, *, subjects: Sequence[int], expressions: Sequence[str] | None = None,
                     views: str | Mapping[str, _camera.Camera] = "thesis", resolution: int | None = 1024,
                     layout: str = "ibug68", spp: int = 64, irradiance_samples: int = 128,
-                    vertices="50k", envmap: np.ndarray | None = None, light_yaw_deg: float = 0.0,
+                    vertices=None, envmap: np.ndarray | None = None, light_yaw_deg: float = 0.0,
                     specular: float = 0.5, exposure: float = 1.0, diffusion: bool = True,
                     extras_fn: Callable[[dict, Any], dict] | None = None, occlusion_tol_mm: float = 1.5,
-                    save_depth: bool = False, face_model: FaceModel = SYNTHFACES, seed: int = 0,
+                    save_depth: bool = False, face_model: FaceModel | str | None = None, seed: int = 0,
                     shard: tuple[int, int] = (0, 1),
                     progress: bool = True) -> BuildResult:
     """Landmark-detection images: every subject x expression x view, with exact 2-D landmarks.
@@ -614,20 +617,21 @@ def landmark_images(out_dir, *, subjects: Sequence[int], expressions: Sequence[s
     resolution: one of :data:`LANDMARK_RESOLUTIONS` (square; given cameras are rescaled, which needs
     square cameras) or None to keep the cameras' own sizes (e.g. small test renders). The thesis's
     train/test subjects: :func:`split_subjects`. face_model: any :class:`~facejax.data.face_model.FaceModel`
-    (default SynthFaceDB); expressions: names of its expressions (None: all). vertices: the mesh, anything
-    the face model's ``mesh`` takes (SynthFaceDB: a grid name, a vertex count or a ``Topology``). envmap: (H, W, 3) linear lat-long map (default ``lighting.studio()``), turned by a
+    or a name (default the ICT model); expressions: names of its expressions (None: all). vertices: the mesh,
+    anything the face model's ``mesh`` takes (None: its default; SynthFaceDB: a grid name, a vertex count or a
+    ``Topology``; ICT: ``"native"``, ``"face"`` or a vertex count). envmap: (H, W, 3) linear lat-long map (default ``lighting.studio()``), turned by a
     per-item random yaw in ``[-light_yaw_deg, light_yaw_deg]``. extras_fn: optional
     ``extras_fn(ident, b) -> dict`` of Mitsuba shapes (hair, eyes, ...) rendered with the skin; they
     occlude landmarks. Other settings go to :func:`facejax.render.skin.render`.
     """
-    if layout not in LAYOUTS or layout not in check_face_model(face_model).landmark_layouts:
+    if layout not in LAYOUTS or layout not in get_face_model(face_model).landmark_layouts:
         raise ValueError(f"unknown landmark layout {layout!r}; expected one of "
-                         f"{tuple(x for x in LAYOUTS if x in face_model.landmark_layouts)}")
+                         f"{tuple(x for x in LAYOUTS if x in get_face_model(face_model).landmark_layouts)}")
     if resolution is not None and resolution not in LANDMARK_RESOLUTIONS:
         raise ValueError(f"resolution must be one of {LANDMARK_RESOLUTIONS} (or None for the cameras' own sizes), "
                          f"got {resolution!r}")
     _check_shard(shard)
-    fm = check_face_model(face_model)
+    fm = get_face_model(face_model)
     subjects, expressions = _check_subjects(subjects), _check_expressions(expressions, fm)
     if not (isinstance(occlusion_tol_mm, (int, float)) and math.isfinite(occlusion_tol_mm) and occlusion_tol_mm >= 0):
         raise ValueError(f"occlusion_tol_mm must be >= 0, got {occlusion_tol_mm!r}")
@@ -713,9 +717,9 @@ def aligned_camera(cam: _camera.Camera, transform: Float[np.ndarray, "3 3"], siz
 def projection_pairs(out_dir, *, subjects: Sequence[int], expressions: Sequence[str] | None = None,
                      views: str | Mapping[str, _camera.Camera] = "frontal", resolution: int = 256,
                      extras_fn: Callable[[dict, Any], dict] | None = None, spp: int = 64,
-                     irradiance_samples: int = 128, vertices="50k", envmap: np.ndarray | None = None,
+                     irradiance_samples: int = 128, vertices=None, envmap: np.ndarray | None = None,
                      light_yaw_deg: float = 0.0, specular: float = 0.5, exposure: float = 1.0,
-                     diffusion: bool = True, face_model: FaceModel = SYNTHFACES, seed: int = 0,
+                     diffusion: bool = True, face_model: FaceModel | str | None = None, seed: int = 0,
                      shard: tuple[int, int] = (0, 1), progress: bool = True) -> BuildResult:
     """FFHQ-aligned render pairs for StyleGAN2 projection (thesis Sec. 5.3.3): the complete head and
     the skin alone, same head, lighting, camera and seed.
@@ -742,7 +746,7 @@ def projection_pairs(out_dir, *, subjects: Sequence[int], expressions: Sequence[
     if resolution not in _PROJECTION_SIZES:
         raise ValueError(f"resolution must be one of {_PROJECTION_SIZES}, got {resolution!r}")
     _check_shard(shard)
-    fm = check_face_model(face_model)
+    fm = get_face_model(face_model)
     subjects, expressions = _check_subjects(subjects), _check_expressions(expressions, fm)
     seed, extras_name = checks.integer(seed, "seed"), _fn_name(extras_fn)
     env, st = _render_settings(spp, irradiance_samples, envmap, light_yaw_deg, specular, exposure)
@@ -786,10 +790,10 @@ def projection_pairs(out_dir, *, subjects: Sequence[int], expressions: Sequence[
 
 def multiview(out_dir, *, subjects: Sequence[int], expressions: Sequence[str] | None = None,
               rig: str | Mapping[str, _camera.Camera] = "thesis", resolution: int | None = 1024, spp: int = 64,
-              irradiance_samples: int = 128, vertices="50k", envmap: np.ndarray | None = None,
+              irradiance_samples: int = 128, vertices=None, envmap: np.ndarray | None = None,
               specular: float = 0.5, exposure: float = 1.0, diffusion: bool = True,
               extras_fn: Callable[[dict, Any], dict] | None = None, seed: int = 0,
-              face_model: FaceModel = SYNTHFACES, shard: tuple[int, int] = (0, 1),
+              face_model: FaceModel | str | None = None, shard: tuple[int, int] = (0, 1),
               progress: bool = True) -> BuildResult:
     """Calibrated multi-view captures for registration: one item per subject x expression, every camera.
 
@@ -810,7 +814,7 @@ def multiview(out_dir, *, subjects: Sequence[int], expressions: Sequence[str] | 
     if resolution is not None:
         checks.integer(resolution, "resolution", 1)
     _check_shard(shard)
-    fm = check_face_model(face_model)
+    fm = get_face_model(face_model)
     subjects, expressions = _check_subjects(subjects), _check_expressions(expressions, fm)
     seed, extras_name = checks.integer(seed, "seed"), _fn_name(extras_fn)
     env, st = _render_settings(spp, irradiance_samples, envmap, 0.0, specular, exposure)

@@ -97,7 +97,7 @@ from facejax.synth.scene_files import ply as _ply
 from facejax.synth.scene_files import write_once as _write_once
 
 __all__ = ["LABELS", "PART_SHAPES", "Skin", "style", "skin", "eyes", "eyelashes", "mouth", "hair", "hair_strands",
-           "shoulders", "scene", "extra_labels", "render", "portrait_camera", "TARGET"]
+           "shoulders", "scene", "extra_labels", "render", "portrait_camera", "preview_mesh", "TARGET"]
 
 _ID = {name: i for i, name in enumerate(LABEL_NAMES)}
 # Every shape name the builders produce -> its label id (index into skin.LABEL_NAMES).
@@ -325,6 +325,23 @@ def skin(ident: dict, b=None, *, head=None, hair_colour=None, model=None) -> Ski
         alb = (1 - w) * alb + w * _rgb(hair_colour, "hair_colour")
     return Skin(v[:n], np.asarray(m.data.skin_faces, np.int64), np.asarray(m.data.vertex_uv, np.float64),
                 np.clip(alb, 0.0, 1.0), labels)
+
+
+_OPAQUE_END = facekit.PARTS["lacrimal_left"][0]     # skin, gums and tongue, teeth, eyeballs come first
+
+
+def preview_mesh(ident: dict, b=None, *, head=None, model=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The opaque parts of the head (skin, gums and tongue, teeth, eyeballs; the thin overlays and the
+    lash cards left out) as ``(verts (V, 3) mm, faces (F, 3), albedo (V, 3))`` with the painted
+    per-vertex albedo (iris and pupil on the eyeballs): what a software preview
+    (:func:`facejax.render.preview.render`) draws, where Mitsuba renders use :func:`render`."""
+    m = _model(model)
+    _check_ident(ident)
+    b = _check_b(b, m)
+    v = _head_verts(ident, b, head, m)
+    f = np.asarray(m.data.kit.faces, np.int64)
+    f = f[(f < _OPAQUE_END).all(1)]
+    return v[:_OPAQUE_END], f, np.clip(_vertex_albedo(ident, b, m)[:_OPAQUE_END], 0.0, 1.0)
 
 
 # --------------------------------------------------------------------------------------------- eyes

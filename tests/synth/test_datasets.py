@@ -11,13 +11,14 @@ import pytest
 import trimesh
 
 from facejax.data import synthfaces as sf
+from facejax.data.face_models import get_face_model
 from facejax.render import align, camera, skin
 from facejax.synth import datasets
 
 TOP = sf.topology.grid_for("5k")
 EXPR = ("neutral", "smile")
 SUBJ = (0, 1)
-FAST = dict(spp=2, irradiance_samples=4, vertices="5k", progress=False)
+FAST = dict(spp=2, irradiance_samples=4, vertices="5k", face_model="synthfaces", progress=False)
 # Two 64 px views: frontal, and a true profile from the subject's left (+x) in which the head hides the
 # subject's right eye (iBUG 36-41) and shows the left one (42-47).
 VIEWS = {"front": camera.camera(64, 64), "profile": camera.camera(64, 64, eye=(700.0, 0.0, 0.0))}
@@ -235,8 +236,14 @@ def test_core_bad_items_and_outputs(tmp_path):
 def test_subject_identity_matches_the_database_draw_and_split():
     ref = identities(2)
     for s in (0, 1):
-        got = datasets.subject_identity(s)
+        got = datasets.subject_identity(s, face_model="synthfaces")
         assert all(np.array_equal(np.asarray(got[k]), np.asarray(ref[s][k])) for k in ref[s])
+    # the default face model is the ICT one: its subjects are its identities from the same keys
+    key_id = jax.random.split(jax.random.PRNGKey(0), 3)[0]
+    ict = get_face_model("ict")
+    assert get_face_model() is ict
+    np.testing.assert_array_equal(np.asarray(datasets.subject_identity(1)["shape"]),
+                                  np.asarray(ict.sample_identity(jax.random.split(key_id, 2)[1])["shape"]))
     train, test = datasets.split_subjects()
     assert len(train) == 24 and len(test) == 23 and sorted(train + test) == list(range(47))
     assert datasets.split_subjects() == (train, test) and datasets.split_subjects(seed=1) != (train, test)
@@ -393,7 +400,8 @@ def test_an_item_built_alone_renders_as_in_the_full_build(lm_build, tmp_path):
     ({"subjects": 3}, "subjects"), ({"views": "nope"}, "rig"), ({"spp": 0}, "spp"), ({"vertices": "7k"}, "resolution"),
 ])
 def test_landmark_images_bad_input(tmp_path, kw, match):
-    base = dict(subjects=[0], expressions=["neutral"], views="frontal", resolution=256, progress=False)
+    base = dict(subjects=[0], expressions=["neutral"], views="frontal", resolution=256, face_model="synthfaces",
+                progress=False)
     with pytest.raises(ValueError, match=match):
         datasets.landmark_images(tmp_path, **{**base, **kw})
     assert not any(tmp_path.iterdir())                                     # nothing written

@@ -13,6 +13,7 @@ import pytest
 
 from facejax.data import synthfaces as sf
 from facejax.data.face_model import FaceModel, Mesh, check_face_model, on_texels, texel_uv
+from facejax.data.face_models import FACE_MODELS, get_face_model
 from facejax.data.synthfaces.model import SYNTHFACES
 from facejax.render import camera
 from facejax.synth import datasets, regions, training_data
@@ -81,6 +82,17 @@ DOME = Dome()
 def test_synthfaces_and_the_stand_in_conform():
     for fm in (SYNTHFACES, DOME):
         assert isinstance(fm, FaceModel) and check_face_model(fm) is fm
+
+
+def test_get_face_model_by_name_default_and_object():
+    from facejax.data.ict.model import ICT
+    assert FACE_MODELS == ("ict", "synthfaces")
+    assert get_face_model() is ICT and get_face_model("ict") is ICT and get_face_model("synthfaces") is SYNTHFACES
+    assert get_face_model(DOME) is DOME
+    with pytest.raises(ValueError, match="unknown face model 'sfdb'"):
+        get_face_model("sfdb")
+    with pytest.raises(ValueError, match="not a face model"):
+        get_face_model(object())
 
 
 def test_check_face_model_names_what_is_missing():
