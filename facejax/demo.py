@@ -59,10 +59,13 @@ def _b(fm, frame) -> np.ndarray:
 
 
 def build_faces(face_model=None, n_identities: int = 8, *, seed: int = 0, path: Path | None = None) -> Faces:
-    """:class:`Faces` of ``n_identities`` identities (``training_data.sample_identities`` from
-    ``PRNGKey(seed)``); with ``path``, also written there as ``.npz`` (verts, faces, uv, landmarks)."""
+    """:class:`Faces` of ``n_identities`` identities: subjects ``0..n-1`` of the dataset builders
+    (:func:`facejax.synth.datasets.subject_identity`; for SynthFaceDB the identities of
+    ``build_database`` with the same ``seed``); with ``path``, also written there as ``.npz`` (verts,
+    faces, uv, landmarks)."""
     fm = get_face_model(face_model)
-    idents = training_data.sample_identities(fm, jax.random.PRNGKey(seed), n_identities)
+    key_id = jax.random.split(jax.random.PRNGKey(seed), 3)[0]          # the builders' identity key
+    idents = training_data.sample_identities(fm, key_id, n_identities)
     mesh = fm.mesh()
     bs = np.stack([fm.blendweights(e) for e in NAMED_EXPRESSIONS]).astype(np.float32)
     verts = training_data.surfaces_of_all(fm, idents, mesh.uv, bs)

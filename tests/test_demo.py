@@ -1,13 +1,13 @@
 """The demo's pieces on the default face model: faces in the named expressions, the written file and
 the tiny landmark MLP (the Mitsuba render sheet is left to ``make demo``)."""
 
-import jax
 import numpy as np
 import pytest
 
 from facejax import demo
 from facejax.data.face_models import get_face_model
 from facejax.data.synthfaces import EXPRESSIONS
+from facejax.synth import datasets
 
 
 @pytest.fixture(scope="module")
@@ -29,9 +29,8 @@ def test_faces_are_the_default_models_named_expressions(faces):
         k = EXPRESSIONS.index(e)
         np.testing.assert_allclose(f.landmarks[i, k], fm.surface(ident, fm.landmark_uv("ibug68"), b), atol=1e-3)
         np.testing.assert_allclose(f.verts[i, k, ::97], fm.surface(ident, fm.mesh().uv[::97], b), atol=1e-3)
-    # identities are the model's draws from PRNGKey(0), as training_data.sample_identities makes them
-    key1 = jax.random.split(jax.random.PRNGKey(0), 2)[1]
-    np.testing.assert_array_equal(np.asarray(f.ident(1)["shape"]), np.asarray(fm.sample_identity(key1)["shape"]))
+    # identity i is the dataset builders' subject i
+    np.testing.assert_array_equal(np.asarray(f.ident(1)["shape"]), np.asarray(datasets.subject_identity(1)["shape"]))
     saved = np.load(path)
     assert str(saved["face_model"]) == "ict" and list(saved["expressions"]) == list(EXPRESSIONS)
     np.testing.assert_allclose(saved["landmarks"], f.landmarks, atol=1e-4)
