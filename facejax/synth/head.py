@@ -53,7 +53,7 @@ from facejax.synth.scene_files import check_rgb as _rgb
 from facejax.synth.scene_files import check_seed as _seed
 from facejax.synth.scene_files import mesh_shape as _shape
 from facejax.synth.scene_files import ply as _ply
-from facejax.synth.scene_files import write_once as _write_once
+from facejax.synth import scene_files as _scene_files
 
 __all__ = ["LABEL_NAMES", "LABELS", "EYEBALL_RADIUS", "CORNEA_RADIUS", "CORNEA_OFFSET", "Style", "style",
            "eyes", "mouth", "hair", "hair_strands", "hairline", "shoulders", "background", "scene", "extra_labels",
@@ -499,17 +499,6 @@ def hairline(fx, length_mm: float = 40.0) -> np.ndarray:
     return line
 
 
-def _hair_colour_texture(colour: np.ndarray, seed: int, cols: int = 1024) -> np.ndarray:
-    """Strand clumps: per-column brightness variation along u (round the head), constant along the strands."""
-    rng = np.random.default_rng(seed)
-    x = rng.normal(size=cols)
-    for width in (2, 5):                                      # smooth a little, wrapping round
-        k = np.exp(-0.5 * (np.arange(-3 * width, 3 * width + 1) / width) ** 2)
-        x = 0.5 * x + 0.5 * np.convolve(np.concatenate([x[-3 * width:], x, x[:3 * width]]), k / k.sum(), "valid")
-    mod = 1.0 + 0.35 * x / np.abs(x).max()
-    return np.clip(colour[None, None] * mod[None, :, None], 0.0, 1.0).repeat(4, 0)
-
-
 def _hair_settings(ident, b, seed, colour, length_mm, thickness_mm):
     """Checked (b, colour, length, thickness) of a hair: the given values, else :func:`style`'s, and a
     thickness of ``clip(4 + 0.05 length, 4, 14)`` mm."""
@@ -585,7 +574,7 @@ def hair(ident: dict, b=None, *, colour=None, length_mm: float | None = None, th
     f = _outward(v, f)
     uv = np.stack([np.broadcast_to((fx + _RING) / (2 * _RING), FY.shape).ravel(), s.repeat(n_around)], -1)
     uv = np.tile(np.concatenate([uv, [[0.5, 1.0]]]), (2, 1))            # u round the head, v up the strands
-    tex = _hair_colour_texture(colour, _identity_hash(ident, _seed(seed)) % (2 ** 32))
+    tex = _scene_files.hair_clump_texture(colour, _identity_hash(ident, _seed(seed)) % (2 ** 32))
     sheen = np.clip(0.55 + 0.45 * colour, 0.0, 1.0)
     bsdf = {"type": "twosided", "bsdf": {
         "type": "blendbsdf", "weight": 0.12,
@@ -593,22 +582,6 @@ def hair(ident: dict, b=None, *, colour=None, length_mm: float | None = None, th
         "bsdf_1": {"type": "roughconductor", "material": "none", "distribution": "ggx", "alpha_u": 0.35,
                    "alpha_v": 0.06, "specular_reflectance": {"type": "rgb", "value": sheen.tolist()}}}}
     return {"hair": _shape(v, f, bsdf, uv=uv)}
-
-
-def _hair_sigma_a(colour: np.ndarray, beta_n: float = 0.3) -> np.ndarray:
-    """Absorption coefficient (per unit fibre radius) of a hair whose multiply scattered colour is
-    ``colour``, by Chiang et al. 2016's fit, at Mitsuba's default azimuthal roughness 0.3."""
-    c = np.clip(np.asarray(colour, np.float64), 1e-3, 0.999)
-    poly = 5.969 - 0.215 * beta_n + 2.532 * beta_n ** 2 - 10.73 * beta_n ** 3 + 5.574 * beta_n ** 4 + 0.245 * beta_n ** 5
-    return (np.log(c) / poly) ** 2
-
-
-def _curves_file(strands: np.ndarray, radii: np.ndarray) -> str:
-    """Write strands (S, K, 3) with radii (S, K) as Mitsuba's curve text format (one ``x y z r`` line
-    per control point, an empty line between curves), named by content. Returns the file name."""
-    rows = np.concatenate([strands, radii[..., None]], -1)
-    text = "\n\n".join("\n".join(" ".join(f"{x:.4f}" for x in pt) for pt in strand) for strand in rows) + "\n"
-    return _write_once(text.encode(), ".txt")
 
 
 def hair_strands(ident: dict, b=None, *, colour=None, length_mm: float | None = None,
@@ -676,8 +649,8 @@ def hair_strands(ident: dict, b=None, *, colour=None, length_mm: float | None = 
     if not np.isfinite(strands).all():
         raise ValueError("generated hair strands are not finite (check the identity and blendweights)")
     radii = np.broadcast_to(radius * (1.0 - 0.5 * t), (n_strands, points))
-    bsdf = {"type": "hair", "sigma_a": {"type": "rgb", "value": _hair_sigma_a(colour).tolist()}}
-    return {"hair": {"type": "linearcurve", "filename": _curves_file(strands, radii), "bsdf": bsdf}}
+    bsdf = _scene_files.hair_bsdf(colour)
+    return {"hair": {"type": "linearcurve", "filename": _scene_files.curves_file(strands, radii), "bsdf": bsdf}}
 
 
 # ---------------------------------------------------------------------------------------- shoulders

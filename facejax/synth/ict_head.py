@@ -94,7 +94,7 @@ from facejax.synth.scene_files import check_rgb as _rgb
 from facejax.synth.scene_files import check_seed as _seed
 from facejax.synth.scene_files import mesh_shape as _shape
 from facejax.synth.scene_files import ply as _ply
-from facejax.synth.scene_files import write_once as _write_once
+from facejax.synth import scene_files as _scene_files
 
 __all__ = ["LABELS", "PART_SHAPES", "Skin", "style", "skin", "eyes", "eyelashes", "mouth", "hair", "hair_strands",
            "shoulders", "scene", "extra_labels", "render", "portrait_camera", "preview_mesh", "TARGET"]
@@ -767,17 +767,6 @@ def _azimuth_uv(p: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, n
     return src, f, uv
 
 
-def _hair_colour_texture(colour: np.ndarray, seed: int, cols: int = 1024) -> np.ndarray:
-    """Strand clumps: per-column brightness variation along u (round the head), constant along v."""
-    rng = np.random.default_rng(seed)
-    x = rng.normal(size=cols)
-    for width in (2, 5):
-        k = np.exp(-0.5 * (np.arange(-3 * width, 3 * width + 1) / width) ** 2)
-        x = 0.5 * x + 0.5 * np.convolve(np.concatenate([x[-3 * width:], x, x[:3 * width]]), k / k.sum(), "valid")
-    mod = 1.0 + 0.35 * x / np.abs(x).max()
-    return np.clip(colour[None, None] * mod[None, :, None], 0.0, 1.0).repeat(4, 0)
-
-
 def hair(ident: dict, b=None, *, head=None, colour=None, length_mm: float | None = None,
          thickness_mm: float | None = None, seed: int = 0, subdivisions: int = 1, model=None) -> dict[str, dict]:
     """A hair shell over the ICT scalp of ``ident`` under ``b``: shape ``hair``.
@@ -811,7 +800,7 @@ def hair(ident: dict, b=None, *, head=None, colour=None, length_mm: float | None
         faces = faces[:, ::-1]
     normals = np.concatenate([n, -n])
     src, faces, uv = _azimuth_uv(verts, faces)
-    tex = _hair_colour_texture(colour, _identity_hash(ident, _seed(seed)) % (2 ** 32))
+    tex = _scene_files.hair_clump_texture(colour, _identity_hash(ident, _seed(seed)) % (2 ** 32))
     sheen = np.clip(0.55 + 0.45 * colour, 0.0, 1.0)
     bsdf = {"type": "twosided", "bsdf": {
         "type": "blendbsdf", "weight": 0.12,
@@ -819,24 +808,6 @@ def hair(ident: dict, b=None, *, head=None, colour=None, length_mm: float | None
         "bsdf_1": {"type": "roughconductor", "material": "none", "distribution": "ggx", "alpha_u": 0.35,
                    "alpha_v": 0.06, "specular_reflectance": {"type": "rgb", "value": sheen.tolist()}}}}
     return {"hair": _shape(verts[src], faces, bsdf, uv=uv, normals=normals[src])}
-
-
-def _hair_sigma_a(colour: np.ndarray, beta_n: float = 0.3) -> np.ndarray:
-    """Absorption (per unit fibre radius) of a hair of multiply scattered ``colour`` (Chiang et al. 2016)."""
-    c = np.clip(np.asarray(colour, np.float64), 1e-3, 0.999)
-    poly = (5.969 - 0.215 * beta_n + 2.532 * beta_n ** 2 - 10.73 * beta_n ** 3 + 5.574 * beta_n ** 4
-            + 0.245 * beta_n ** 5)
-    return (np.log(c) / poly) ** 2
-
-
-def _curves_file(strands: list, radius: float) -> str:
-    """Mitsuba's curve text format (``x y z r`` per control point, an empty line between curves) for
-    polylines of any lengths, radius ``radius`` at the root tapering to half at the tip."""
-    blocks = []
-    for pts in strands:
-        r = radius * (1.0 - 0.5 * np.linspace(0.0, 1.0, len(pts)))
-        blocks.append("\n".join(f"{x:.4f} {y:.4f} {z:.4f} {w:.4f}" for (x, y, z), w in zip(pts, r)))
-    return _write_once(("\n\n".join(blocks) + "\n").encode(), ".txt")
 
 
 def hair_strands(ident: dict, b=None, *, head=None, colour=None, length_mm: float | None = None,
@@ -934,8 +905,9 @@ def hair_strands(ident: dict, b=None, *, head=None, colour=None, length_mm: floa
     keep = [strands[i, :n_pts[i]] for i in np.flatnonzero(n_pts >= 2)]
     if not keep:
         raise ValueError("no hair strand grew (the scalp is empty or length_mm too short)")
-    bsdf = {"type": "hair", "sigma_a": {"type": "rgb", "value": _hair_sigma_a(colour).tolist()}}
-    return {"hair": {"type": "linearcurve", "filename": _curves_file(keep, radius), "bsdf": bsdf}}
+    bsdf = _scene_files.hair_bsdf(colour)
+    radii = [radius * (1.0 - 0.5 * np.linspace(0.0, 1.0, len(p))) for p in keep]     # tapering to half at the tip
+    return {"hair": {"type": "linearcurve", "filename": _scene_files.curves_file(keep, radii), "bsdf": bsdf}}
 
 
 # ---------------------------------------------------------------------------------------- shoulders

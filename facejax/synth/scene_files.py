@@ -1,6 +1,6 @@
-"""Mesh files and argument checks shared by the Mitsuba scene builders (:mod:`facejax.synth.head`,
-:mod:`facejax.synth.ict_head`): binary PLYs named by their content, written once per process into a
-temporary folder removed at exit."""
+"""Mesh files, hair materials and argument checks shared by the Mitsuba scene builders
+(:mod:`facejax.synth.head`, :mod:`facejax.synth.ict_head`): binary PLYs and curve files named by their
+content, written once per process into a temporary folder removed at exit."""
 
 from __future__ import annotations
 
@@ -12,7 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["write_once", "ply", "mesh_shape", "check_rgb", "check_seed"]
+__all__ = ["write_once", "ply", "mesh_shape", "curves_file", "hair_clump_texture", "hair_bsdf", "check_rgb",
+           "check_seed"]
 
 _DIR: list[Path] = []
 
@@ -76,3 +77,34 @@ def check_seed(seed) -> int:
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     return int(seed)
+
+
+def curves_file(strands, radii) -> str:
+    """Mitsuba's curve text format (one ``x y z r`` line per control point, an empty line between
+    curves) for polylines ``strands`` (each (K_i, 3) mm, any lengths) with radii ``radii`` (each (K_i,)),
+    written once and named by content. Returns the file name."""
+    blocks = ["\n".join(" ".join(f"{x:.4f}" for x in row) for row in np.c_[np.asarray(p), np.asarray(r)])
+              for p, r in zip(strands, radii)]
+    return write_once(("\n\n".join(blocks) + "\n").encode(), ".txt")
+
+
+def hair_clump_texture(colour: np.ndarray, seed: int, cols: int = 1024) -> np.ndarray:
+    """A (4, cols, 3) texture of strand clumps for a hair shell: per-column brightness variation along u
+    (round the head), constant along v (the strands), around ``colour``."""
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=cols)
+    for width in (2, 5):                                      # smooth a little, wrapping round
+        k = np.exp(-0.5 * (np.arange(-3 * width, 3 * width + 1) / width) ** 2)
+        x = 0.5 * x + 0.5 * np.convolve(np.concatenate([x[-3 * width:], x, x[:3 * width]]), k / k.sum(), "valid")
+    mod = 1.0 + 0.35 * x / np.abs(x).max()
+    return np.clip(colour[None, None] * mod[None, :, None], 0.0, 1.0).repeat(4, 0)
+
+
+def hair_bsdf(colour, beta_n: float = 0.3) -> dict:
+    """Mitsuba's ``hair`` BSDF for fibres whose multiply scattered colour is ``colour`` (linear RGB): the
+    absorption coefficient (per unit fibre radius) by Chiang et al. 2016's fit, at Mitsuba's default
+    azimuthal roughness ``beta_n`` 0.3."""
+    c = np.clip(np.asarray(colour, np.float64), 1e-3, 0.999)
+    poly = (5.969 - 0.215 * beta_n + 2.532 * beta_n ** 2 - 10.73 * beta_n ** 3 + 5.574 * beta_n ** 4
+            + 0.245 * beta_n ** 5)
+    return {"type": "hair", "sigma_a": {"type": "rgb", "value": ((np.log(c) / poly) ** 2).tolist()}}

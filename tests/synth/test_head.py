@@ -16,7 +16,7 @@ from facejax.data import synthfaces as sf
 from facejax.data.synthfaces import expressions as ex
 from facejax.data.synthfaces import layout as L
 from facejax.render import _mitsuba, camera, lighting, skin
-from facejax.synth import head
+from facejax.synth import head, scene_files
 
 GRID = sf.topology.grid_for("5k")
 ENV = {"type": "constant", "radiance": {"type": "rgb", "value": [1.0, 1.0, 1.0]}}
@@ -448,7 +448,8 @@ def test_strand_hair_is_seeded_sized_and_combed_down(ident0):
     short, long = (_curves(head.hair_strands(ident0, n_strands=300, length_mm=n)["hair"]) for n in (25.0, 180.0))
     assert long[..., 1].min() < short[..., 1].min() - 45.0
     # darker hair absorbs more, in every channel
-    s_dark, s_fair = head._hair_sigma_a([0.05, 0.04, 0.03]), head._hair_sigma_a([0.7, 0.55, 0.35])
+    s_dark, s_fair = (np.array(scene_files.hair_bsdf(c)["sigma_a"]["value"])
+                      for c in ([0.05, 0.04, 0.03], [0.7, 0.55, 0.35]))
     assert (s_dark > s_fair).all() and (s_fair > 0).all()
 
 
