@@ -55,7 +55,7 @@ from facejax.synth.scene_files import mesh_shape as _shape
 from facejax.synth.scene_files import ply as _ply
 from facejax.synth import scene_files as _scene_files
 
-__all__ = ["LABEL_NAMES", "LABELS", "EYEBALL_RADIUS", "CORNEA_RADIUS", "CORNEA_OFFSET", "Style", "style",
+__all__ = ["LABEL_NAMES", "LABELS", "EYEBALL_RADIUS", "CORNEA_RADIUS", "CORNEA_OFFSET", "Style", "style", "style_from_traits",
            "eyes", "mouth", "hair", "hair_strands", "hairline", "shoulders", "background", "scene", "extra_labels",
            "open_topology", "iris_colour"]
 
@@ -246,7 +246,16 @@ def style(ident: dict, seed: int = 0) -> Style:
     _check_ident(ident)
     rng = np.random.default_rng(_identity_hash(ident, _seed(seed)))
     masc, age = (float(t) for t in np.asarray(ident["traits"])[:2])
-    melanin = float(np.clip(0.25 + 0.7 * float(ident["skin_tone"]) + 0.3 * rng.normal(), 0.0, 1.0))
+    return style_from_traits(rng, masc, age, float(ident["skin_tone"]), iris_colour(ident))
+
+
+def style_from_traits(rng: np.random.Generator, masculinity: float, age: float, skin_tone: float, iris) -> Style:
+    """The :class:`Style` draws of :func:`style` from an identity's traits (masculinity and age in
+    [0, 1], skin tone) and iris colour, with ``rng`` seeded by the identity: shared by every face
+    model's head scenes (:func:`facejax.synth.ict_head.style`), so hair and clothes follow the same
+    recipe whatever the face."""
+    masc = masculinity
+    melanin = float(np.clip(0.25 + 0.7 * skin_tone + 0.3 * rng.normal(), 0.0, 1.0))
     colour = np.exp((1 - melanin) * np.log(_BLOND) + melanin * np.log(_BLACK))    # log-blend: melanin absorbs
     red = float(np.clip(rng.normal(0.05, 0.2), 0.0, 1.0)) * (1.0 - melanin)       # pheomelanin: auburn, rare
     colour = colour * np.array([1.0 + 0.8 * red, 1.0 - 0.1 * red, 1.0 - 0.45 * red])
@@ -256,8 +265,8 @@ def style(ident: dict, seed: int = 0) -> Style:
     length = rng.uniform(15.0, 50.0) if short else rng.uniform(70.0, 220.0)
     cloth = np.clip(_CLOTH[rng.integers(len(_CLOTH))] * rng.uniform(0.8, 1.2, 3), 0.0, 1.0)
     backdrop = np.clip(rng.uniform(0.15, 0.45) * (1.0 + rng.uniform(-0.15, 0.15, 3)), 0.0, 1.0)
-    tup = lambda a: tuple(float(x) for x in np.clip(a, 0.0, 1.0))
-    return Style(tup(colour), float(length), tup(iris_colour(ident)), tup(cloth), tup(backdrop))
+    tup = lambda a: tuple(float(x) for x in np.clip(a, 0.0, 1.0))   # noqa: E731
+    return Style(tup(colour), float(length), tup(np.asarray(iris)), tup(cloth), tup(backdrop))
 
 
 # --------------------------------------------------------------------------------------------- eyes

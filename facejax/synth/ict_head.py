@@ -126,9 +126,6 @@ _LIMBUS = 0.35                              # the limbal ring's darkening factor
 _IRIS_TEX_MM = 8.0                          # half-width of the planar iris map
 _TEETH_EDGE = np.array([0.55, 0.57, 0.60])  # translucent enamel at the biting edge (bluish grey)
 _HANGS_MM = 60.0                            # hair="auto": longer hair is drawn as strands
-_BLOND, _BLACK = np.array([0.40, 0.28, 0.15]), np.array([0.012, 0.010, 0.009])
-_CLOTH = np.array([[0.05, 0.07, 0.16], [0.18, 0.18, 0.18], [0.04, 0.04, 0.04], [0.25, 0.05, 0.06],
-                   [0.06, 0.14, 0.08], [0.55, 0.53, 0.48], [0.12, 0.20, 0.32], [0.35, 0.22, 0.10]])
 
 
 # ----------------------------------------------------------------------------------------- validation
@@ -262,18 +259,7 @@ def style(ident: dict, seed: int = 0) -> _head.Style:
     p = ident["albedo"]
     rng = np.random.default_rng(_identity_hash(ident, _seed(seed)))
     masc, age = (float(t) for t in np.asarray(p["traits"])[:2])
-    melanin = float(np.clip(0.25 + 0.7 * float(p["skin_tone"]) + 0.3 * rng.normal(), 0.0, 1.0))
-    colour = np.exp((1 - melanin) * np.log(_BLOND) + melanin * np.log(_BLACK))
-    red = float(np.clip(rng.normal(0.05, 0.2), 0.0, 1.0)) * (1.0 - melanin)
-    colour = colour * np.array([1.0 + 0.8 * red, 1.0 - 0.1 * red, 1.0 - 0.45 * red])
-    grey = float(np.clip((age - 0.6) / 0.4, 0.0, 1.0)) * rng.uniform(0.4, 1.0)
-    colour = (1 - grey) * colour + grey * np.array([0.40, 0.40, 0.39])
-    short = rng.uniform() < 0.15 + 0.7 * masc
-    length = rng.uniform(15.0, 50.0) if short else rng.uniform(70.0, 220.0)
-    cloth = np.clip(_CLOTH[rng.integers(len(_CLOTH))] * rng.uniform(0.8, 1.2, 3), 0.0, 1.0)
-    backdrop = np.clip(rng.uniform(0.15, 0.45) * (1.0 + rng.uniform(-0.15, 0.15, 3)), 0.0, 1.0)
-    tup = lambda a: tuple(float(x) for x in np.clip(a, 0.0, 1.0))   # noqa: E731
-    return _head.Style(tup(colour), float(length), tup(np.asarray(_albedo.iris_colour(p))), tup(cloth), tup(backdrop))
+    return _head.style_from_traits(rng, masc, age, float(p["skin_tone"]), np.asarray(_albedo.iris_colour(p)))
 
 
 # --------------------------------------------------------------------------------------------- skin
