@@ -619,8 +619,8 @@ def landmark_images(out_dir, *, subjects: Sequence[int], expressions: Sequence[s
     train/test subjects: :func:`split_subjects`. face_model: any :class:`~facejax.data.face_model.FaceModel`
     or a name (default the ICT model); expressions: names of its expressions (None: all). vertices: the mesh,
     anything the face model's ``mesh`` takes (None: its default; SynthFaceDB: a grid name, a vertex count or a
-    ``Topology``; ICT: ``"native"``, ``"face"`` or a vertex count). envmap: (H, W, 3) linear lat-long map (default ``lighting.studio()``), turned by a
-    per-item random yaw in ``[-light_yaw_deg, light_yaw_deg]``. extras_fn: optional
+    ``Topology``; ICT: ``"native"``, ``"face"`` or a vertex count). envmap: (H, W, 3) linear lat-long map
+    (default ``lighting.studio()``), turned by a per-item random yaw in ``[-light_yaw_deg, light_yaw_deg]``. extras_fn: optional
     ``extras_fn(ident, b) -> dict`` of Mitsuba shapes (hair, eyes, ...) rendered with the skin; they
     occlude landmarks. Other settings go to :func:`facejax.render.skin.render`.
     """

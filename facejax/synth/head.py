@@ -55,8 +55,8 @@ from facejax.synth.scene_files import mesh_shape as _shape
 from facejax.synth.scene_files import ply as _ply
 from facejax.synth import scene_files as _scene_files
 
-__all__ = ["LABEL_NAMES", "LABELS", "EYEBALL_RADIUS", "CORNEA_RADIUS", "CORNEA_OFFSET", "Style", "style", "style_from_traits",
-           "eyes", "mouth", "hair", "hair_strands", "hairline", "shoulders", "background", "scene", "extra_labels",
+__all__ = ["LABEL_NAMES", "LABELS", "EYEBALL_RADIUS", "CORNEA_RADIUS", "CORNEA_OFFSET", "Style", "style",
+           "style_from_traits", "eyes", "mouth", "hair", "hair_strands", "hairline", "shoulders", "background", "scene", "extra_labels",
            "open_topology", "iris_colour"]
 
 # Segmentation labels (ids = index into skin.LABEL_NAMES)
@@ -659,7 +659,8 @@ def hair_strands(ident: dict, b=None, *, colour=None, length_mm: float | None = 
         raise ValueError("generated hair strands are not finite (check the identity and blendweights)")
     radii = np.broadcast_to(radius * (1.0 - 0.5 * t), (n_strands, points))
     bsdf = _scene_files.hair_bsdf(colour)
-    return {"hair": {"type": "linearcurve", "filename": _scene_files.curves_file(strands, radii), "bsdf": bsdf}}
+    return {"hair": {"type": "linearcurve", "filename": _scene_files.curves_file(strands, radii),
+                     "bsdf": bsdf}}
 
 
 # ---------------------------------------------------------------------------------------- shoulders
