@@ -58,6 +58,7 @@ from facejax.data.ict import anatomy as anat
 from facejax.data.ict import facekit
 from facejax.data.ict import landmarks as _landmarks
 from facejax.data.ict import rig as _rig
+from facejax.data.ict import skull as _skull
 from facejax.geometry import mesh as gmesh
 from facejax.geometry import resample
 
@@ -226,7 +227,7 @@ class ICTFaceModel:
     landmark_layouts: tuple[str, ...] = _landmarks.LAYOUTS
     regions: tuple[str, ...] = REGIONS
     uv_domain: tuple = ((0.0, 0.0), (2.0, 1.0))
-    has_skull: bool = False
+    has_skull: bool = True
     rig_cache: int = 16
 
     # ---------------------------------------------------------------------------- data and rigs
@@ -443,8 +444,36 @@ class ICTFaceModel:
         at = _albedo.Fields(*(jnp.einsum("kc,kc...->k...", bary, jnp.asarray(a)[corners]) for a in self.fields))
         return _albedo.albedo(ident["albedo"], at, b, self.expressions)
 
+    @functools.cached_property
+    def tissue_depth(self) -> np.ndarray:
+        """Soft-tissue depth (14062,) mm of every skin vertex (:func:`facejax.data.ict.skull.tissue_depth`
+        on the generic neutral; the mouth and eye sockets, which line cavities, at its minimum)."""
+        kit, n = self.data.kit, len(self.data.vertex_uv)
+        lm = _landmarks.xyz_of(kit, *_landmarks.layout(kit, "ibug68"))
+        t = _skull.tissue_depth(kit.neutral[:n], lm)
+        t[facekit.PARTS["mouth_socket"][0]:n] = _skull.MIN_MM
+        return t.astype(np.float32)
+
     def skull(self, ident, uv, b=None):
-        raise NotImplementedError("the ICT model has no skull (has_skull is False)")
+        """Bone (V, 3) mm under the skin at UV points: the identity's neutral skin moved inward along its
+        vertex normals by :attr:`tissue_depth`; with ``b`` the mandible (the ``"mandible"`` region, where
+        the jaw moves the skin more than half-way) turns rigidly with the jaw of ``b`` and the cranium
+        stays put, as in SynthFaceDB."""
+        d, n = self.data, len(self.data.vertex_uv)
+        neutral = self.head(ident, None)[:n]
+        faces = jnp.asarray(d.skin_faces)
+        bone = neutral - jnp.asarray(self.tissue_depth)[:, None] * _skull.vertex_normals(neutral, faces, jnp)
+        if b is not None and self.mechanisms.jaw:
+            n_e = len(self.expressions)
+            b = jnp.asarray(b, jnp.float32)
+            if b.shape != (n_e,):
+                raise ValueError(f"b must be None or ({n_e},) blendweights over ICTFaceModel.expressions, got {b.shape}")
+            twists = self.rig(ident)[2]
+            jaw_ids = np.array([self.expressions.index(s) for s in anat.JAW_SHAPES])
+            gain = jnp.exp(GAIN_SIGMA * jnp.asarray(ident["gain"], jnp.float32)) if self.mechanisms.gains else 1.0
+            r, t = _se3_exp(jnp.einsum("k,kj->j", (b * gain)[jaw_ids], twists))
+            bone = jnp.where(jnp.asarray(d.labels["mandible"])[:, None], bone @ r.T + t, bone)
+        return self._at_uv(bone, uv)
 
 
 ICT = ICTFaceModel()
