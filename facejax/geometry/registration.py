@@ -34,7 +34,7 @@ from facejax.geometry import rigid as _rigid
 from facejax.geometry import sparse as _sparse
 
 __all__ = ["Stage", "Schedule", "DEFAULT_SCHEDULE", "Energies", "StageReport", "Registration", "register",
-           "register_neutral", "register_subject"]
+           "register_neutral", "register_subject", "UNITS_TO_MM", "FACE_SPAN_MM"]
 
 
 @dataclass(frozen=True)
@@ -192,6 +192,32 @@ def _check_inputs(template, faces, landmarks, landmark_index, basis):
     return X, lm, idx
 
 
+UNITS_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
+FACE_SPAN_MM = (60.0, 400.0)     # bounding-box diagonal of a face's landmarks, any layout: a sanity range
+
+
+def _in_mm(units: str, what: str, points: np.ndarray) -> float:
+    """The factor from ``units`` to millimetres, after checking that ``points`` (landmarks, in those
+    units) span a face: every distance in :class:`Schedule` is in millimetres, so a face in other
+    units registers differently, with no other sign of it."""
+    if units not in UNITS_TO_MM:
+        raise ValueError(f"units must be one of {tuple(UNITS_TO_MM)}, got {units!r}")
+    k = UNITS_TO_MM[units]
+    span = float(np.linalg.norm(np.ptp(points, axis=0))) * k
+    lo, hi = FACE_SPAN_MM
+    if not lo <= span <= hi:
+        guess = next((u for u, f in UNITS_TO_MM.items() if lo <= span / k * f <= hi), None)
+        hint = f"; if they are in {guess}, pass units={guess!r}" if guess else ""
+        raise ValueError(f"the {what} span {span / k:.4g} {units} ({span:.4g} mm), outside the {lo:.0f}-{hi:.0f} mm "
+                         f"of a face's landmarks{hint}")
+    return k
+
+
+def _scaled(r: Registration, k: float) -> Registration:
+    """A registration computed in millimetres, in the caller's units (the stage reports stay in mm)."""
+    return r if k == 1.0 else Registration(r.verts / k, r.stages, [v / k for v in r.stage_verts])
+
+
 def _factor_plan(schedule: Schedule) -> list[tuple[bool, tuple[float, float]]]:
     """Per ICP step (all stages in order): (starts a new part, (w_laplacian, w_shape) of its factor)."""
     n = schedule.warm_factorizations
@@ -266,16 +292,24 @@ def _stage1(X0, lm, idx, basis):
 
 def register(template, faces, scan_verts, scan_faces, landmarks, landmark_index, basis=None, *,
              template_valid=None, scan_valid=None, schedule: Schedule = DEFAULT_SCHEDULE,
-             laplacian: sp.spmatrix | None = None, progress: bool = False) -> Registration:
+             laplacian: sp.spmatrix | None = None, units: str = "mm", progress: bool = False) -> Registration:
     """Register ``template`` (V, 3) with ``faces`` onto a scan (``scan_verts`` (Vs, 3), ``scan_faces``).
 
     landmarks: (L, 3) scan-frame 3-D landmarks, matched to template vertices ``landmark_index`` (L,);
     basis: (B, V, 3) expression deltas for stage 1 (None: rigid only); template_valid: (V,) bool,
     vertices that may take ICP constraints (the rest get shape preservation); scan_valid: (Vs,) bool
     (low confidence, holes); laplacian: (V, V), default the row-normalised cotangent Laplacian of
-    the template rest pose. All in millimetres.
+    the template rest pose. units: of the template, scan, landmarks and basis, ``"mm"`` (default),
+    ``"cm"`` or ``"m"``; the work is done in millimetres (the :class:`Schedule`'s distances), the
+    result comes back in ``units`` and the stage reports in mm. Landmarks that do not span a face in
+    those units (:data:`FACE_SPAN_MM`) are a ValueError that says which units they look like.
     """
     X0, lm, idx = _check_inputs(template, faces, landmarks, landmark_index, basis)
+    k = _in_mm(units, "scan landmarks", lm)
+    _in_mm(units, "template's landmark vertices", X0[idx])
+    if k != 1.0:
+        X0, lm, scan_verts = X0 * k, lm * k, np.asarray(scan_verts, np.float64) * k
+        basis = None if basis is None else np.asarray(basis) * k
     V = len(X0)
     tv = np.ones(V, bool) if template_valid is None else np.asarray(template_valid, bool)
     if tv.shape != (V,) or not tv.any():
@@ -303,18 +337,25 @@ def register(template, faces, scan_verts, scan_faces, landmarks, landmark_index,
                                                  unrestricted := _unrestricted_matches(X2, target, tv))))
     stage_verts.append(X2)
     X = _dense_stages(X2, faces, L, target, lm, idx, tv, schedule, stages, stage_verts, progress, unrestricted)
-    return Registration(X, stages, stage_verts)
+    return _scaled(Registration(X, stages, stage_verts), k)
 
 
 def register_neutral(template, faces, scan_verts, scan_faces, landmarks, landmark_index, *, contours=(),
                      template_valid=None, scan_valid=None, schedule: Schedule = DEFAULT_SCHEDULE,
-                     contour_spacing_mm: float = 2.0, progress: bool = False) -> Registration:
+                     contour_spacing_mm: float = 2.0, units: str = "mm", progress: bool = False) -> Registration:
     """Neutral registration: similarity alignment on landmarks (Umeyama), a Laplacian deformation with
     landmark and contour constraints (w = 100 each), then the dense ICP stages.
 
     contours: pairs ``(template_vertex_path (P,), scan_polyline (M, 3))``; both are resampled to one
-    point per ``contour_spacing_mm`` of scan polyline by normalised arc length (our choice)."""
+    point per ``contour_spacing_mm`` of scan polyline by normalised arc length (our choice). units: of
+    the scan, its landmarks and contours (``"mm"``, ``"cm"`` or ``"m"``, checked as in :func:`register`;
+    the template may be at any scale, the similarity fit takes it to the scan's); the result comes back
+    in those units, the stage reports in mm."""
     X0, lm, idx = _check_inputs(template, faces, landmarks, landmark_index, None)
+    k = _in_mm(units, "scan landmarks", lm)
+    if k != 1.0:
+        lm, scan_verts = lm * k, np.asarray(scan_verts, np.float64) * k
+        contours = [(path, np.asarray(poly, np.float64) * k) for path, poly in contours]
     V = len(X0)
     tv = np.ones(V, bool) if template_valid is None else np.asarray(template_valid, bool)
     target = _icp.make_target(scan_verts, scan_faces, scan_valid)
@@ -338,20 +379,21 @@ def register_neutral(template, faces, scan_verts, scan_faces, landmarks, landmar
                           **_distance_report(X2, target, tv, unrestricted := _unrestricted_matches(X2, target, tv)))]
     stage_verts = [X1, X2]
     X = _dense_stages(X2, faces, L, target, lm, idx, tv, schedule, stages, stage_verts, progress, unrestricted)
-    return Registration(X, stages, stage_verts)
+    return _scaled(Registration(X, stages, stage_verts), k)
 
 
 def register_subject(neutral, faces, scans, landmarks, landmark_index, basis=None, *, template_valid=None,
-                     schedule: Schedule = DEFAULT_SCHEDULE, progress: bool = True) -> list[Registration]:
+                     schedule: Schedule = DEFAULT_SCHEDULE, units: str = "mm", progress: bool = True
+                     ) -> list[Registration]:
     """Register every expression scan of a subject starting from its registered ``neutral`` (V, 3).
 
-    scans: a list of ``(verts, faces, valid or None)``; landmarks: a list of (L, 3) per scan. The
-    neutral's Laplacian is built once and shared."""
+    scans: a list of ``(verts, faces, valid or None)``; landmarks: a list of (L, 3) per scan; units as in
+    :func:`register`. The neutral's Laplacian is built once and shared."""
     if len(scans) != len(landmarks):
         raise ValueError(f"got {len(scans)} scans but {len(landmarks)} landmark sets")
-    L = _lap.row_normalized_laplacian(np.asarray(neutral, np.float64), faces)
+    L = _lap.row_normalized_laplacian(np.asarray(neutral, np.float64), faces)     # scale-free: any units
     out = []
     for (sv, sf_, valid), lm in tqdm(list(zip(scans, landmarks)), desc="expressions", disable=not progress):
         out.append(register(neutral, faces, sv, sf_, lm, landmark_index, basis, template_valid=template_valid,
-                            scan_valid=valid, schedule=schedule, laplacian=L))
+                            scan_valid=valid, schedule=schedule, laplacian=L, units=units))
     return out

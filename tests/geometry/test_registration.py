@@ -188,3 +188,21 @@ def test_planned_warm_solves_match_exact_solves(setup, registered):
     assert all(s.factorizations is None and s.cg_iterations is None for s in exact.stages)
     gap = np.linalg.norm(warm.verts - exact.verts, axis=1)
     assert gap.mean() < 0.02 and np.percentile(gap, 99) < 0.2, (gap.mean(), np.percentile(gap, 99))
+
+
+def test_units_are_checked_and_other_units_give_the_same_registration(setup, registered):
+    """The schedule works in millimetres: the same data in centimetres registers to the same result
+    (in centimetres) with units="cm", and without it is refused with the units it looks like."""
+    neutral, basis, sc, landmarks, gt = setup
+    cm = dict(template_valid=VALID, scan_valid=sc.confidence > 0.3)
+    with pytest.raises(ValueError, match="units='cm'"):
+        reg.register(neutral / 10, TOP.faces, sc.verts / 10, sc.faces, landmarks / 10, LM_IDX, basis / 10, **cm)
+    with pytest.raises(ValueError, match="units='m'"):
+        reg.register_neutral(neutral, TOP.faces, sc.verts / 1000, sc.faces, landmarks / 1000, LM_IDX)
+    with pytest.raises(ValueError, match="units must be one of"):
+        reg.register(neutral, TOP.faces, sc.verts, sc.faces, landmarks, LM_IDX, units="inch")
+    r = reg.register(neutral / 10, TOP.faces, sc.verts / 10, sc.faces, landmarks / 10, LM_IDX, basis / 10,
+                     units="cm", **cm)
+    # the same arithmetic up to rounding of the scaled inputs (float64 in, float32 inside stage 1)
+    np.testing.assert_allclose(r.verts * 10, registered.verts, atol=1e-3)
+    assert [s.mean_mm for s in r.stages] == pytest.approx([s.mean_mm for s in registered.stages], abs=1e-4)
