@@ -64,7 +64,10 @@ being dropped silently (dropping changes the result; pass ``mask`` to exclude th
 
 **Cost.** :func:`prepare` assembles and factorises a V x V sparse matrix once per target (and
 anchors, weight and mask). Each call then costs O(K F) to form the gradients and right-hand side
-plus one multi-column CHOLMOD solve. Host-side numpy / scipy / cholespy only; not traced by JAX.
+plus one multi-column CHOLMOD solve. :meth:`Transfer.retarget` prepares another rest shape of the same
+mesh (the ICT model's identities) without redoing the connectivity work (numbering, components, sparsity
+patterns): what is left is the per-triangle values and the factorisation. Host-side numpy / scipy /
+cholespy only; not traced by JAX.
 Measured on a 10,242-vertex, 20,480-triangle icosphere (trimesh ``icosphere(5)``), 53 poses, float64,
 two shared AMD EPYC cores: ``prepare`` 0.10 s, the call 0.56 s (two thirds of it forming the 53 x
 20,480 source gradients, 0.06 s the (10,242, 159) solve); medians of 5.
@@ -172,9 +175,81 @@ def stack_gradients(Q) -> StackedGradients:
     return StackedGradients(np.ascontiguousarray(q.transpose(1, 3, 0, 2).reshape(3 * f, 3 * k)), k)
 
 
+class _Layout(NamedTuple):
+    """What a prepared target depends on besides its rest positions: built from the faces, mask and
+    anchors alone, so that :meth:`Transfer.retarget` reuses it and only refills values."""
+    face_ids: np.ndarray        # (Fm,) the masked faces
+    local_faces: np.ndarray     # (Fm, 3) them in solve numbering
+    solved: np.ndarray          # (n,) the vertices in the solve, sorted
+    labels: np.ndarray          # (n,) connected component of each solved vertex
+    n_comp: int
+    pins: np.ndarray            # (P,) solve indices held by the anchor term
+    given: np.ndarray | None    # the anchors given, sorted and unique (None: chosen automatically)
+    indptr: np.ndarray          # DᵀD's CSR pattern (n, n), sorted, every diagonal entry present ...
+    indices: np.ndarray
+    gram_slot: np.ndarray       # ... (9 Fm,) the data index each triangle's Gram entry (f, a, b) adds to
+    diagonal: np.ndarray        # (n,) the data index of each diagonal entry
+    g_indptr: np.ndarray        # Dᵀ's CSR pattern (n, 3 Fm) ...
+    g_indices: np.ndarray
+    g_order: np.ndarray         # ... and which entry of g (Fm, 3, 3).ravel() each data slot holds
+
+
+def _layout(nv: int, fa: np.ndarray, face_ids: np.ndarray, anchors) -> _Layout:
+    """The :class:`_Layout` of the masked faces ``fa`` (their ids ``face_ids``) and ``anchors`` (validated)."""
+    solved = np.unique(fa)
+    local = np.full(nv, -1, np.int64)
+    local[solved] = np.arange(len(solved))
+    fl = local[fa]                                                     # faces in solve numbering
+    n = len(solved)
+
+    adj = sp.csr_matrix((np.ones(fl.size), (fl.ravel(), np.roll(fl, 1, axis=1).ravel())), shape=(n, n))
+    n_comp, labels = csgraph.connected_components(adj, directed=False)
+
+    if anchors is None:
+        # one representative per component (its lowest vertex) removes the null space; __call__
+        # then translates each component so that its least-moving vertex follows the source
+        pins = np.array([np.flatnonzero(labels == c)[0] for c in range(n_comp)], np.int64)
+        given = None
+    else:
+        a = np.asarray(anchors)
+        if a.ndim == 0:
+            a = a[None]
+        if a.ndim != 1 or a.size == 0 or not (np.issubdtype(a.dtype, np.integer)):
+            raise ValueError(f"anchors must be a non-empty 1-D integer array of vertex indices (or None), "
+                             f"got shape {a.shape} and dtype {a.dtype}")
+        if a.min() < 0 or a.max() >= nv:
+            raise ValueError(f"anchors must be vertex indices in [0, {nv}), got min {a.min()} max {a.max()}")
+        given = np.unique(a).astype(np.int64)
+        pins = local[given]
+        pins = pins[pins >= 0]           # anchors outside the solve already get rest + displacement
+        missing = np.setdiff1d(np.arange(n_comp), labels[pins])
+        if len(missing):
+            sizes = np.bincount(labels, minlength=n_comp)
+            c = missing[0]
+            raise ValueError(f"{len(missing)} of the {n_comp} connected components of the mesh have no anchor "
+                             f"(e.g. the component of {sizes[c]} vertices holding vertex "
+                             f"{solved[np.flatnonzero(labels == c)[0]]}): each component's translation is free; "
+                             f"add an anchor in each, or pass anchors=None to pin each at its least-moving vertex")
+
+    # DᵀD sums a 3 x 3 Gram block per triangle into rows and columns fl[f]: its pattern (sorted CSR)
+    # and the slot each block entry lands in, so a new rest shape only bin-counts values
+    key = (np.repeat(fl, 3, axis=1) * n + np.tile(fl, (1, 3))).ravel()
+    pattern, gram_slot = np.unique(key, return_inverse=True)
+    indptr = np.searchsorted(pattern, np.arange(n + 1) * n)
+    diagonal = np.searchsorted(pattern, np.arange(n) * (n + 1))
+    # Dᵀ (n, 3F): entry (v, 3f + s) = g[f, c, s] where corner c of f is v; rows in order, columns rising
+    rows = np.repeat(fl[:, :, None], 3, 2).ravel()
+    g_order = np.argsort(rows, kind="stable")
+    cols = np.broadcast_to(3 * np.arange(len(fl))[:, None, None] + np.arange(3), fl.shape + (3,)).ravel()
+    g_indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=n))])
+    return _Layout(face_ids, fl, solved, labels, n_comp, pins, given, indptr, pattern % n, gram_slot, diagonal,
+                   g_indptr, cols[g_order], g_order)
+
+
 class Transfer:
     """A target mesh prepared for deformation transfer: the factorised normal matrix and what the
-    solve needs. Build it with :func:`prepare`; call it as ``T(source_rest, source_deformed)``.
+    solve needs. Build it with :func:`prepare`; call it as ``T(source_rest, source_deformed)``;
+    :meth:`retarget` prepares another rest shape of the same mesh.
 
     Attributes: ``target_rest`` (V, 3) float64; ``faces`` (F, 3) int32 (all of them); ``mask`` (F,)
     bool (the triangles in the energy); ``solved`` (n,) the vertices in the solve (referenced by a
@@ -201,71 +276,49 @@ class Transfer:
                 or not (np.isfinite(anchor_weight) and anchor_weight > 0)):
             raise ValueError(f"anchor_weight must be a finite number > 0, got {anchor_weight!r}")
         face_ids = np.flatnonzero(m)
-        fa = f[face_ids]
-        _check_flat(tr, fa, face_ids, "target_rest")
+        _check_flat(tr, f[face_ids], face_ids, "target_rest")
+        self.faces, self.mask, self._anchor_weight = f, m, float(anchor_weight)
+        self._set_rest(tr, _layout(nv, f[face_ids], face_ids, anchors))
 
-        solved = np.unique(fa)
-        local = np.full(nv, -1, np.int64)
-        local[solved] = np.arange(len(solved))
-        fl = local[fa]                                                     # faces in solve numbering
-        n = len(solved)
+    def retarget(self, target_rest) -> "Transfer":
+        """This preparation for another rest shape of the same mesh (same faces, mask, anchors and
+        ``anchor_weight``): equal to ``prepare(target_rest, self.faces, anchors=self.anchors, mask=self.mask,
+        ...)`` up to rounding, but the work that depends only on the connectivity (solve numbering,
+        components, sparsity patterns) is reused from this one: only values are computed and factorised."""
+        tr = _verts(target_rest, "target_rest", len(self.target_rest))
+        lay = self._layout
+        _check_flat(tr, self.faces[lay.face_ids], lay.face_ids, "target_rest")
+        new = object.__new__(Transfer)
+        new.faces, new.mask, new._anchor_weight = self.faces, self.mask, self._anchor_weight
+        new._set_rest(tr, lay)
+        return new
 
+    def _set_rest(self, tr: np.ndarray, lay: _Layout) -> None:
+        fa = tr[self.faces[lay.face_ids]]                                  # (F, 3 corners, 3)
+        n = len(lay.solved)
         # per-triangle hat-function gradients g (F, 3 corners, 3) in the target rest frame
-        v1 = tr[fa[:, 0]]
-        W = np.stack([tr[fa[:, 1]] - v1, tr[fa[:, 2]] - v1], axis=-1)     # (F, 3, 2)
+        W = np.stack([fa[:, 1] - fa[:, 0], fa[:, 2] - fa[:, 0]], axis=-1)  # (F, 3, 2)
         Wp = np.linalg.solve(np.swapaxes(W, -1, -2) @ W, np.swapaxes(W, -1, -2))  # (F, 2, 3) = W⁺
         g = np.stack([-Wp[:, 0] - Wp[:, 1], Wp[:, 0], Wp[:, 1]], axis=1)  # (F, 3, 3)
 
         gram = np.einsum("fas,fbs->fab", g, g)
-        rows, cols = np.repeat(fl, 3, axis=1), np.tile(fl, (1, 3))
-        DtD = sp.csr_matrix((gram.ravel(), (rows.ravel(), cols.ravel())), shape=(n, n))
-        DtD.sum_duplicates()
-        w = float(anchor_weight) * float(DtD.diagonal().mean())
+        data = np.bincount(lay.gram_slot, gram.ravel(), minlength=len(lay.indices))    # DᵀD
+        w = self._anchor_weight * float(data[lay.diagonal].mean())
+        data[lay.diagonal[lay.pins]] += w                                  # + w SᵀS
+        # (index copies: factorize may sort a matrix's indices in place; the layout's are shared)
+        A = sp.csr_matrix((data, lay.indices.copy(), lay.indptr.copy()), shape=(n, n))
 
-        adj = sp.csr_matrix((np.ones(fl.size), (fl.ravel(), np.roll(fl, 1, axis=1).ravel())), shape=(n, n))
-        n_comp, labels = csgraph.connected_components(adj, directed=False)
-
-        if anchors is None:
-            # one representative per component (its lowest vertex) removes the null space; __call__
-            # then translates each component so that its least-moving vertex follows the source
-            pins = np.array([np.flatnonzero(labels == c)[0] for c in range(n_comp)], np.int64)
-            given = None
-        else:
-            a = np.asarray(anchors)
-            if a.ndim == 0:
-                a = a[None]
-            if a.ndim != 1 or a.size == 0 or not (np.issubdtype(a.dtype, np.integer)):
-                raise ValueError(f"anchors must be a non-empty 1-D integer array of vertex indices (or None), "
-                                 f"got shape {a.shape} and dtype {a.dtype}")
-            if a.min() < 0 or a.max() >= nv:
-                raise ValueError(f"anchors must be vertex indices in [0, {nv}), got min {a.min()} max {a.max()}")
-            given = np.unique(a).astype(np.int64)
-            pins = local[given]
-            pins = pins[pins >= 0]           # anchors outside the solve already get rest + displacement
-            missing = np.setdiff1d(np.arange(n_comp), labels[pins])
-            if len(missing):
-                sizes = np.bincount(labels, minlength=n_comp)
-                c = missing[0]
-                raise ValueError(f"{len(missing)} of the {n_comp} connected components of the mesh have no anchor "
-                                 f"(e.g. the component of {sizes[c]} vertices holding vertex "
-                                 f"{solved[np.flatnonzero(labels == c)[0]]}): each component's translation is free; "
-                                 f"add an anchor in each, or pass anchors=None to pin each at its least-moving vertex")
-        S = sp.csr_matrix((np.full(len(pins), w), (pins, pins)), shape=(n, n))
-        A = (DtD + S).tocsr()
-
-        self.target_rest, self.faces, self.mask = tr, f, m
-        self.solved, self.anchors, self.weight, self.matrix = solved, given, w, A
-        comp = np.full(nv, -1, np.int64)
-        comp[solved] = labels
+        self.target_rest, self._layout = tr, lay
+        self.solved, self.anchors, self.weight, self.matrix = lay.solved, lay.given, w, A
+        comp = np.full(len(tr), -1, np.int64)
+        comp[lay.solved] = lay.labels
         self.components = comp
         self.factor = _sparse.factorize(A, method="cholmod")
-        self._face_ids, self._local_faces, self._g = face_ids, fl, g
-        self._pins, self._n_comp, self._labels = pins, n_comp, labels
-        # Dᵀ as a sparse (n, 3F) matrix over the stacked gradient rows (f, s): entry (v, 3f + s) = g[f, c, s]
-        # where corner c of f is v, so Dᵀ q_d for every pose and coordinate is one sparse-dense product
-        cols = 3 * np.arange(len(fl))[:, None, None] + np.arange(3)[None, None, :]        # (F, 1, 3)
-        self._G = sp.csr_matrix((g.ravel(), (np.repeat(fl[:, :, None], 3, 2).ravel(),
-                                             np.broadcast_to(cols, g.shape).ravel())), shape=(n, 3 * len(fl)))
+        self._face_ids, self._local_faces, self._g = lay.face_ids, lay.local_faces, g
+        self._pins, self._n_comp, self._labels = lay.pins, lay.n_comp, lay.labels
+        # Dᵀ as a sparse (n, 3F) matrix over the stacked gradient rows (f, s), so Dᵀ q_d for every pose
+        # and coordinate is one sparse-dense product
+        self._G = sp.csr_matrix((g.ravel()[lay.g_order], lay.g_indices, lay.g_indptr), shape=(n, 3 * len(g)))
 
     def __repr__(self):
         return (f"Transfer(verts={len(self.target_rest)}, triangles={int(self.mask.sum())}/{len(self.faces)}, "

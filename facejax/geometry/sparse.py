@@ -380,8 +380,9 @@ def _probe(factor: Factor) -> None:
 def _host_solve(factor: Factor, b: np.ndarray) -> np.ndarray:
     """CHOLMOD solve of ``b`` (*batch, n, k); batch dims come from vmap ("expand_dims")."""
     n, lead, k = factor.n, b.shape[:-2], b.shape[-1]
-    # a fresh writable C-order float64 copy: cholespy rejects read-only (JAX-owned) buffers
-    rhs = np.array(np.moveaxis(b, -2, 0).reshape(n, -1), dtype=np.float64, order="C", copy=True)
+    # writable C-order float64 (cholespy rejects read-only, JAX-owned, buffers; it only reads b): copied
+    # only when b is not already so, which saves a host caller's large right-hand sides a copy
+    rhs = np.require(np.moveaxis(b, -2, 0).reshape(n, -1), np.float64, ["C_CONTIGUOUS", "WRITEABLE"])
     x = np.zeros_like(rhs)
     if rhs.size:
         with factor._lock:

@@ -177,6 +177,29 @@ def test_linear_in_gradients_and_anchor_targets():
                                rtol=0, atol=1e-12)
 
 
+@pytest.mark.parametrize("anchors", [None, [0, 100, 400]])
+def test_retarget_equals_a_fresh_preparation(anchors):
+    # one mesh prepared on many rest shapes (the ICT model's identities): the connectivity work is
+    # reused, the values are not, so the result is a fresh prepare's up to summation order
+    v, f = _sphere()
+    mask = v[f].mean(1)[:, 2] > -0.5
+    tgt, d = _target(v), _bend(v)
+    base = dt.prepare(v, f, anchors=anchors, anchor_weight=50.0, mask=mask)
+    T, R = dt.prepare(tgt, f, anchors=anchors, anchor_weight=50.0, mask=mask), base.retarget(tgt)
+    assert abs(R.matrix - T.matrix).max() <= 1e-14 * abs(T.matrix).max() and R.weight == pytest.approx(T.weight)
+    np.testing.assert_array_equal(R.solved, T.solved)
+    np.testing.assert_array_equal(R.components, T.components)
+    np.testing.assert_allclose(R(v, d), T(v, d), rtol=0, atol=_tol(T, d))
+    np.testing.assert_allclose(base(v, d), dt.prepare(v, f, anchors=anchors, anchor_weight=50.0, mask=mask)(v, d),
+                               rtol=0, atol=0)                       # the base is unchanged
+    with pytest.raises(ValueError, match="target_rest must have 642 points"):
+        base.retarget(tgt[:-1])
+    flat = tgt.copy()
+    flat[f[0][0]] = flat[f[0][1]]
+    with pytest.raises(ValueError, match=r"target_rest has \d+ zero-area triangle"):
+        base.retarget(flat)
+
+
 # ------------------------------------------------------------------------------------ anchors
 
 

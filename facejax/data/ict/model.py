@@ -176,14 +176,21 @@ def _se3_exp(xi):
     return eye + a * wh + b * wh @ wh, (eye + b * wh + c * wh @ wh) @ v
 
 
-def _composition(b, turn, offsets, turned):
+def _composition(b, turn, offsets):
     """The symmetric second-order term of composing the shapes as local rotations instead of adding
     them: ``1/2 sum_{k != l} b_k b_l (R_k - I) D_l`` per skin vertex (mechanism (e)), written with sums
     over single shapes (``A_b d_b - sum_k b_k^2 (R_k - I) D_k``, ``A_b = sum_k b_k (R_k - I)``)."""
     a_b = jnp.einsum("e,esij->sij", b, turn)
     d_b = jnp.einsum("e,esc->sc", b, offsets)
+    turned = _dot3(turn, offsets[:, :, None, :])        # (R_k - I) D_k: free of b, made once under vmap
     self_terms = jnp.einsum("e,esi->si", b * b, turned)
-    return 0.5 * (jnp.einsum("sij,sj->si", a_b, d_b) - self_terms)
+    return 0.5 * (_dot3(a_b, d_b[:, None, :]) - self_terms)
+
+
+def _dot3(u, v):
+    """``sum(u * v, -1)`` over a last axis of 3, written out: as an einsum (a dot batched over every
+    vertex) XLA's CPU backend runs one tiny 3 x 3 product per vertex, several times slower."""
+    return u[..., 0] * v[..., 0] + u[..., 1] * v[..., 1] + u[..., 2] * v[..., 2]
 
 
 def _saturation(norm, reach):
@@ -253,28 +260,39 @@ class ICTFaceModel:
         interface's optional hook, called ahead by :func:`facejax.synth.training_data.surfaces_of_all`."""
         self._host_rig(np.asarray(ident["shape"], np.float32).tobytes())
 
+    @functools.cached_property
     def _turns(self):
-        # the shapes' local rotations (53, S, 3, 3), 27 MB: fetched at run time rather than closed over,
-        # which would embed them as a constant in every compiled function
-        turn = self.data.anatomy.turn
-        return jax.pure_callback(lambda: turn, jax.ShapeDtypeStruct(turn.shape, jnp.float32),
-                                 vmap_method="sequential")
+        # the shapes' local rotations (53, S, 3, 3), 27 MB, put on the device once and closed over: JAX
+        # passes a closed-over array above jax_embedded_constants_max_bytes to the compiled function as an
+        # argument (it is not embedded as a constant), where a callback copied it into a fresh buffer on
+        # every call (page faults and a 27 MB copy, about a third of a 24-expression surface evaluation).
+        # Made eagerly even when first asked for inside a trace, so that no tracer is cached
+        with jax.ensure_compile_time_eval():
+            return jnp.asarray(self.data.anatomy.turn)
 
     def rig(self, ident) -> _rig.Rig:
         """The identity's :class:`facejax.data.ict.rig.Rig` (host work, cached per identity), usable under
         ``jit`` and ``vmap`` (a ``jax.pure_callback``)."""
+        return self._rig_of(ident, len(self.data.kit.neutral))
+
+    def _rig_of(self, ident, n: int) -> _rig.Rig:
+        """:meth:`rig` with its per-vertex fields cut to the first ``n`` vertices (on the host, so that
+        only those are copied in)."""
         kit = self.data.kit
         n_v, n_e = len(kit.neutral), len(kit.expression_names)
-        shapes = (jax.ShapeDtypeStruct((n_v, 3), jnp.float32), jax.ShapeDtypeStruct((n_e, n_v, 3), jnp.float32),
-                  jax.ShapeDtypeStruct((len(anat.JAW_SHAPES), 6), jnp.float32),
-                  jax.ShapeDtypeStruct((2, 3), jnp.float32),
-                  jax.ShapeDtypeStruct((n_e, self.data.anatomy.turn.shape[1], 3), jnp.float32))
+        shapes = _rig.Rig(jax.ShapeDtypeStruct((n, 3), jnp.float32), jax.ShapeDtypeStruct((n_e, n, 3), jnp.float32),
+                          jax.ShapeDtypeStruct((len(anat.JAW_SHAPES), 6), jnp.float32),
+                          jax.ShapeDtypeStruct((2, 3), jnp.float32), jax.ShapeDtypeStruct((n_e, n), jnp.float32))
         w = jnp.asarray(ident["shape"], jnp.float32)
         if w.shape[-1:] != (len(kit.identity),):
             raise ValueError(f"ident['shape'] must have {len(kit.identity)} identity weights, got {w.shape}")
-        out = jax.pure_callback(lambda x: self._host_rig(np.asarray(x, np.float32).tobytes()), shapes, w,
-                                vmap_method="sequential")
-        return _rig.Rig(*out)
+
+        def host(x):
+            r = _rig.Rig(*self._host_rig(np.asarray(x, np.float32).tobytes()))
+            if n < n_v:
+                r = r._replace(neutral=r.neutral[:n], offsets=r.offsets[:, :n], lengths=r.lengths[:, :n])
+            return tuple(r)
+        return _rig.Rig(*jax.pure_callback(host, tuple(shapes), w, vmap_method="sequential"))
 
     # ---------------------------------------------------------------------------- the interface
     def sample_identity(self, key) -> dict:
@@ -307,9 +325,15 @@ class ICTFaceModel:
 
     def head(self, ident, b=None) -> jnp.ndarray:
         """Every vertex of the head (26719, 3) mm for blendweights ``b`` (53,) (None: neutral)."""
+        return self._head(ident, b, len(self.data.kit.neutral))
+
+    def _head(self, ident, b, n: int) -> jnp.ndarray:
+        """The first ``n`` vertices of :meth:`head`. Each vertex moves by its own rig entries and the
+        shared jaw twists and eye centres only (the lip pairs lie in the skin), so the skin alone (the
+        first 14,062, all that surface queries read) is computed on a rig cut to it, at half the work."""
         d, mech = self.data, self.mechanisms
         an = d.anatomy
-        neutral, offsets, twists, centres, turned = self.rig(ident)
+        neutral, offsets, twists, centres, lengths = self._rig_of(ident, n)
         n_e = len(self.expressions)
         b = jnp.zeros(n_e, jnp.float32) if b is None else jnp.asarray(b, jnp.float32)
         if b.shape != (n_e,):
@@ -321,17 +345,20 @@ class ICTFaceModel:
         b_rest = bg.at[jaw_ids].set(0.0) if mech.jaw else bg
         d = jnp.einsum("e,evc->vc", b_rest, offsets)
         if mech.correctives:
-            reach = jnp.max(jnp.linalg.norm(offsets, axis=-1) * (gain * (b_rest != 0))[:, None], axis=0)
+            # the largest single-shape displacement, as a running maximum over the shapes (XLA's
+            # max-reduction over the shape axis runs about 10x slower on the CPU)
+            active = gain * (b_rest != 0)
+            reach = functools.reduce(jnp.maximum, [lengths[e] * active[e] for e in range(n_e)])
             d = d * _saturation(jnp.linalg.norm(d, axis=-1), reach)[:, None]
         if mech.compose:
             n_skin = an.turn.shape[1]
-            d = d.at[:n_skin].add(_composition(b_rest, self._turns(), offsets[:, :n_skin], turned))
+            d = d.at[:n_skin].add(_composition(b_rest, self._turns, offsets[:, :n_skin]))
         x = neutral + d
         if mech.eyes:
             x = self._eyes(x, neutral, centres, bg)
         if mech.jaw:
             r, t = _se3_exp(jnp.einsum("k,kj->j", b_jaw, twists))
-            w = jnp.asarray(an.jaw_weight, jnp.float32)[:, None]
+            w = jnp.asarray(an.jaw_weight[:n], jnp.float32)[:, None]
             x = x + w * (x @ r.T + t - x) + jnp.einsum("k,kvc->vc", b_jaw, offsets[jaw_ids])
         if mech.lips:
             x = _lip_contact(x, neutral, an)
@@ -341,15 +368,17 @@ class ICTFaceModel:
         an = self.data.anatomy
         yaw_pitch = jnp.einsum("e,kec->kc", b, jnp.asarray(an.gaze, jnp.float32))       # (2 eyes, 2)
         radius = jnp.asarray(an.eye_radius, jnp.float32)
+        n = len(neutral)                      # the head's first n vertices (see _head)
         for k in range(2):
             c = centres[k]
-            r = _gaze_rotation(yaw_pitch[k, 0], yaw_pitch[k, 1])
-            x = jnp.where(jnp.asarray(an.eyeball[k])[:, None], (x - c) @ r.T + c, x)
+            if an.eyeball[k, :n].any():
+                r = _gaze_rotation(yaw_pitch[k, 0], yaw_pitch[k, 1])
+                x = jnp.where(jnp.asarray(an.eyeball[k, :n])[:, None], (x - c) @ r.T + c, x)
             # the skin in front of the eyeball keeps at least min(its rest distance, radius + 0.3 mm)
             # from the centre: it slides over the eyeball instead of cutting through it
             rest = jnp.linalg.norm(neutral - c, axis=1)
             keep = jnp.minimum(rest, radius[k] + 0.3)
-            front = jnp.asarray(an.lid[k]) & ((neutral - c)[:, 2] > 0.0)
+            front = jnp.asarray(an.lid[k, :n]) & ((neutral - c)[:, 2] > 0.0)
             d = x - c
             dist = jnp.linalg.norm(d, axis=1)
             scale = jnp.where(front, jnp.maximum(1.0, keep / jnp.maximum(dist, 1e-6)), 1.0)
@@ -416,7 +445,7 @@ class ICTFaceModel:
         return jnp.einsum("kc,kcd->kd", bary, corners)
 
     def surface(self, ident, uv, b=None):
-        return self._at_uv(self.head(ident, b)[: len(self.data.vertex_uv)], uv)
+        return self._at_uv(self._head(ident, b, len(self.data.vertex_uv)), uv)
 
     def landmark_uv(self, layout: str = "ibug68") -> np.ndarray:
         if layout not in self.landmark_layouts:

@@ -35,13 +35,13 @@ CARRIED_PARTS = ("gums_tongue", "lacrimal_left", "lacrimal_right", "eye_blend_le
 
 class Rig(NamedTuple):
     """neutral (V, 3) float32 mm; offsets (E, V, 3) float32; jaw_twists (4, 6) float32 about this
-    identity's condyles; eye_centre (2, 3) float32; turned (E, S, 3) float32: each shape's skin offsets
-    turned by its own local rotation minus them, ``(R_k - I) D_k`` (the composition's self terms)."""
+    identity's condyles; eye_centre (2, 3) float32; lengths (E, V) float32: ``|offsets|``, each shape's
+    reach at each vertex (the correctives')."""
     neutral: np.ndarray
     offsets: np.ndarray
     jaw_twists: np.ndarray
     eye_centre: np.ndarray
-    turned: np.ndarray
+    lengths: np.ndarray
 
 
 def _hat(w: np.ndarray) -> np.ndarray:
@@ -66,6 +66,7 @@ class _Static(NamedTuple):
     carried: np.ndarray         # vertex ids of parts carried by the skin
     carrier: np.ndarray         # nearest skin vertex of each carried vertex
     gradients: dt.StackedGradients  # the generic shapes' deformation gradients on the skin, laid out
+    transfer: dt.Transfer       # the generic skin prepared for deformation transfer (each identity retargets it)
 
 
 def static(kit: FaceKit) -> _Static:
@@ -79,26 +80,35 @@ def static(kit: FaceKit) -> _Static:
     corner = part_faces(kit, "skin")[loc.face_ids, np.argmax(loc.bary, 1)]
     faces = part_faces(kit, "skin")
     q = dt.deformation_gradients(kit.neutral[skin], kit.neutral[skin] + kit.expression[:, skin], faces)
-    return _Static(skin, faces, anchors, carried, corner.astype(np.int32), dt.stack_gradients(q))
+    transfer = dt.prepare(kit.neutral[skin], faces, anchors=anchors)
+    if len(transfer.solved) != len(skin):
+        raise ValueError("every ICT skin vertex must lie in a skin triangle (build() writes the solve over the "
+                         "whole skin range)")
+    return _Static(skin, faces, anchors, carried, corner.astype(np.int32), dt.stack_gradients(q), transfer)
 
 
 def build(kit: FaceKit, an: anat.Anatomy, st: _Static, shape_weights: np.ndarray, *, transfer: bool = True,
           jaw: bool = True) -> Rig:
     """The rig of the identity ``neutral + sum_i shape_weights[i] identity[i]``."""
     w = np.asarray(shape_weights, np.float32)
-    neutral = kit.neutral + np.tensordot(w, kit.identity, 1)
-    offsets = kit.expression.copy()
+    # a vector-matrix product: np.tensordot makes it a (1, 100) matrix product, several times slower
+    neutral = kit.neutral + (w @ kit.identity.reshape(len(w), -1)).reshape(-1, 3)
     if transfer:
-        # the skin is the vertex range [0, 14062): its global ids are its local ones
-        # (the generic shapes' gradients are computed once per model: only the target side is per identity)
-        solve = dt.prepare(neutral[st.skin], st.skin_faces, anchors=st.anchors)
-        held = np.broadcast_to(neutral[st.anchors], (len(offsets), len(st.anchors), 3))   # no shape moves them
-        moved = np.zeros((len(offsets), len(st.skin), 3))
-        moved[:, solve.solved] = solve.from_gradients(st.gradients, held)
-        change = moved - neutral[st.skin] - offsets[:, st.skin]           # (E, S, 3) what transfer changed
-        change[:, np.setdiff1d(np.arange(len(st.skin)), solve.solved)] = 0.0
-        offsets[:, st.skin] += change
-        offsets[:, st.carried] += change[:, st.carrier]
+        # the skin is the vertex range [0, 14062), all of it in the solve (static() checks): slices, not
+        # gathers. The generic shapes' gradients and the skin's solve layout are made once per model (st):
+        # per identity only the matrix values are recomputed and factorised
+        n_skin = len(st.skin)
+        solve = st.transfer.retarget(neutral[:n_skin])
+        held = np.broadcast_to(neutral[st.anchors], (len(kit.expression), len(st.anchors), 3))   # no shape moves them
+        # (S, E, 3), the solve's own memory order: the subtraction runs contiguous, one transposed write
+        moved = solve.from_gradients(st.gradients, held).transpose(1, 0, 2)
+        offsets = np.empty_like(kit.expression)
+        offsets[:, n_skin:] = kit.expression[:, n_skin:]
+        offsets[:, :n_skin] = (moved - neutral[:n_skin, None]).transpose(1, 0, 2)
+        # the parts carried by the skin take their carrier's change
+        offsets[:, st.carried] += offsets[:, st.carrier] - kit.expression[:, st.carrier]
+    else:
+        offsets = kit.expression.copy()
     twists = an.jaw_twists.copy()
     if jaw:
         # the condyles move with the identity's lower teeth (their mean identity offset)
@@ -112,8 +122,8 @@ def build(kit: FaceKit, an: anat.Anatomy, st: _Static, shape_weights: np.ndarray
             offsets[e] -= an.jaw_weight[:, None] * u
         offsets[:, an.on_jaw | an.on_skull] = 0.0
     centre = an.eye_centre + np.stack([(neutral - kit.neutral)[m].mean(0) for m in an.eyeball])
-    n_skin = an.turn.shape[1]
-    turned = np.einsum("esij,esj->esi", an.turn, offsets[:, :n_skin], optimize=True)
+    # (np.linalg.norm's sum over the length-3 axis is about 8x slower than the three terms)
+    lengths = np.sqrt(offsets[..., 0] ** 2 + offsets[..., 1] ** 2 + offsets[..., 2] ** 2)
     return Rig(neutral.astype(np.float32), offsets.astype(np.float32, copy=False), twists.astype(np.float32),
-               centre.astype(np.float32), turned.astype(np.float32))
+               centre.astype(np.float32), lengths)
 
