@@ -489,7 +489,7 @@ class ICTFaceModel:
         the jaw moves the skin more than half-way) turns rigidly with the jaw of ``b`` and the cranium
         stays put, as in SynthFaceDB."""
         d, n = self.data, len(self.data.vertex_uv)
-        neutral = self.head(ident, None)[:n]
+        neutral = self._head(ident, None, n)
         faces = jnp.asarray(d.skin_faces)
         bone = neutral - jnp.asarray(self.tissue_depth)[:, None] * _skull.vertex_normals(neutral, faces, jnp)
         if b is not None and self.mechanisms.jaw:
