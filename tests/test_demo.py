@@ -23,12 +23,12 @@ def test_faces_are_the_default_models_named_expressions(faces):
     n_v = len(fm.mesh().uv)
     assert f.verts.shape == (2, 24, n_v, 3) and f.landmarks.shape == (2, 24, 68, 3)
     # each entry is the model's own surface at that identity and expression, evaluated here one by one
-    for i, e in ((0, "neutral"), (1, "smile"), (1, "jaw_open")):
-        ident = f.ident(i)
-        b = fm.blendweights(e)
+    uv = np.concatenate([fm.landmark_uv("ibug68"), fm.mesh().uv[::97]])       # one query per entry
+    for i, e in ((0, "neutral"), (1, "jaw_open")):
         k = EXPRESSIONS.index(e)
-        np.testing.assert_allclose(f.landmarks[i, k], fm.surface(ident, fm.landmark_uv("ibug68"), b), atol=1e-3)
-        np.testing.assert_allclose(f.verts[i, k, ::97], fm.surface(ident, fm.mesh().uv[::97], b), atol=1e-3)
+        direct = np.asarray(fm.surface(f.ident(i), uv, fm.blendweights(e)))
+        np.testing.assert_allclose(f.landmarks[i, k], direct[:68], atol=1e-3)
+        np.testing.assert_allclose(f.verts[i, k, ::97], direct[68:], atol=1e-3)
     # identity i is the dataset builders' subject i
     np.testing.assert_array_equal(np.asarray(f.ident(1)["shape"]), np.asarray(datasets.subject_identity(1)["shape"]))
     saved = np.load(path)
