@@ -78,6 +78,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+import scipy.sparse as sp
+from scipy.sparse import csgraph
 from scipy.spatial import cKDTree
 
 from facejax.data.ict import albedo as _albedo
@@ -223,6 +225,14 @@ def _coat(diffuse: dict, alpha: float, ior: float = _EYE_IOR) -> dict:
 def _smoothstep(a, b, x):
     t = np.clip((np.asarray(x, np.float64) - a) / (b - a), 0.0, 1.0)
     return t * t * (3.0 - 2.0 * t)
+
+
+def _components(faces: np.ndarray, n: int) -> np.ndarray:
+    """Connected-component label (n,) of each of ``n`` vertices under triangles ``faces``, labels
+    numbered in order of each component's smallest vertex."""
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]]])
+    graph = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    return csgraph.connected_components(graph, directed=False)[1]
 
 
 def _directed_boundary(f: np.ndarray) -> np.ndarray:
@@ -497,19 +507,7 @@ def _lash_cards(m: ICTFaceModel) -> list[tuple[str, np.ndarray]]:
         lo, hi = facekit.PARTS[f"eyelashes_{side}"]
         centre = _eye_frame(x, side).centre
         fc = f[(f >= lo).all(1) & (f < hi).all(1)]
-        # cards: connected components of the part's faces
-        parent = np.arange(hi - lo)
-
-        def find(i):
-            while parent[i] != i:
-                parent[i] = parent[parent[i]]
-                i = parent[i]
-            return i
-        for a, c in np.concatenate([fc[:, [0, 1]], fc[:, [1, 2]]]) - lo:
-            ra, rc = find(a), find(c)
-            if ra != rc:
-                parent[ra] = rc
-        roots = np.array([find(i) for i in range(hi - lo)])
+        roots = _components(fc - lo, hi - lo)               # cards: connected components of the faces
         for r in np.unique(roots):
             ids = lo + np.flatnonzero(roots == r)
             vv = uv[ids, 1]
@@ -597,19 +595,7 @@ def _mouth_layout(m: ICTFaceModel) -> dict:
         lo, hi = facekit.PARTS[name]
         f = ft[((ft >= lo) & (ft < hi)).all(1)] - lo
         p = x[lo:hi]
-        # each tooth is a connected component
-        parent = np.arange(hi - lo)
-
-        def find(i):
-            while parent[i] != i:
-                parent[i] = parent[parent[i]]
-                i = parent[i]
-            return i
-        for a, c in np.concatenate([f[:, [0, 1]], f[:, [1, 2]]]):
-            ra, rc = find(a), find(c)
-            if ra != rc:
-                parent[ra] = rc
-        comp = np.array([find(i) for i in range(hi - lo)])
+        comp = _components(f, hi - lo)                      # each tooth is a connected component
         edge = np.ones(hi - lo)
         for c in np.unique(comp):
             sel = comp == c
