@@ -15,7 +15,8 @@ Figures (each a row of ``results.md``, both models):
 * **identity specificity**: for every expression, the relative RMS difference of two identities'
   displacement fields over the face region (``|d1 - d2| / |d1|``, averaged over pairs);
 * **speed**: ``--speed-identities`` identities x 24 expressions at about 5k vertices (extrapolated to 224
-  identities), and one full ICT head once compiled.
+  identities), and one full ICT head once compiled. Like compilation, starting the ICT model's rig worker
+  processes (:meth:`facejax.data.ict.model.ICTFaceModel.start_rig_workers`) is timed apart.
 
 Seeds: the experiment draws from ``--seed`` (default 2026); the tests draw from other seeds.
 """
@@ -134,10 +135,16 @@ def speed(fm, key, n_ident: int, full: int = 224) -> dict:
     idents = sample_identities(fm, key, n_ident + 1)
     spare = jax.tree.map(lambda a: a[n_ident:], idents)
     surfaces_of_all(fm, spare, mesh.uv, bs)                                  # compile on a spare identity
+    started = None
+    if hasattr(fm, "start_rig_workers"):      # like compiling, a once-per-process cost: timed apart
+        t0 = time.perf_counter()
+        fm.start_rig_workers()
+        started = time.perf_counter() - t0
     t0 = time.perf_counter()
     surfaces_of_all(fm, jax.tree.map(lambda a: a[:n_ident], idents), mesh.uv, bs)
     dt = time.perf_counter() - t0
-    out = {"vertices": len(mesh.uv), "identities": n_ident, "seconds": dt, "seconds_224": dt * full / n_ident}
+    out = {"vertices": len(mesh.uv), "identities": n_ident, "seconds": dt, "seconds_224": dt * full / n_ident,
+           "worker_start_seconds": started}
     if fm is ICT:
         head = jax.jit(fm.head)
         ident = _one(idents, 0)
@@ -195,6 +202,8 @@ def table(results: dict) -> str:
              lambda r: f"{100 * r['specificity']['min']:.0f}% ({r['specificity']['min_expression']})"),
             ("identity specificity: median over expressions", lambda r: f"{100 * r['specificity']['median']:.0f}%"),
             ("224 identities x 24 expressions at ~5k vertices (s)", lambda r: f"{r['speed']['seconds_224']:.1f}"),
+            ("rig worker processes started, once per process (s)",
+             lambda r: "-" if r["speed"].get("worker_start_seconds") is None else f"{r['speed']['worker_start_seconds']:.1f}"),
             ("one full head, compiled, rig cached / new identity (s)",
              lambda r: (f"{r['speed']['full_head_seconds_cached_rig']:.3f} / {r['speed']['full_head_seconds_new_identity']:.3f}"
                         if "full_head_seconds_cached_rig" in r["speed"] else "-"))]

@@ -20,7 +20,10 @@ Conventions, shared by every implementation:
 - **Units** are millimetres for geometry and linear RGB in [0, 1] for albedo.
 - **Optional** ``prepare(ident)``: host work for one identity that later calls reuse (the ICT model's
   deformation transfer fills its cache). Builders that loop over identities call it ahead, on worker
-  threads; a model without it is evaluated as is.
+  threads (:func:`prepared`); a model without it is evaluated as is.
+- **Optional** ``prepare_many(idents) -> Iterator``: the same for a list of identities, yielding once per
+  identity, in order, when its work is done; a model that parallelises its own host work better than
+  threads can (the ICT model uses worker processes) has one, and :func:`prepared` prefers it.
 - **Optional** ``from_synthfaces(b24) -> (..., E)``: SynthFaceDB's 24 expression weights as the model's own
   (the ICT model has one); :func:`facejax.synth.training_data.performance_weights` plays SynthFaceDB's
   performances on a model through it.
@@ -28,14 +31,17 @@ Conventions, shared by every implementation:
 
 from __future__ import annotations
 
+from collections.abc import Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["FaceModel", "Mesh", "check_face_model", "texel_uv", "on_texels", "LANDMARK_LAYOUTS", "REQUIRED_REGIONS"]
+__all__ = ["FaceModel", "Mesh", "check_face_model", "prepared", "PREPARE_AHEAD", "texel_uv", "on_texels", "LANDMARK_LAYOUTS", "REQUIRED_REGIONS"]
 
 LANDMARK_LAYOUTS = ("ibug68", "studio89")    # the 68-point iBUG layout and the thesis's 89-point studio layout
 REQUIRED_REGIONS = ("face", "skin")           # every model names at least these
+PREPARE_AHEAD = 2                             # identities a model's ``prepare`` works on ahead, on threads
 
 
 class Mesh(NamedTuple):
@@ -97,6 +103,28 @@ class FaceModel(Protocol):
 
 _MEMBERS = ("name", "version", "expressions", "landmark_layouts", "regions", "uv_domain", "has_skull",
             "sample_identity", "blendweights", "mesh", "surface", "landmark_uv", "region", "albedo", "skull")
+
+
+def prepared(fm, idents: Sequence) -> Iterator[None]:
+    """Yield once per identity of ``idents`` (unbatched, in order) when ``fm``'s optional host work for it
+    is done, so that the caller evaluates identity i while later ones are prepared: the model's
+    ``prepare_many`` when it has one, else its ``prepare`` on :data:`PREPARE_AHEAD` threads working ahead,
+    else nothing to wait for."""
+    many = getattr(fm, "prepare_many", None)
+    if many is not None:
+        yield from many(idents)
+        return
+    prepare = getattr(fm, "prepare", None)
+    if prepare is None:
+        yield from (None for _ in idents)
+        return
+    with ThreadPoolExecutor(PREPARE_AHEAD) as pool:
+        ahead = [pool.submit(prepare, i) for i in idents[:PREPARE_AHEAD]]
+        for i in range(len(idents)):
+            ahead[i].result()
+            if i + PREPARE_AHEAD < len(idents):
+                ahead.append(pool.submit(prepare, idents[i + PREPARE_AHEAD]))
+            yield
 
 
 def check_face_model(fm) -> Any:

@@ -12,7 +12,6 @@ reach another face model through its optional ``from_synthfaces(b24) -> (..., E)
 from __future__ import annotations
 
 import functools
-from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
@@ -20,7 +19,7 @@ import numpy as np
 import scipy.spatial.transform
 from jaxtyping import Array, Float
 
-from facejax.data.face_model import FaceModel, check_face_model, on_texels
+from facejax.data.face_model import FaceModel, check_face_model, on_texels, prepared
 from facejax.data.synthfaces import EXPRESSIONS as _SF_EXPRESSIONS
 from facejax.data.synthfaces import performance as _perf
 from facejax.data.synthfaces.model import SYNTHFACES
@@ -32,7 +31,6 @@ __all__ = ["sdfm_dataset", "landmark_data", "performance_weights", "frontal_land
            "sr_data", "random_blendweights", "sample_identities", "surfaces", "surfaces_of_all",
            "FRONTAL_DISTANCE_MM"]
 
-PREPARE_WORKERS = 2          # identities a face model's optional ``prepare`` works on ahead
 FRONTAL_DISTANCE_MM = 700.0   # the landmark sets' frontal camera distance to the face centre (camera's default)
 
 
@@ -62,19 +60,11 @@ def surfaces_of_all(face_model: FaceModel, idents, uv: Float[Array, "V 2"], bs: 
     host = jax.tree.map(np.asarray, idents)     # host slices: no device gather compiled per leaf
     n = len(jax.tree.leaves(host)[0])
     one = [jax.tree.map(lambda a: a[i], host) for i in range(n)]
-    prepare = getattr(face_model, "prepare", None)
-    if prepare is None:
-        return np.stack([surfaces(face_model, one[i], uv, bs, chunk) for i in range(n)])
     # a model with per-identity host work (the ICT model's deformation transfer) prepares the next
-    # identities on worker threads while this one is evaluated
-    with ThreadPoolExecutor(PREPARE_WORKERS) as pool:
-        ahead = [pool.submit(prepare, one[i]) for i in range(min(n, PREPARE_WORKERS))]
-        out = []
-        for i in range(n):
-            ahead[i].result()
-            if i + PREPARE_WORKERS < n:
-                ahead.append(pool.submit(prepare, one[i + PREPARE_WORKERS]))
-            out.append(surfaces(face_model, one[i], uv, bs, chunk))
+    # identities while this one is evaluated
+    out = []
+    for i, _ in enumerate(prepared(face_model, one)):
+        out.append(surfaces(face_model, one[i], uv, bs, chunk))
     return np.stack(out)
 
 

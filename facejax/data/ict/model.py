@@ -45,6 +45,7 @@ vertices come back exactly. Points in the gaps between UV islands take the neare
 from __future__ import annotations
 
 import functools
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -52,12 +53,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from facejax.data.face_model import Mesh
+from facejax.data.face_model import Mesh, prepared
 from facejax.data.ict import albedo as _albedo
 from facejax.data.ict import anatomy as anat
 from facejax.data.ict import facekit
 from facejax.data.ict import landmarks as _landmarks
 from facejax.data.ict import rig as _rig
+from facejax.data.ict import rig_workers as _rig_workers
 from facejax.data.ict import skull as _skull
 from facejax.geometry import mesh as gmesh
 from facejax.geometry import resample
@@ -65,6 +67,7 @@ from facejax.geometry import resample
 __all__ = ["ICTFaceModel", "ICT", "Mechanisms", "SYNTHFACES_MAP", "REGIONS"]
 
 GAIN_SIGMA = 0.2           # log-amplitude spread of an identity's expressions
+PROCESS_MIN_IDENTITIES = 16   # fewer rigs than this are built on threads: a worker pool takes about 4 s to start
 REGIONS = ("face", "narrow_face", "skin", "eyes", "mouth", "mandible")
 N_IDENTITY = 100
 
@@ -131,9 +134,7 @@ class _Data(NamedTuple):
 
 @functools.lru_cache(maxsize=2)
 def _data(source) -> _Data:
-    kit = facekit.load(source)
-    an = anat.fit(kit, facekit.load_turns(source))
-    st = _rig.static(kit)
+    kit, an, st = _rig.model_data(source)
     skin_ids = np.flatnonzero((kit.faces < facekit.PARTS["skin"][1]).all(1))
     faces, cuv = kit.faces[skin_ids], kit.corner_uv[skin_ids].astype(np.float64)
     n_skin = facekit.PARTS["skin"][1]
@@ -156,6 +157,11 @@ def _data(source) -> _Data:
     }
     return _Data(kit, an, st, faces.astype(np.int32), cuv.astype(np.float32), vertex_uv.astype(np.float32),
                  index, labels)
+
+
+class _OnThreads(NamedTuple):
+    """A model-like object with only ``prepare``: :func:`prepared`'s thread path for a given hook."""
+    prepare: object
 
 
 def _hat(w):
@@ -225,7 +231,9 @@ def _gaze_rotation(yaw, pitch):
 @dataclass(frozen=True, eq=False)
 class ICTFaceModel:
     """The ICT-FaceKit head as a face model. ``source``: None (the shipped compact model), a compact
-    ``.npz`` or an ICT ``FaceXModel`` folder; ``mechanisms``: the anatomy on top of the linear shapes."""
+    ``.npz`` or an ICT ``FaceXModel`` folder; ``mechanisms``: the anatomy on top of the linear shapes;
+    ``rig_cache``: identity rigs kept (23 MB each); ``rig_processes``: whether :meth:`prepare_many` may
+    build rigs in worker processes."""
 
     source: str | None = None
     mechanisms: Mechanisms = field(default_factory=Mechanisms)
@@ -236,11 +244,16 @@ class ICTFaceModel:
     uv_domain: tuple = ((0.0, 0.0), (2.0, 1.0))
     has_skull: bool = True
     rig_cache: int = 16
+    rig_processes: bool = True
 
     # ---------------------------------------------------------------------------- data and rigs
     @property
+    def _source_key(self) -> str | None:
+        return None if self.source is None else str(self.source)
+
+    @property
     def data(self) -> _Data:
-        return _data(None if self.source is None else str(self.source))
+        return _data(self._source_key)
 
     @property
     def expressions(self) -> tuple[str, ...]:
@@ -252,14 +265,49 @@ class ICTFaceModel:
 
         @functools.lru_cache(maxsize=self.rig_cache)
         def build(key: bytes):
+            ready = self._ready.pop(key, None)
+            if ready is not None:
+                return ready
             w = np.frombuffer(key, np.float32)
             return tuple(_rig.build(d.kit, d.anatomy, d.static, w, transfer=mech.transfer, jaw=mech.jaw))
         return build
 
+    @functools.cached_property
+    def _ready(self) -> dict:
+        # rigs built by worker processes, each waiting for its first _host_rig call to enter the cache
+        return {}
+
     def prepare(self, ident) -> None:
         """Build one (unbatched) identity's rig into the cache, on the host (thread-safe): the face-model
-        interface's optional hook, called ahead by :func:`facejax.synth.training_data.surfaces_of_all`."""
+        interface's optional hook."""
         self._host_rig(np.asarray(ident["shape"], np.float32).tobytes())
+
+    def start_rig_workers(self) -> None:
+        """Start :meth:`prepare_many`'s worker processes now (about 4 s on an idle machine) instead of on
+        its first large call; they stay up for the life of the process."""
+        _rig_workers.start(self._source_key, self.mechanisms.transfer, self.mechanisms.jaw)
+
+    def prepare_many(self, idents) -> Iterator[None]:
+        """Build the rigs of (unbatched) identities into the cache, yielding once per identity, in order,
+        when its rig is there (the face-model interface's optional hook, called by
+        :func:`facejax.data.face_model.prepared`). From :data:`PROCESS_MIN_IDENTITIES` identities on, with
+        ``rig_processes`` and more than one core, worker processes build them
+        (:mod:`facejax.data.ict.rig_workers`: the build holds the GIL, so threads do not overlap it);
+        otherwise :meth:`prepare` on threads. The cache holds ``rig_cache`` rigs: evaluate each identity
+        when its turn is yielded."""
+        idents = list(idents)
+        if not (self.rig_processes and len(idents) >= PROCESS_MIN_IDENTITIES and _rig_workers.worker_count() > 1):
+            yield from prepared(_OnThreads(self.prepare), idents)
+            return
+        keys = [np.asarray(i["shape"], np.float32).tobytes() for i in idents]
+        weights = [np.frombuffer(k, np.float32) for k in keys]
+        mech = self.mechanisms
+        for key, rig in zip(keys, _rig_workers.build_all(self._source_key, mech.transfer, mech.jaw, weights)):
+            if rig is not None:
+                self._ready[key] = rig
+            self._host_rig(key)
+            self._ready.pop(key, None)      # already cached: the worker's copy is not needed
+            yield
 
     @functools.cached_property
     def _turns(self):

@@ -22,11 +22,11 @@ from typing import NamedTuple
 import numpy as np
 
 from facejax.data.ict import anatomy as anat
-from facejax.data.ict.facekit import FaceKit, part_faces, part_vertices
+from facejax.data.ict.facekit import FaceKit, load, load_turns, part_faces, part_vertices
 from facejax.geometry import deformation_transfer as dt
 from facejax.geometry import mesh as gmesh
 
-__all__ = ["Rig", "build", "rigid_motion", "STATIC_MM", "CARRIED_PARTS"]
+__all__ = ["Rig", "build", "model_data", "rigid_motion", "STATIC_MM", "CARRIED_PARTS"]
 
 STATIC_MM = 0.01     # vertices no generic shape moves more than this anchor the deformation transfer
 CARRIED_PARTS = ("gums_tongue", "lacrimal_left", "lacrimal_right", "eye_blend_left", "eye_blend_right",
@@ -85,6 +85,13 @@ def static(kit: FaceKit) -> _Static:
         raise ValueError("every ICT skin vertex must lie in a skin triangle (build() writes the solve over the "
                          "whole skin range)")
     return _Static(skin, faces, anchors, carried, corner.astype(np.int32), dt.stack_gradients(q), transfer)
+
+
+def model_data(source=None) -> tuple[FaceKit, anat.Anatomy, _Static]:
+    """What :func:`build` needs of a model source (None: the shipped compact model; see
+    :func:`facejax.data.ict.facekit.load`): the kit, its fitted anatomy and the static index sets."""
+    kit = load(source)
+    return kit, anat.fit(kit, load_turns(source)), static(kit)
 
 
 def build(kit: FaceKit, an: anat.Anatomy, st: _Static, shape_weights: np.ndarray, *, transfer: bool = True,
