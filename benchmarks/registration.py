@@ -40,7 +40,7 @@ TARGETS = {"speedup_vs_nricp_sumner_min": 10.0, "mean_error_below_every_peer": T
 
 def problem(vertices: int, seed: int = 0):
     """(setup, case) for a template of about ``vertices`` vertices and a scan of twice as many."""
-    setup = ex.make_setup(vertices, 1, 4, seed)
+    setup = ex.make_setup(vertices, 1, 4, seed, face_model="synthfaces")
     return setup, ex.make_case(setup, 0, EXPRESSION, 2 * vertices, seed)
 
 

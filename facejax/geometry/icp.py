@@ -20,16 +20,23 @@ from facejax.geometry import mesh as _mesh
 from facejax.geometry import rigid as _rigid
 from facejax.geometry import sparse as _sparse
 
-__all__ = ["Target", "Matches", "Gram", "make_target", "make_gram", "match", "reweight", "match_cloud", "rigid_icp",
+__all__ = ["Target", "Matches", "Gram", "CLOUD_REACH", "make_target", "make_gram", "match", "reweight", "rigid_icp",
            "nonrigid_step"]
 
 
+CLOUD_REACH = 2.0    # a point-cloud match's largest offset along the cloud's tangent plane, in cloud spacings
+
+
 class Target(NamedTuple):
-    """What correspondences are searched on: an AABB ``index`` of the target mesh, its unit vertex
-    ``normals`` (Vt, 3), and ``valid`` (Vt,) bool (False on invalid and boundary vertices)."""
+    """What correspondences are searched on: an AABB ``index`` of the target mesh (or, for a point
+    cloud, None and a KD-tree ``cloud``), its unit vertex ``normals`` (Vt, 3), and ``valid`` (Vt,) bool
+    (False on invalid and, for a mesh, boundary vertices); for a cloud, ``spacing`` is its median
+    nearest-neighbour distance (mm)."""
     index: object
     normals: np.ndarray
     valid: np.ndarray
+    cloud: cKDTree | None = None
+    spacing: float | None = None
 
 
 class Matches(NamedTuple):
@@ -42,19 +49,42 @@ class Matches(NamedTuple):
     distance: np.ndarray
 
 
-def make_target(verts: Float[np.ndarray, "Vt 3"], faces, valid=None, *, exclude_boundary: bool = True) -> Target:
-    """Prepare a target mesh (e.g. a scan) for repeated :func:`match` calls. ``valid`` (Vt,) bool marks
-    usable vertices; with ``exclude_boundary`` vertices on holes and the scan border are invalid too,
-    since closest points there slide along the border instead of matching real surface."""
+def make_target(verts: Float[np.ndarray, "Vt 3"], faces, valid=None, *, normals=None,
+                exclude_boundary: bool = True) -> Target:
+    """Prepare a target (e.g. a scan) for repeated :func:`match` calls: a mesh (``faces`` (Ft, 3)) or a
+    point cloud (``faces=None``, with unit ``normals`` (Vt, 3), which a cloud cannot give itself).
+    ``valid`` (Vt,) bool marks usable vertices; for a mesh with ``exclude_boundary``, vertices on holes
+    and the scan border are invalid too, since closest points there slide along the border instead of
+    matching real surface (a cloud has no known border: mask it in ``valid``)."""
     v = np.asarray(verts, np.float64)
-    _mesh.validate(v, faces)
+    if faces is None:
+        if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0 or not np.isfinite(v).all():
+            raise ValueError(f"a point-cloud target must be finite (Vt >= 1, 3), got shape {v.shape}")
+        if normals is None:
+            raise ValueError("a point-cloud target (faces=None) needs its unit normals: pass normals=(Vt, 3)")
+        n = np.asarray(normals, np.float64)
+        if n.shape != v.shape or not np.isfinite(n).all():
+            raise ValueError(f"normals must be finite and match the points' shape {v.shape}, got {n.shape}")
+        length = np.linalg.norm(n, axis=1, keepdims=True)
+        if (length < 1e-12).any():
+            raise ValueError(f"normal {int(np.argmax(length[:, 0] < 1e-12))} is zero: every point needs a direction")
+        n = n / length
+    else:
+        _mesh.validate(v, faces)
+        n = None if normals is None else normals
     ok = np.ones(len(v), bool) if valid is None else np.asarray(valid, bool).copy()
     if ok.shape != (len(v),):
         raise ValueError(f"valid must be ({len(v)},), got {ok.shape}")
-    if exclude_boundary:
+    if faces is not None and exclude_boundary:
         ok[_mesh.boundary_vertices(np.asarray(faces))] = False
     if not ok.any():
         raise ValueError("the target has no valid vertex")
+    if faces is None:
+        tree = cKDTree(v)
+        spacing = float(np.median(tree.query(v, k=2)[0][:, 1])) if len(v) > 1 else 0.0
+        return Target(None, n, ok, tree, spacing)
+    if n is not None:
+        raise ValueError("normals are taken from a target mesh itself; pass normals only for a point cloud (faces=None)")
     normals = np.asarray(_mesh.vertex_normals(v, np.asarray(faces)), np.float64)
     return Target(_mesh.surface_index(_mesh.Mesh(v, faces)), normals, ok)
 
@@ -86,8 +116,25 @@ def _check_source(points, normals, valid):
 
 def match(points, target: Target, *, normals=None, valid=None, d_max: float = 10.0, tau_n: float = 0.5) -> Matches:
     """Closest points on the target surface for source ``points`` (n, 3) with optional unit ``normals``
-    and ``valid`` mask; a match counts only if all three vertices of the target triangle are valid."""
+    and ``valid`` mask; a match counts only if all three vertices of the target triangle are valid. On a
+    point-cloud target, the closest point of the tangent plane at the nearest cloud point (with that
+    point's normal); a match counts if the cloud point is valid and the source point lies over the cloud: its offset along the cloud's tangent plane at most
+    :data:`CLOUD_REACH` spacings (a point over a hole or past the cloud's edge is nearest to the rim,
+    far to the side: the cloud's version of a mesh's border test)."""
     p, n, ok = _check_source(points, normals, valid)
+    if target.cloud is not None:
+        rows = np.flatnonzero(ok)
+        points_, normals_ = np.zeros_like(p), np.zeros_like(p)
+        dist, good = np.full(len(p), np.inf), np.zeros(len(p), bool)
+        idx = target.cloud.query(p[rows])[1]
+        nq = target.normals[idx]
+        r = target.cloud.data[idx] - p[rows]
+        along = np.sum(r * nq, 1, keepdims=True)
+        # the closest point of the cloud's tangent plane at the nearest point stands in for the closest
+        # surface point (off by curvature x spacing^2), not the sample itself (off by up to half a spacing)
+        points_[rows], normals_[rows], dist[rows] = p[rows] + along * nq, nq, np.abs(along[:, 0])
+        good[rows] = target.valid[idx] & (np.linalg.norm(r - along * nq, axis=1) <= CLOUD_REACH * target.spacing)
+        return Matches(points_, normals_, _weights(n, normals_, dist, good, d_max, tau_n), dist)
     # only valid source points are searched (invalid ones get weight 0 and distance inf)
     rows = np.flatnonzero(ok)
     loc = _mesh.locate(p[rows], target.index)
@@ -111,21 +158,6 @@ def reweight(matches: Matches, *, normals=None, valid=None, d_max: float = 10.0,
         good = good & np.asarray(valid, bool)
     n = None if normals is None else np.asarray(normals, np.float64)
     return matches._replace(weights=_weights(n, matches.normals, matches.distance, good, d_max, tau_n))
-
-
-def match_cloud(points, cloud, *, cloud_normals=None, cloud_valid=None, normals=None, valid=None,
-                d_max: float = 10.0, tau_n: float = 0.5) -> Matches:
-    """Nearest neighbours in a point cloud (m, 3) through a KD-tree (with optional cloud normals)."""
-    p, n, ok = _check_source(points, normals, valid)
-    c = np.asarray(cloud, np.float64)
-    if c.ndim != 2 or c.shape[1] != 3 or len(c) == 0 or not np.isfinite(c).all():
-        raise ValueError(f"cloud must be finite (m >= 1, 3), got shape {c.shape}")
-    dist, idx = cKDTree(c).query(p)
-    cn = np.zeros_like(p) if cloud_normals is None else np.asarray(cloud_normals, np.float64)[idx]
-    if cloud_valid is not None:
-        ok = ok & np.asarray(cloud_valid, bool)[idx]
-    w = _weights(n if cloud_normals is not None else None, cn, dist, ok, d_max, tau_n)
-    return Matches(c[idx], cn, w, dist)
 
 
 def _point_to_plane_rigid(p, q, nq, w):

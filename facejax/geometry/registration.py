@@ -17,7 +17,7 @@ then the dense stages), ``register_subject`` registers all expressions of a subj
 from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Literal, NamedTuple
 
 import jax
@@ -74,6 +74,13 @@ class Schedule:
     # split into this many equal parts on a log scale, and each part's steps share one factor built
     # at the part's geometric-mean weights (CG then needs few steps at either end of the part)
     warm_factorizations: int = 2
+    # the first ICP stage's starting capture range widens to reach what stage 2 leaves: to
+    # ``capture_margin`` times the ``capture_quantile`` of the template's distances to the scan after
+    # stage 2 (valid vertices with a valid closest point), at most ``capture_max_mm``; a region stage 2
+    # leaves beyond d_max would otherwise take no correspondence at all (None: the schedule's d_max as is)
+    capture_quantile: float | None = 1.0
+    capture_margin: float = 1.25
+    capture_max_mm: float = 50.0
 
 
 DEFAULT_SCHEDULE = Schedule()
@@ -118,7 +125,13 @@ class StageReport:
     factorizations: ICP stages with ``Schedule.warm_solver``, sparse factorisations the stage made;
     cg_iterations: same stages, the CG steps of each of its ``solves`` solves (-1: a direct solve);
     weights: ``register``'s stage 1 with a basis, the fitted blendshape weights (B,), unitless;
-    scale: ``register_neutral``'s stage 1, the similarity's scale factor, unitless.
+    scale: ``register_neutral``'s stage 1, the similarity's scale factor, unitless;
+    kept: stage 2, the fraction of its solve's displacement kept: 1, or less when the whole step ends
+    farther from the scan than stage 1 (landmarks that disagree with the scan, such as another
+    landmark convention, pull the mesh off it); the stage's mesh is stage 1's plus that fraction;
+    unmatched: ICP stages, vertices in ``template_valid`` of the stage's mesh whose closest scan point is
+    valid but that the stage's last capture rejects (beyond its last d_max, or normals apart by more
+    than its tau_n): parts of the template the stage leaves off the scan.
     Fields that do not apply to a stage are None."""
     index: int
     kind: StageKind
@@ -133,6 +146,8 @@ class StageReport:
     cg_iterations: tuple[int, ...] | None = None
     weights: tuple[float, ...] | None = None
     scale: float | None = None
+    kept: float | None = None
+    unmatched: int | None = None
 
     def to_dict(self) -> dict:
         """All fields as plain JSON-ready values (nested dicts, tuples as sequences, None kept)."""
@@ -238,18 +253,66 @@ def _factor_plan(schedule: Schedule) -> list[tuple[bool, tuple[float, float]]]:
     return plan
 
 
+STAGE2_FRACTIONS = (1.0, 0.75, 0.5, 0.25, 0.0)   # stage 2 steps tried, largest first, when the whole one ends farther
+
+
+def _no_farther(X1, X2, target, template_valid, first: StageReport, on: bool = True):
+    """Stage 2's mesh: the whole step ``X2``, or, if it ends farther from the scan (mean distance) than
+    stage 1's ``first`` report, ``X1 + a (X2 - X1)`` for the ``a`` in :data:`STAGE2_FRACTIONS` with the
+    smallest mean distance (the largest ``a`` on ties); a = 0 is stage 1 itself, so stage 2 never ends farther from the scan than its start.
+    Returns (mesh, a, its :func:`_unrestricted_matches`); with ``on`` False, the whole step.
+
+    The distance to the scan cannot tell a step that landmarks pull the right way from one they pull
+    the wrong way: on ICT expression scans from the subject's own neutral, a smile's full step ends
+    farther from the scan (the strong Laplacian bends the surface between the moved mouth corners off
+    it) yet closer in correspondence, which the ICP stages keep; trimming it cost 12% of the final
+    correspondence error (docs/registration.md). So :func:`register` (a subject's own neutral, the same
+    landmark convention) takes the whole step by default and :func:`register_neutral` (another
+    person's or model's template, whose landmarks may mean something else) guards it."""
+    if not on:
+        return X2, 1.0, _unrestricted_matches(X2, target, template_valid)
+    best = None
+    for a in STAGE2_FRACTIONS:
+        X = X2 if a == 1.0 else X1 + a * (X2 - X1)
+        m = _unrestricted_matches(X, target, template_valid)
+        mean = _distance_report(X, target, template_valid, m)["mean_mm"]
+        if a == 1.0 and not mean > first.mean_mm:         # the usual case: one search, the whole step
+            return X, a, m
+        if best is None or mean < best[0]:
+            best = (mean, X, a, m)
+    return best[1], best[2], best[3]
+
+
+def _capture_range(schedule: Schedule, unrestricted) -> float:
+    """The first ICP stage's starting d_max (mm): the schedule's, widened to reach what stage 2 left
+    (see :class:`Schedule`'s ``capture_*``)."""
+    d0 = schedule.icp[0].d_max[0] if schedule.icp else 0.0
+    q = schedule.capture_quantile
+    if q is None:
+        return d0
+    if not 0.0 < q <= 1.0:
+        raise ValueError(f"Schedule.capture_quantile must be in (0, 1] or None, got {q!r}")
+    d = unrestricted.distance[unrestricted.weights > 0]
+    if len(d) == 0:
+        return d0
+    return float(max(d0, min(schedule.capture_margin * np.quantile(d, q), schedule.capture_max_mm)))
+
+
 def _dense_stages(X, faces, L, target, lm, idx, template_valid, schedule, stages, stage_verts, progress,
                   unrestricted):
     """The ICP stages from ``X``; ``unrestricted``: :func:`_unrestricted_matches` of ``X``, reweighted
     for each stage's first step instead of searching again (as the end-of-stage report is)."""
     shape_mask = ~template_valid
     start = X.copy()
+    d_max_start = _capture_range(schedule, unrestricted)
     gram = _icp.make_gram(L)            # built once: every step reuses its matrix and diagonal positions
     solver = _sparse.WarmSolver() if schedule.warm_solver else None
     plan = iter(_factor_plan(schedule))
     for s_i, stage in enumerate(schedule.icp):
         matches = None
         n_fac, n_it = (solver.factorizations, len(solver.iterations)) if solver else (0, 0)
+        if s_i == 0 and d_max_start > stage.d_max[0]:
+            stage = replace(stage, d_max=(d_max_start, stage.d_max[1]))
         for k in tqdm(range(stage.steps), desc=f"stage {3 + s_i}", disable=not progress, leave=False):
             p = stage.at(k)
             new_part, pre_weights = next(plan)
@@ -268,14 +331,19 @@ def _dense_stages(X, faces, L, target, lm, idx, template_valid, schedule, stages
                                    shape_mask=shape_mask, shape_targets=start, w_shape=p["w_shape"],
                                    laplacian_gram=gram, solver=solver, preconditioner_weights=pre_weights)
         kind = "point_to_plane" if stage.point_to_plane else "point_to_point"
+        unrestricted = _unrestricted_matches(X, target, template_valid)
+        # what the stage's last capture (d_max, tau_n) would reject on its final mesh, of what has scan under it
+        final = _icp.reweight(unrestricted, normals=np.asarray(_vertex_normals(X, faces), np.float64),
+                              valid=template_valid, d_max=p["d_max"], tau_n=stage.tau_n)
+        unmatched = int(((unrestricted.weights > 0) & ~(final.weights > 0)).sum())
         stages.append(StageReport(3 + s_i, kind, f"{kind.replace('_', '-')} ICP",
                                   solves=stage.steps, valid_correspondences=int((matches.weights > 0).sum()),
+                                  unmatched=unmatched,
                                   **({"factorizations": solver.factorizations - n_fac,
                                       "cg_iterations": tuple(solver.iterations[n_it:])} if solver else {}),
                                   energy=_energies(X, L, X_prev, idx, lm, matches, stage.point_to_plane,
                                                    shape_mask, start),
-                                  **_distance_report(X, target, template_valid,
-                                                     unrestricted := _unrestricted_matches(X, target, template_valid))))
+                                  **_distance_report(X, target, template_valid, unrestricted)))
         stage_verts.append(X.copy())
     return X
 
@@ -291,15 +359,19 @@ def _stage1(X0, lm, idx, basis):
 
 
 def register(template, faces, scan_verts, scan_faces, landmarks, landmark_index, basis=None, *,
-             template_valid=None, scan_valid=None, schedule: Schedule = DEFAULT_SCHEDULE,
+             template_valid=None, scan_valid=None, scan_normals=None, stage2_no_farther: bool = False,
+             schedule: Schedule = DEFAULT_SCHEDULE,
              laplacian: sp.spmatrix | None = None, units: str = "mm", progress: bool = False) -> Registration:
-    """Register ``template`` (V, 3) with ``faces`` onto a scan (``scan_verts`` (Vs, 3), ``scan_faces``).
+    """Register ``template`` (V, 3) with ``faces`` onto a scan: a mesh (``scan_verts`` (Vs, 3),
+    ``scan_faces``) or a point cloud (``scan_faces=None`` and its unit ``scan_normals`` (Vs, 3)).
 
     landmarks: (L, 3) scan-frame 3-D landmarks, matched to template vertices ``landmark_index`` (L,);
     basis: (B, V, 3) expression deltas for stage 1 (None: rigid only); template_valid: (V,) bool,
     vertices that may take ICP constraints (the rest get shape preservation); scan_valid: (Vs,) bool
     (low confidence, holes); laplacian: (V, V), default the row-normalised cotangent Laplacian of
-    the template rest pose. units: of the template, scan, landmarks and basis, ``"mm"`` (default),
+    the template rest pose; stage2_no_farther: keep only as much of stage 2's step as does not end
+    farther from the scan than stage 1 (:func:`_no_farther`; off by default here: the template is the
+    subject's own neutral, whose landmarks mean what the scan's do). units: of the template, scan, landmarks and basis, ``"mm"`` (default),
     ``"cm"`` or ``"m"``; the work is done in millimetres (the :class:`Schedule`'s distances), the
     result comes back in ``units`` and the stage reports in mm. Landmarks that do not span a face in
     those units (:data:`FACE_SPAN_MM`) are a ValueError that says which units they look like.
@@ -321,7 +393,7 @@ def register(template, faces, scan_verts, scan_faces, landmarks, landmark_index,
     with ThreadPoolExecutor(max_workers=1) as pool:
         stage2 = pool.submit(_lap.prepare, X0, faces, handles=idx, handle_weight=schedule.landmark_weight,
                              laplacian_weight=schedule.laplacian_weight, laplacian=L, factor_method="superlu")
-        target = _icp.make_target(scan_verts, scan_faces, scan_valid)
+        target = _icp.make_target(scan_verts, scan_faces, scan_valid, normals=scan_normals)
         X1, w = _stage1(X0, lm, idx, basis)
         d = stage2.result()
     stages, stage_verts = [], []
@@ -329,22 +401,25 @@ def register(template, faces, scan_verts, scan_faces, landmarks, landmark_index,
                               weights=None if w is None else tuple(w.tolist()),
                               energy=_energies(X1, L, X1, idx, lm), **_distance_report(X1, target, tv)))
     stage_verts.append(X1)
-    # Stage 2: landmarks + strong Laplacian around the stage-1 shape.
-    X2 = _lap.apply_host(d, X1, handle_targets=lm)
-    stages.append(StageReport(2, "laplacian", "landmarks + strong Laplacian", solves=1,
-                              energy=_energies(X2, L, X1, idx, lm),
-                              **_distance_report(X2, target, tv,
-                                                 unrestricted := _unrestricted_matches(X2, target, tv))))
+    # Stage 2: landmarks + strong Laplacian around the stage-1 shape, never ending farther from the scan
+    X2, kept, unrestricted = _no_farther(X1, _lap.apply_host(d, X1, handle_targets=lm), target, tv, stages[0],
+                                         stage2_no_farther)
+    stages.append(StageReport(2, "laplacian", "landmarks + strong Laplacian", solves=1, kept=kept,
+                              energy=_energies(X2, L, X1, idx, lm), **_distance_report(X2, target, tv, unrestricted)))
     stage_verts.append(X2)
     X = _dense_stages(X2, faces, L, target, lm, idx, tv, schedule, stages, stage_verts, progress, unrestricted)
     return _scaled(Registration(X, stages, stage_verts), k)
 
 
 def register_neutral(template, faces, scan_verts, scan_faces, landmarks, landmark_index, *, contours=(),
-                     template_valid=None, scan_valid=None, schedule: Schedule = DEFAULT_SCHEDULE,
+                     template_valid=None, scan_valid=None, scan_normals=None, stage2_no_farther: bool = True,
+                     schedule: Schedule = DEFAULT_SCHEDULE,
                      contour_spacing_mm: float = 2.0, units: str = "mm", progress: bool = False) -> Registration:
     """Neutral registration: similarity alignment on landmarks (Umeyama), a Laplacian deformation with
-    landmark and contour constraints (w = 100 each), then the dense ICP stages.
+    landmark and contour constraints (w = 100 each), then the dense ICP stages. The scan is a mesh or,
+    with ``scan_faces=None``, a point cloud with unit ``scan_normals``, as in :func:`register`.
+    stage2_no_farther (on by default): stage 2 never ends farther from the scan than the similarity
+    start; a template from another person or model may carry landmarks that mean other places.
 
     contours: pairs ``(template_vertex_path (P,), scan_polyline (M, 3))``; both are resampled to one
     point per ``contour_spacing_mm`` of scan polyline by normalised arc length (our choice). units: of
@@ -358,7 +433,7 @@ def register_neutral(template, faces, scan_verts, scan_faces, landmarks, landmar
         contours = [(path, np.asarray(poly, np.float64) * k) for path, poly in contours]
     V = len(X0)
     tv = np.ones(V, bool) if template_valid is None else np.asarray(template_valid, bool)
-    target = _icp.make_target(scan_verts, scan_faces, scan_valid)
+    target = _icp.make_target(scan_verts, scan_faces, scan_valid, normals=scan_normals)
     s, R, t = (np.asarray(a, np.float64) for a in _rigid.umeyama(X0[idx], lm))
     X1 = s * X0 @ R.T + t
     L = _lap.row_normalized_laplacian(X1, faces)
@@ -372,11 +447,12 @@ def register_neutral(template, faces, scan_verts, scan_faces, landmarks, landmar
     sel = sp.vstack(sels).tocsr() if sels else None
     d = _lap.prepare(X1, faces, handles=idx, handle_weight=100.0, contours=sel, contour_weight=100.0,
                      laplacian_weight=1.0, laplacian=L, factor_method="superlu")
+    first = StageReport(1, "landmark_fit", "similarity on landmarks", solves=0, scale=float(s),
+                        **_distance_report(X1, target, tv))
     X2 = _lap.apply_host(d, X1, handle_targets=lm, contour_targets=None if sel is None else np.concatenate(pts))
-    stages = [StageReport(1, "landmark_fit", "similarity on landmarks", solves=0, scale=float(s),
-                          **_distance_report(X1, target, tv)),
-              StageReport(2, "laplacian", "landmarks + contours + Laplacian", solves=1,
-                          **_distance_report(X2, target, tv, unrestricted := _unrestricted_matches(X2, target, tv)))]
+    X2, kept, unrestricted = _no_farther(X1, X2, target, tv, first, stage2_no_farther)
+    stages = [first, StageReport(2, "laplacian", "landmarks + contours + Laplacian", solves=1, kept=kept,
+                                 **_distance_report(X2, target, tv, unrestricted))]
     stage_verts = [X1, X2]
     X = _dense_stages(X2, faces, L, target, lm, idx, tv, schedule, stages, stage_verts, progress, unrestricted)
     return _scaled(Registration(X, stages, stage_verts), k)

@@ -206,3 +206,90 @@ def test_units_are_checked_and_other_units_give_the_same_registration(setup, reg
     # the same arithmetic up to rounding of the scaled inputs (float64 in, float32 inside stage 1)
     np.testing.assert_allclose(r.verts * 10, registered.verts, atol=1e-3)
     assert [s.mean_mm for s in r.stages] == pytest.approx([s.mean_mm for s in registered.stages], abs=1e-4)
+
+
+def test_a_point_cloud_scan_registers_like_the_mesh(setup, registered):
+    """The scan's vertices and normals alone (no triangles) register about as well as the mesh: the
+    point-to-plane stage matches the planes through the nearest points, so only the scan's sampling
+    (about 2 mm between vertices at 6k) separates the two."""
+    neutral, basis, sc, landmarks, gt = setup
+    # a cloud has no border to find: its border and hole edges are masked by the caller, as here
+    keep = sc.confidence > 0.3
+    keep[reg._mesh.boundary_vertices(np.asarray(sc.faces))] = False
+    cloud = reg.register(neutral, TOP.faces, sc.verts, None, landmarks, LM_IDX, basis, template_valid=VALID,
+                         scan_valid=keep, scan_normals=sc.normals)
+    err = lambda X: np.linalg.norm(X - gt, axis=1)[VALID].mean()
+    assert err(cloud.verts) < 1.5 * err(registered.verts) + 0.05, (err(cloud.verts), err(registered.verts))
+    assert err(cloud.verts) < 0.2 * err(cloud.stage_verts[0]) + 0.3
+    with pytest.raises(ValueError, match="needs its unit normals"):
+        reg.register(neutral, TOP.faces, sc.verts, None, landmarks, LM_IDX)
+    with pytest.raises(ValueError, match="normals are taken from a target mesh"):
+        reg.register(neutral, TOP.faces, sc.verts, sc.faces, landmarks, LM_IDX, scan_normals=sc.normals)
+    with pytest.raises(ValueError, match="normal 5 is zero"):
+        bad = np.array(sc.normals); bad[5] = 0.0
+        reg.register(neutral, TOP.faces, sc.verts, None, landmarks, LM_IDX, scan_normals=bad)
+
+
+def test_stage_two_never_ends_farther_from_the_scan_than_its_start(setup, registered):
+    """Landmarks off the scan's surface (the jaw line 25 mm in front of it: points from another
+    convention or a bad detector) drag a whole Laplacian step off the scan; stage 2 then keeps only the
+    part of its step that does not end farther than stage 1, and reports how much."""
+    neutral, basis, sc, landmarks, gt = setup
+    assert registered.stages[1].kept == 1.0 and registered.stages[1].mean_mm < registered.stages[0].mean_mm
+    ahead = np.asarray(sc.R, np.float64) @ np.array([0.0, 0.0, 25.0])    # the face frame's front, in the scan
+    other = landmarks.copy()
+    other[:17] += ahead
+    r = reg.register(neutral, TOP.faces, sc.verts, sc.faces, other, LM_IDX, None, template_valid=VALID,
+                     scan_valid=sc.confidence > 0.3, stage2_no_farther=True)
+    trusting = reg.register(neutral, TOP.faces, sc.verts, sc.faces, other, LM_IDX, None, template_valid=VALID,
+                            scan_valid=sc.confidence > 0.3)             # register's default: the whole step
+    assert trusting.stages[1].kept == 1.0
+    whole = reg._lap.apply_host(reg._lap.prepare(r.stage_verts[0], TOP.faces, handles=LM_IDX, handle_weight=100.0,
+                                                 laplacian_weight=100.0,
+                                                 laplacian=reg._lap.row_normalized_laplacian(neutral, TOP.faces)),
+                                r.stage_verts[0], handle_targets=other)
+    target = icp.make_target(sc.verts, sc.faces, sc.confidence > 0.3)
+    m = icp.match(whole, target, valid=VALID, d_max=np.inf, tau_n=-1.0)
+    assert m.distance[m.weights > 0].mean() > r.stages[0].mean_mm          # the whole step ends farther
+    assert r.stages[1].kept < 1.0 and r.stages[1].mean_mm <= r.stages[0].mean_mm
+    a = r.stages[1].kept
+    np.testing.assert_allclose(r.stage_verts[1], r.stage_verts[0] + a * (whole - r.stage_verts[0]), atol=1e-6)
+    np.testing.assert_allclose(trusting.stage_verts[1], whole, atol=1e-6)
+
+
+def test_the_capture_range_reaches_what_stage_two_leaves(setup):
+    """A scan region 14 mm out (a swelling over one cheek, beyond stage 3's starting d_max of 10 mm,
+    with no landmark on it) is pulled in when the capture range widens to what stage 2 leaves; with the
+    schedule's range alone more of it stays off the scan, and the reports' ``unmatched`` say so."""
+    neutral, basis, sc, landmarks, gt = setup
+    face = (np.asarray(sc.verts) - np.asarray(sc.t)) @ np.asarray(sc.R)          # scan back in the face frame
+    fx, fy = sf.layout.uv_to_face(np.asarray(sc.uv_gt))
+    bump = 16.0 * np.exp(-((fx - 40.0) ** 2 + (fy - 20.0) ** 2) / (2 * 14.0 ** 2))
+    moved = face + bump[:, None] * np.asarray(sc.normals) @ np.asarray(sc.R)      # along the clean normal
+    verts = moved @ np.asarray(sc.R).T + np.asarray(sc.t)
+    kw = dict(template_valid=VALID, scan_valid=sc.confidence > 0.3)
+    wide = reg.register(neutral, TOP.faces, verts, sc.faces, landmarks, LM_IDX, None, **kw)
+    fixed = reg.register(neutral, TOP.faces, verts, sc.faces, landmarks, LM_IDX, None,
+                         schedule=dataclasses.replace(reg.DEFAULT_SCHEDULE, capture_quantile=None), **kw)
+    target = icp.make_target(verts, sc.faces, sc.confidence > 0.3)
+    worst = lambda X: (lambda m: m.distance[m.weights > 0].max())(icp.match(X, target, valid=VALID, d_max=np.inf,
+                                                                            tau_n=-1.0))
+    assert worst(wide.stage_verts[1]) > 12.0                 # stage 2 leaves the swelling out of stage 3's reach
+    np.testing.assert_array_equal(wide.stage_verts[1], fixed.stage_verts[1])
+    # measured 2.6 mm against 6.6, 4 vertices unmatched against 7
+    assert worst(wide.verts) < 0.5 * worst(fixed.verts), (worst(wide.verts), worst(fixed.verts))
+    assert 0 < wide.stages[-1].unmatched < fixed.stages[-1].unmatched
+    assert registered_unmatched_is_counted(fixed, target)
+    with pytest.raises(ValueError, match="capture_quantile"):
+        reg.register(neutral, TOP.faces, verts, sc.faces, landmarks, LM_IDX,
+                     schedule=dataclasses.replace(reg.DEFAULT_SCHEDULE, capture_quantile=1.5), **kw)
+
+
+def registered_unmatched_is_counted(r, target) -> bool:
+    """``unmatched`` of the last stage, recomputed: valid closest point, rejected by its last capture."""
+    st = reg.DEFAULT_SCHEDULE.icp[-1]
+    X = r.verts
+    m = icp.match(X, target, valid=VALID, d_max=np.inf, tau_n=-1.0)
+    n = np.asarray(reg._mesh.vertex_normals(X, TOP.faces), np.float64)
+    cap = icp.match(X, target, normals=n, valid=VALID, d_max=st.d_max[1], tau_n=st.tau_n)
+    return r.stages[-1].unmatched == int(((m.weights > 0) & ~(cap.weights > 0)).sum())
