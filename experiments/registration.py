@@ -81,6 +81,9 @@ PRESETS = {
                     template_vertices=5000, scan_vertices=10000, basis_identities=4, baseline_cases=None),
     "paper": dict(identities=20, expressions=sf.EXPRESSIONS, template_vertices=10000, scan_vertices=20000,
                   basis_identities=4, baseline_cases=24),
+    # the paper's sizes on fewer subjects: about 45 minutes on 2 busy cores
+    "cpu": dict(identities=8, expressions=sf.EXPRESSIONS, template_vertices=10000, scan_vertices=20000,
+                basis_identities=4, baseline_cases=12),
 }
 EXPRESSIONS = tuple(sf.EXPRESSIONS)    # the cases' expressions, by SynthFaceDB's names (index 0 the neutral)
 FIGURE_EXPRESSION = "jaw_open"          # the heat-map example: subject 0 under this expression
@@ -233,14 +236,16 @@ def make_case(setup: Setup, subject: int, expression: str, scan_vertices: int, s
     return Case(setup.shapes[subject, 0], sc, gt[setup.landmark_index], gt)
 
 
-def run_facejax(setup: Setup, case: Case, schedule: reg.Schedule = reg.DEFAULT_SCHEDULE, *, basis: bool = True
-                ) -> tuple[list[np.ndarray], float]:
-    """The four-stage registration, with the generic basis or (``basis=False``) a rigid stage 1: (the mesh
-    after each stage, 4 x (V, 3), wall seconds)."""
+def run_facejax(setup: Setup, case: Case, schedule: reg.Schedule = reg.DEFAULT_SCHEDULE, *, basis: bool = True,
+                stage2_no_farther: bool = False) -> tuple[list[np.ndarray], float]:
+    """The four-stage registration, with the generic basis or (``basis=False``) a rigid stage 1, stage 2
+    guarded or not (``register``'s ``stage2_no_farther``): (the mesh after each stage, 4 x (V, 3), wall
+    seconds)."""
     t0 = time.perf_counter()
     r = reg.register(case.template, setup.faces, case.scan.verts, case.scan.faces, case.landmarks,
                      setup.landmark_index, setup.basis if basis else None, template_valid=setup.template_valid,
-                     scan_valid=case.scan.confidence > SCAN_CONFIDENCE, schedule=schedule)
+                     scan_valid=case.scan.confidence > SCAN_CONFIDENCE, schedule=schedule,
+                     stage2_no_farther=stage2_no_farther)
     return [np.asarray(x, np.float64) for x in r.stage_verts], time.perf_counter() - t0
 
 
@@ -292,25 +297,40 @@ def gap_target(scan: sf_scan.Scan) -> icp.Target:
     return icp.make_target(scan.verts, scan.faces, ~np.asarray(scan.is_outlier, bool))
 
 
-def scan_gap(X: np.ndarray, target: icp.Target, region: np.ndarray) -> float:
-    """Largest distance (mm) from a vertex of ``region`` (V,) bool of the registered mesh ``X`` to the
-    scan surface, over the vertices whose closest scan point lies on a valid triangle of ``target``
-    (:func:`gap_target`; a match needs all three vertices valid). NaN when no vertex qualifies."""
+def scan_distances(X: np.ndarray, target: icp.Target, region: np.ndarray) -> np.ndarray:
+    """Distance (mm) from each vertex of the registered mesh ``X`` to the scan surface (V,), NaN outside
+    ``region`` (V,) bool and where the closest scan point is not on a valid triangle of ``target``
+    (:func:`gap_target`; a match needs all three vertices valid)."""
     m = icp.match(X, target, valid=region, d_max=np.inf, tau_n=-1.0)
-    d = m.distance[m.weights > 0]
-    return float(d.max()) if len(d) else float("nan")
+    return np.where(m.weights > 0, m.distance, np.nan)
 
 
-def register_all(setup: Setup, case: Case, bases: tuple[str, ...], baselines: bool) -> tuple[dict, dict]:
+def scan_gap(X: np.ndarray, target: icp.Target, region: np.ndarray) -> float:
+    """Largest :func:`scan_distances` of ``X`` (mm); NaN when no vertex qualifies."""
+    d = scan_distances(X, target, region)
+    return float(np.nanmax(d)) if np.isfinite(d).any() else float("nan")
+
+
+def excess_gap(X: np.ndarray, gt: np.ndarray, target: icp.Target, region: np.ndarray) -> float:
+    """Largest amount (mm) by which a vertex of ``X`` is farther from the scan than the same vertex of the
+    ground truth ``gt``: the part of the gap the registration left, not the scan's own (its noise, its
+    chords across curved skin, the surface it never saw). NaN when no vertex qualifies in both."""
+    d = scan_distances(X, target, region) - scan_distances(gt, target, region)
+    return float(np.nanmax(d)) if np.isfinite(d).any() else float("nan")
+
+
+def register_all(setup: Setup, case: Case, bases: tuple[str, ...], baselines: bool,
+                 stage2_no_farther: bool = False) -> tuple[dict, dict]:
     """Every method on one case: ({method: (V, 3) mesh}, {method: wall seconds or None}). ``bases``: which
-    facejax runs, ``"generic"`` (stages 1-4) and/or ``"none"`` (:data:`NOBASIS`)."""
+    facejax runs, ``"generic"`` (stages 1-4) and/or ``"none"`` (:data:`NOBASIS`); ``stage2_no_farther``:
+    facejax's stage 2 guarded (:func:`facejax.geometry.registration.register`)."""
     meshes, times = {"rigid": rigid_start(setup, case)}, {"rigid": None}
     if "generic" in bases:
-        stages, seconds = run_facejax(setup, case)
+        stages, seconds = run_facejax(setup, case, stage2_no_farther=stage2_no_farther)
         meshes.update(zip(STAGES, stages))
         times.update({m: None for m in STAGES[:-1]}, stage4=seconds)
     if "none" in bases:
-        stages, seconds = run_facejax(setup, case, basis=False)
+        stages, seconds = run_facejax(setup, case, basis=False, stage2_no_farther=stage2_no_farther)
         meshes.update(nobasis_stage2=stages[1], nobasis_stage4=stages[3])
         times.update(nobasis_stage2=None, nobasis_stage4=seconds)
     if baselines:
@@ -337,11 +357,16 @@ def summarise(rows: list[dict], methods) -> dict:
     out = {}
     for m in methods:
         errs = [r["methods"][m] for r in rows if m in r["methods"]]
+        if not errs:            # a peer given no case (--baseline-cases 0)
+            continue
         s = {k: float(np.mean([e[k] for e in errs])) for k in ("mean_mm", "median_mm", "p95_mm", "flipped_triangles")}
         gaps = np.array([e["max_gap_mm"] for e in errs])
         s["registrations"] = len(errs)
         s["max_gap_mm"] = float(np.nanmax(gaps)) if np.isfinite(gaps).any() else None
         s["gap_over_2mm"] = int((gaps > GAP_MM).sum())
+        excess = np.array([e["excess_gap_mm"] for e in errs])
+        s["max_excess_gap_mm"] = float(np.nanmax(excess)) if np.isfinite(excess).any() else None
+        s["excess_gap_over_2mm"] = int((excess > GAP_MM).sum())
         secs = [e["seconds"] for e in errs if e["seconds"] is not None]
         s["seconds_median"] = float(np.median(secs)) if secs else None
         s["seconds_mean"] = float(np.mean(secs)) if secs else None
@@ -428,17 +453,21 @@ def table(summary: dict, setup: Setup, cold_s: float, vs: dict, gt_gap: float) -
     fm = setup.face_model
     lines = [f"{fm.name}: correspondence error over the template's {setup.region_name!r} region, averaged over "
              f"the registrations each method ran (the thesis reports no quantitative registration numbers, "
-             f"only Figs. 2.6-2.9). Gap: the largest distance from that region to the scan surface.", "",
+             f"only Figs. 2.6-2.9). Gap: the largest distance from that region to the scan surface; beyond the "
+             f"truth: the largest amount by which a vertex is farther from the scan than the same vertex of the "
+             f"ground truth (what the registration left, not the scan's own gaps).", "",
              "| method | registrations | mean (mm) | median (mm) | p95 (mm) | flipped triangles | largest gap (mm) | "
-             f"gaps > {GAP_MM:g} mm | s / registration (median) |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             f"gaps > {GAP_MM:g} mm | largest gap beyond the truth (mm) | beyond the truth > {GAP_MM:g} mm | "
+             "s / registration (median) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for m, s in summary.items():
         lines.append(f"| {LABELS[m]} | {s['registrations']} | {s['mean_mm']:.3f} | {s['median_mm']:.3f} | "
                      f"{s['p95_mm']:.3f} | {s['flipped_triangles']:.1f} | {_fmt(s['max_gap_mm'], '.2f')} | "
-                     f"{s['gap_over_2mm']} | {_fmt(s['seconds_median'], '.2f')} |")
+                     f"{s['gap_over_2mm']} | {_fmt(s['max_excess_gap_mm'], '.2f')} | {s['excess_gap_over_2mm']} | "
+                     f"{_fmt(s['seconds_median'], '.2f')} |")
     lines += ["", f"facejax's time covers all four stages (stages 1-3 are its intermediate meshes); its first, "
               f"untimed warm-up registration (jit compilation) took {cold_s:.1f} s. The ground truth itself is "
-              f"up to {gt_gap:.2f} mm from the scan (noise and the scan's chords across the curved surface)."]
+              f"up to {gt_gap:.2f} mm from the scan (noise, the scan's chords across curved skin, surface it never saw)."]
     for m in ("stage4", "nobasis_stage4"):
         if m in vs:
             v, target = vs[m], TARGETS[f"{m}_error_ratio_max"]
@@ -459,6 +488,9 @@ def main(argv=None) -> dict:
                     help="facejax with the generic stage-1 basis, without one, or both (each case twice)")
     ap.add_argument("--baselines", action=argparse.BooleanOptionalAction, default=True,
                     help="also run trimesh's nricp_sumner and nricp_amberg")
+    ap.add_argument("--stage2-no-farther", action="store_true",
+                    help="guard facejax's stage 2 against ending farther from the scan than stage 1 (register's "
+                         "stage2_no_farther; off by default, as in register)")
     ap.add_argument("--baseline-cases", type=int, default=None,
                     help="run the peers on this many cases only (default: the preset's; tiny and default: all)")
     args = ap.parse_args(argv)
@@ -484,9 +516,10 @@ def main(argv=None) -> dict:
         case = make_case(setup, i, e, p["scan_vertices"], args.seed)
         if cold_s is None:          # warm up the jitted parts once, so per-registration times exclude compilation
             cold_s = run_facejax(setup, case, basis="generic" in bases)[1]
-        meshes, times = register_all(setup, case, bases, k in peers_on)
+        meshes, times = register_all(setup, case, bases, k in peers_on, args.stage2_no_farther)
         target = gap_target(case.scan)
         stats = {m: {**error_stats(X, case, setup), "max_gap_mm": scan_gap(X, target, setup.region),
+                     "excess_gap_mm": excess_gap(X, case.gt, target, setup.region),
                      "seconds": times[m]} for m, X in meshes.items()}
         rows.append({"identity": i, "expression": e, "scan_vertices": len(case.scan.verts),
                      "gt_max_gap_mm": scan_gap(case.gt, target, setup.region), "methods": stats})
@@ -502,7 +535,7 @@ def main(argv=None) -> dict:
               "template_vertices_actual": len(setup.uv), "template_region": TEMPLATE_REGION.get(fm.name),
               "error_region": setup.region_name, "icp_region_vertices": int(setup.template_valid.sum()),
               "error_region_vertices": int(setup.region.sum()), "scanner": scanner_name(fm),
-              "basis": list(bases), "basis_shapes": len(setup.basis), "scan_confidence_threshold": SCAN_CONFIDENCE,
+              "basis": list(bases), "stage2_no_farther": args.stage2_no_farther, "basis_shapes": len(setup.basis), "scan_confidence_threshold": SCAN_CONFIDENCE,
               "gap_mm": GAP_MM}
     res = {"preset": args.preset, "seed": args.seed, "config": config,
            "baselines": {"run": baselines, "cases": sorted(peers_on), **({"skipped": skipped} if skipped else {})},

@@ -240,3 +240,17 @@ def test_benchmark_quick(tmp_path):
         pytest.skip(row["peer"]["skipped"])
     assert row["ratio"] == pytest.approx(row["median_s"] / row["peer"]["median_s"])
     assert row["mean_error_mm"] < row["peer"]["mean_error_mm"]
+
+
+def test_excess_gap_counts_only_what_the_registration_adds():
+    scan, P = _flat_scan()
+    truth = P.copy()
+    truth[40, 2] += 1.5                   # the truth itself 1.5 mm off the scan there (noise, a chord)
+    X = truth.copy()
+    X[40, 2] += 2.0                       # the registration 2 mm farther still
+    X[10, 2] -= 0.5                       # and 0.5 mm below the scan elsewhere
+    everything = np.ones(len(X), bool)
+    target = ex.gap_target(scan)
+    assert ex.scan_gap(X, target, everything) == pytest.approx(3.5, abs=1e-9)
+    assert ex.excess_gap(X, truth, target, everything) == pytest.approx(2.0, abs=1e-9)
+    assert ex.excess_gap(truth, truth, target, everything) == pytest.approx(0.0, abs=1e-12)

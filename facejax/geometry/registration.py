@@ -223,7 +223,8 @@ def _in_mm(units: str, what: str, points: np.ndarray) -> float:
     if not lo <= span <= hi:
         guess = next((u for u, f in UNITS_TO_MM.items() if lo <= span / k * f <= hi), None)
         hint = f"; if they are in {guess}, pass units={guess!r}" if guess else ""
-        raise ValueError(f"the {what} span {span / k:.4g} {units} ({span:.4g} mm), outside the {lo:.0f}-{hi:.0f} mm "
+        in_mm = "" if k == 1.0 else f" ({span:.4g} mm)"
+        raise ValueError(f"the {what} span {span / k:.4g} {units}{in_mm}, outside the {lo:.0f}-{hi:.0f} mm "
                          f"of a face's landmarks{hint}")
     return k
 
@@ -265,10 +266,11 @@ def _no_farther(X1, X2, target, template_valid, first: StageReport, on: bool = T
     The distance to the scan cannot tell a step that landmarks pull the right way from one they pull
     the wrong way: on ICT expression scans from the subject's own neutral, a smile's full step ends
     farther from the scan (the strong Laplacian bends the surface between the moved mouth corners off
-    it) yet closer in correspondence, which the ICP stages keep; trimming it cost 12% of the final
-    correspondence error (docs/registration.md). So :func:`register` (a subject's own neutral, the same
-    landmark convention) takes the whole step by default and :func:`register_neutral` (another
-    person's or model's template, whose landmarks may mean something else) guards it."""
+    it) yet closer in correspondence, which the ICP stages keep, so trimming it costs final accuracy.
+    So :func:`register` (a subject's own neutral, the same landmark convention) takes the whole step by
+    default and :func:`register_neutral` (another person's or model's template, whose landmarks may
+    mean something else) guards it; a trimmed step (``kept`` < 1) with trusted landmarks is worth a
+    second run with the guard off (docs/registration.md)."""
     if not on:
         return X2, 1.0, _unrestricted_matches(X2, target, template_valid)
     best = None
@@ -416,7 +418,9 @@ def register_neutral(template, faces, scan_verts, scan_faces, landmarks, landmar
                      schedule: Schedule = DEFAULT_SCHEDULE,
                      contour_spacing_mm: float = 2.0, units: str = "mm", progress: bool = False) -> Registration:
     """Neutral registration: similarity alignment on landmarks (Umeyama), a Laplacian deformation with
-    landmark and contour constraints (w = 100 each), then the dense ICP stages. The scan is a mesh or,
+    landmark and contour constraints (w = 100 each, Laplacian weight 1: fixed, ``schedule``'s
+    ``landmark_weight`` and ``laplacian_weight`` are :func:`register`'s stage 2 only), then the dense
+    ICP stages of ``schedule``. The scan is a mesh or,
     with ``scan_faces=None``, a point cloud with unit ``scan_normals``, as in :func:`register`.
     stage2_no_farther (on by default): stage 2 never ends farther from the scan than the similarity
     start; a template from another person or model may carry landmarks that mean other places.

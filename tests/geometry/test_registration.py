@@ -213,7 +213,8 @@ def test_a_point_cloud_scan_registers_like_the_mesh(setup, registered):
     point-to-plane stage matches the planes through the nearest points, so only the scan's sampling
     (about 2 mm between vertices at 6k) separates the two."""
     neutral, basis, sc, landmarks, gt = setup
-    # a cloud has no border to find: its border and hole edges are masked by the caller, as here
+    # a cloud has no border to find: the caller masks it (here the scanner's confidence, at most 0.25 on
+    # borders, already does); holes are left to the side-offset test (icp.CLOUD_REACH)
     keep = sc.confidence > 0.3
     keep[reg._mesh.boundary_vertices(np.asarray(sc.faces))] = False
     cloud = reg.register(neutral, TOP.faces, sc.verts, None, landmarks, LM_IDX, basis, template_valid=VALID,
