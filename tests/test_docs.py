@@ -39,7 +39,11 @@ def docs_env() -> dict:
     return env
 
 
-@pytest.mark.parametrize("name", sorted(BLOCKS))
+# registration.md's nine blocks register five scans (about a minute): a long end-to-end run, in `make test-slow`
+SLOW = {"registration.md"}
+
+
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW else n for n in sorted(BLOCKS)])
 def test_docs_examples_run(tmp_path, name):
     doc = DOCS / name
     blocks = re.findall(r"```python\n(.*?)```", doc.read_text(), re.S)

@@ -29,6 +29,7 @@ def test_workers_build_the_in_process_rigs_in_order():
             np.testing.assert_allclose(a, b, rtol=0, atol=16 * np.finfo(np.float32).eps * np.abs(b).max())
 
 
+@pytest.mark.slow       # two models' rigs and surfaces (about 20 s); the rigs themselves are compared above
 def test_prepare_many_through_processes_gives_the_same_surfaces(monkeypatch):
     monkeypatch.setattr(ict_model, "PROCESS_MIN_IDENTITIES", 2)
     monkeypatch.setattr(rig_workers, "worker_count", lambda: 2)
