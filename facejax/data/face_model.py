@@ -37,7 +37,7 @@ from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["FaceModel", "Mesh", "check_face_model", "prepared", "PREPARE_AHEAD", "texel_uv", "on_texels", "LANDMARK_LAYOUTS", "REQUIRED_REGIONS"]
+__all__ = ["FaceModel", "Mesh", "check_face_model", "prepared", "prepared_on_threads", "PREPARE_AHEAD", "texel_uv", "on_texels", "LANDMARK_LAYOUTS", "REQUIRED_REGIONS"]
 
 LANDMARK_LAYOUTS = ("ibug68", "studio89")    # the 68-point iBUG layout and the thesis's 89-point studio layout
 REQUIRED_REGIONS = ("face", "skin")           # every model names at least these
@@ -108,8 +108,8 @@ _MEMBERS = ("name", "version", "expressions", "landmark_layouts", "regions", "uv
 def prepared(fm, idents: Sequence) -> Iterator[None]:
     """Yield once per identity of ``idents`` (unbatched, in order) when ``fm``'s optional host work for it
     is done, so that the caller evaluates identity i while later ones are prepared: the model's
-    ``prepare_many`` when it has one, else its ``prepare`` on :data:`PREPARE_AHEAD` threads working ahead,
-    else nothing to wait for."""
+    ``prepare_many`` when it has one, else its ``prepare`` on threads (:func:`prepared_on_threads`), else
+    nothing to wait for."""
     many = getattr(fm, "prepare_many", None)
     if many is not None:
         yield from many(idents)
@@ -118,6 +118,12 @@ def prepared(fm, idents: Sequence) -> Iterator[None]:
     if prepare is None:
         yield from (None for _ in idents)
         return
+    yield from prepared_on_threads(prepare, idents)
+
+
+def prepared_on_threads(prepare, idents: Sequence) -> Iterator[None]:
+    """``prepare(ident)`` for each identity on :data:`PREPARE_AHEAD` threads working ahead, yielding once
+    per identity, in order, when its call has returned."""
     with ThreadPoolExecutor(PREPARE_AHEAD) as pool:
         ahead = [pool.submit(prepare, i) for i in idents[:PREPARE_AHEAD]]
         for i in range(len(idents)):

@@ -70,8 +70,10 @@ def make_target(verts: Float[np.ndarray, "Vt 3"], faces, valid=None, *, normals=
             raise ValueError(f"normal {int(np.argmax(length[:, 0] < 1e-12))} is zero: every point needs a direction")
         n = n / length
     else:
+        if normals is not None:
+            raise ValueError("normals are taken from a target mesh itself; pass normals only for a point cloud "
+                             "(faces=None)")
         _mesh.validate(v, faces)
-        n = None if normals is None else normals
     ok = np.ones(len(v), bool) if valid is None else np.asarray(valid, bool).copy()
     if ok.shape != (len(v),):
         raise ValueError(f"valid must be ({len(v)},), got {ok.shape}")
@@ -83,8 +85,6 @@ def make_target(verts: Float[np.ndarray, "Vt 3"], faces, valid=None, *, normals=
         tree = cKDTree(v)
         spacing = float(np.median(tree.query(v, k=2)[0][:, 1])) if len(v) > 1 else 0.0
         return Target(None, n, ok, tree, spacing)
-    if n is not None:
-        raise ValueError("normals are taken from a target mesh itself; pass normals only for a point cloud (faces=None)")
     normals = np.asarray(_mesh.vertex_normals(v, np.asarray(faces)), np.float64)
     return Target(_mesh.surface_index(_mesh.Mesh(v, faces)), normals, ok)
 

@@ -53,7 +53,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from facejax.data.face_model import Mesh, prepared
+from facejax.data.face_model import Mesh, prepared_on_threads
 from facejax.data.ict import albedo as _albedo
 from facejax.data.ict import anatomy as anat
 from facejax.data.ict import facekit
@@ -157,11 +157,6 @@ def _data(source) -> _Data:
     }
     return _Data(kit, an, st, faces.astype(np.int32), cuv.astype(np.float32), vertex_uv.astype(np.float32),
                  index, labels)
-
-
-class _OnThreads(NamedTuple):
-    """A model-like object with only ``prepare``: :func:`prepared`'s thread path for a given hook."""
-    prepare: object
 
 
 def _hat(w):
@@ -297,7 +292,7 @@ class ICTFaceModel:
         when its turn is yielded."""
         idents = list(idents)
         if not (self.rig_processes and len(idents) >= PROCESS_MIN_IDENTITIES and _rig_workers.worker_count() > 1):
-            yield from prepared(_OnThreads(self.prepare), idents)
+            yield from prepared_on_threads(self.prepare, idents)
             return
         keys = [np.asarray(i["shape"], np.float32).tobytes() for i in idents]
         weights = [np.frombuffer(k, np.float32) for k in keys]
