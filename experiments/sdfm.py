@@ -1,15 +1,19 @@
-"""The Semantic Deep Face Model's experiments on SynthFaceDB (issue 7, thesis Sec. 3.2.3).
+"""The Semantic Deep Face Model's experiments on a face model (issues 7 and 21, thesis Sec. 3.2.3): the
+ICT-FaceKit model by default, SynthFaceDB with ``--face-model synthfaces``.
 
-    python -m experiments.sdfm --out out/experiments/sdfm            # default database, ~45 min on 2 cores
-    python -m experiments.sdfm --preset quick                        # a small database, ~3 min
-    python -m experiments.sdfm --dataset facewarehouse --path DIR    # (g) the FaceWarehouse protocol
+    python -m experiments.sdfm --out out/experiments/sdfm_ict                  # ICT, default database
+    python -m experiments.sdfm --face-model synthfaces --out out/experiments/sdfm   # SynthFaceDB, ~45 min
+    python -m experiments.sdfm --preset quick                                  # a small database, minutes
+    python -m experiments.sdfm --dataset facewarehouse --path DIR              # (g) the FaceWarehouse protocol
 
-Data: the embedded default database (:func:`facejax.data.synthfaces.database.default_database`, 224
-identities x 24 expressions at 5k vertices, 24 validation identities, performances of subjects 0-19).
-Training set: every expression (with albedo) of the training identities, plus every ``frame_stride``-th
-frame of all but the last performance of each training subject (no albedo, blendweights fitted to the
-subject's 24 shapes). The last performance of each such subject is held out. SynthFaceDB knows the
-truth: a frame with blendweights ``b`` is the generator evaluated at ``b``.
+Data: the face model's database (:func:`facejax.synth.face_database.face_model_database`: for
+SynthFaceDB its embedded default database, :func:`facejax.data.synthfaces.database.default_database`;
+224 identities in every expression, neutral first, at ~5k vertices, 24 validation identities,
+SynthFaceDB's performances of subjects 0-19, on ICT through its ``from_synthfaces`` and with its
+anatomical mechanisms on). Training set: every expression (with albedo) of the training identities,
+plus every ``frame_stride``-th frame of all but the last performance of each training subject (no
+albedo, blendweights fitted to the subject's own shapes). The last performance of each such subject is
+held out. The face model knows the truth: a frame with blendweights ``b`` is the model evaluated at ``b``.
 
 Sections (each a table in ``results.md``):
 
@@ -31,7 +35,8 @@ Sections (each a table in ``results.md``):
 * (g) the FaceWarehouse protocol (only with ``--dataset facewarehouse``).
 
 Errors are mean per-vertex Euclidean distances (mm) over all vertices unless a column says "face"
-(:func:`facejax.data.synthfaces.layout.face_region`). Writes ``results.json``, ``results.md`` and the
+(the face model's ``"face"`` region). Sections (e) and (f) run on SynthFaceDB only: the landmark
+network's data builder and the albedo crops are written for its layout. Writes ``results.json``, ``results.md`` and the
 figures (``identities.png``, ``expression_strip.png``, ``retarget_strip.png``, ``pca.png``,
 ``extrapolation.png``, ``albedo_sr.png``) into ``--out``.
 """
@@ -56,24 +61,37 @@ from facejax.data import formats
 from facejax.data import synthfaces as sf
 from facejax.data.synthfaces import database as sdb
 from facejax.data.synthfaces import layout as L
-from facejax.data.synthfaces.landmarks import landmark_uv
+from facejax.data.face_models import get_face_model
 from facejax.models import facewarehouse as _fw
 from facejax.models import pca as _pca
 from facejax.models import sdfm, sdfm_fit
-from facejax.synth import training_data
+from facejax.synth import face_database, training_data
 
 ISSUE = {"pca_gain": 0.15, "pca_dims": (8, 16), "dynamic_gain": 0.30}
+
+# (d)'s sweeps and superpositions, per face model: SynthFaceDB's names, and ICT's nearest single shapes
+SWEEPS = {"synthfaces": ("smile", "jaw_open", "mouth_left", "kiss"),
+          "ict": ("mouthSmile_L", "jawOpen", "mouthLeft", "mouthPucker")}
+PAIRS = {"synthfaces": (("mouth_left", "kiss"), ("mouth_left", "mouth_right"), ("smile", "jaw_open"),
+                        ("brows_up", "smile")),
+         "ict": (("mouthLeft", "mouthPucker"), ("mouthLeft", "mouthRight"), ("mouthSmile_L", "jawOpen"),
+                 ("browInnerUp_L", "mouthSmile_L"))}
+# the figures' expression strip: neutral -> SMILE -> KISS
+STRIP = {"synthfaces": ("smile", "kiss"), "ict": ("mouthSmile_L", "mouthPucker")}
 
 
 @dataclass(frozen=True)
 class Config:
-    """One run. ``database``: a :class:`~facejax.data.synthfaces.database.DatabaseConfig` (None = the
-    embedded default); ``steps`` / ``batch``: SDFM training (Adam ``lr``; ``schedule`` "cosine" decays to
+    """One run. ``face_model``: ``"ict"`` or ``"synthfaces"``; ``vertices``: the mesh of a model other than
+    SynthFaceDB (``face_model.mesh(vertices)``); ``database``: a
+    :class:`~facejax.data.synthfaces.database.DatabaseConfig` (None = the default); ``steps`` / ``batch``: SDFM training (Adam ``lr``; ``schedule`` "cosine" decays to
     ``final_lr_frac`` [R: our choice for short CPU budgets], "constant" is the thesis's); ``dims``: latent sizes for (a); ``frame_stride``: training-frame subsampling;
     ``mix``: the fraction of each batch made of synthetic identities (convex mixes of two training subjects, :func:`sdfm.make_sampler`);
     ``pca_geometry_only``: (a)'s models are geometry-only like the PCA they are compared with;
     ``eval_frames``: held-out frames per subject in (b) / (c); ``code_steps``: Adam steps of the
     expression-code optimisation; ``landmark_*`` / ``sr_*``: sections (e) and (f)."""
+    face_model: str = "ict"
+    vertices: int = 5000
     database: sdb.DatabaseConfig | None = None
     steps: int = 2500
     batch: int = 32
@@ -111,29 +129,43 @@ PRESETS = {
 
 @dataclass
 class Data:
-    """The database and what every section shares: train / validation identity indices, the training
-    :class:`sdfm.Dataset`, held-out sequences (index, subject) and the face-region mask."""
+    """The face model, its database and what every section shares: train / validation identity indices,
+    the training :class:`sdfm.Dataset`, held-out sequences (index, subject), the face-region mask and the
+    database's expression names (neutral first)."""
+    fm: object
     db: sdb.Database
     train: np.ndarray
     val: np.ndarray
     dataset: sdfm.Dataset
     heldout: list
     face: np.ndarray
+    expressions: tuple
+
+    def index(self, name: str) -> int:
+        return self.expressions.index(name)
 
 
 def _ident(db, i):
     return jax.tree.map(lambda a: jnp.asarray(a[i]), db.identities)
 
 
-def _frames(db, subject: int, weights: np.ndarray) -> np.ndarray:
-    """Stabilised meshes (T, V, 3) of ``subject`` at blendweights (T, 24), exactly as the generator makes
-    them (no head motion: the SDFM works on stabilised shapes)."""
-    one = jax.tree.map(lambda a: a[None], _ident(db, subject))
-    return sf.faces_in_chunks(one, jnp.asarray(db.uv), weights)[0]
+def _frames(data: Data, subject: int, weights: np.ndarray) -> np.ndarray:
+    """Stabilised meshes (T, V, 3) of ``subject`` at database blendweights (T, nb), exactly as the face
+    model makes them (no head motion: the SDFM works on stabilised shapes)."""
+    db = data.db
+    if data.fm.name == "synthfaces":          # SynthFaceDB's own path, as the issue-7 results were made
+        one = jax.tree.map(lambda a: a[None], _ident(db, subject))
+        return sf.faces_in_chunks(one, jnp.asarray(db.uv), weights)[0]
+    return face_database.database_surfaces(data.fm, jax.tree.map(lambda a: np.asarray(a)[subject], db.identities),
+                                           db.uv, weights)
 
 
 def load_data(cfg: Config, progress: bool = True) -> Data:
-    db = sdb.default_database(cfg.database or sdb.DatabaseConfig(), progress=progress)
+    fm = get_face_model(cfg.face_model)
+    db = face_database.face_model_database(fm, cfg.database or sdb.DatabaseConfig(), vertices=cfg.vertices,
+                                           progress=progress)
+    names = face_database.database_expressions(fm)
+    probe = Data(fm, db, None, None, None, None, None, names)   # enough for _frames
     train, val = np.asarray(db.train), np.asarray(db.validation)
     seqs = {}
     for k in range(db.n_sequences):
@@ -146,13 +178,13 @@ def load_data(cfg: Config, progress: bool = True) -> Data:
         heldout.append((ks[-1], s))
         for k in ks[:-1]:
             w = db.sequence(k)["weights"][:: cfg.frame_stride]
-            frames.append(_frames(db, s, w))
+            frames.append(_frames(probe, s, w))
             subjects.append(np.full(len(w), row[s]))
     static = np.asarray(db.verts[train], np.float32)
     albedo = np.asarray(db.albedo[train], np.float32)
     ds = sdfm.build_dataset(static, albedo, np.concatenate(frames) if frames else None,
                             np.concatenate(subjects) if subjects else None)
-    return Data(db, train, val, ds, heldout, sf.layout.face_region(db.uv))
+    return Data(fm, db, train, val, ds, heldout, np.asarray(fm.region("face", db.uv), bool), names)
 
 
 def geometry_only(data: Data) -> Data:
@@ -238,21 +270,29 @@ def _heldout_frames(data: Data, cfg: Config):
     for k, s in data.heldout:
         w = data.db.sequence(k)["weights"]
         idx = np.linspace(0, len(w) - 1, min(cfg.eval_frames, len(w))).round().astype(int)
-        X = _frames(data.db, s, w[idx])
+        X = _frames(data, s, w[idx])
         shapes = np.asarray(data.db.verts[s], np.float64)
         out.append((s, idx, w[idx], X, np.stack([sdfm.fit_blendweights(shapes, x) for x in X])))
     return out
 
 
 def section_dynamic(params, mcfg, data: Data, cfg: Config, frames) -> dict:
-    """(b): linear blendshape fit vs SDFM with the same weights vs SDFM with an optimised code."""
+    """(b): linear blendshape fit vs SDFM with the same weights vs SDFM with an optimised code; gains
+    are 1 - SDFM / linear (issue 7 asked it of the same weights, issue 21 of the optimised code)."""
     db, norm = data.db, data.dataset.normaliser
     rows = {"linear": [], "sdfm_same_weights": [], "sdfm_optimised_code": []}
     face = {k: [] for k in rows}
+    # scale and floor: how far the frames move from the neutral, and how well the SDFM reproduces the
+    # subject's own training statics (one-hot weights), which bounds what any weights can reach
+    motion, statics, statics_face = [], [], []
     for s, _, _, X, B in tqdm(frames, desc="(b) dynamic frames", leave=False):
         shapes = np.asarray(db.verts[s], np.float64)
         z = sdfm.identity_code(params, mcfg, norm, shapes[0], np.asarray(db.albedo[s, 0], np.float32))
         models = np.asarray(sdfm.synthesize(params, mcfg, norm, z, B)[0])           # every frame at once
+        own = np.asarray(sdfm.synthesize(params, mcfg, norm, z, jnp.eye(mcfg.n_blend))[0])
+        statics.append(_err(own, shapes))
+        statics_face.append(_err(own, shapes, data.face))
+        motion.append(_err(X, shapes[0][None], data.face))
         for x, b, model in zip(X, B, models):
             lin = np.tensordot(b, shapes, 1)
             opt = sdfm_fit.optimize_expression_code(params, mcfg, norm, x, z, b, steps=cfg.code_steps, lr=1e-2)
@@ -261,7 +301,10 @@ def section_dynamic(params, mcfg, data: Data, cfg: Config, frames) -> dict:
                 face[k].append(_err(y, x, data.face))
     out = {k: {"mean_mm": float(np.mean(v)), "face_mean_mm": float(np.mean(face[k]))} for k, v in rows.items()}
     out["frames"] = len(rows["linear"])
+    out["sdfm_training_statics"] = {"mean_mm": float(np.mean(statics)), "face_mean_mm": float(np.mean(statics_face))}
+    out["frame_motion_face_mm"] = float(np.mean(motion))
     out["gain_same_weights_vs_linear"] = 1.0 - out["sdfm_same_weights"]["mean_mm"] / out["linear"]["mean_mm"]
+    out["gain_optimised_code_vs_linear"] = 1.0 - out["sdfm_optimised_code"]["mean_mm"] / out["linear"]["mean_mm"]
     return out
 
 
@@ -277,7 +320,7 @@ def section_retarget(params, mcfg, data: Data, cfg: Config, frames) -> dict:
         for t in targets:
             T0 = np.asarray(db.verts[t, 0], np.float64)
             z_t = sdfm.identity_code(params, mcfg, norm, T0, np.asarray(db.albedo[t, 0], np.float32))
-            truth = _frames(db, t, w)
+            truth = _frames(data, t, w)
             preds = {"sdfm_code_swap": np.asarray(sdfm.synthesize(params, mcfg, norm, z_t, b_fit)[0]),
                      "sdfm_true_weights": np.asarray(sdfm.synthesize(params, mcfg, norm, z_t, w)[0]),
                      "delta_transfer": T0 + (X - shapes[0]), "target_neutral": np.broadcast_to(T0, X.shape)}
@@ -296,22 +339,19 @@ def _linear(shapes, b):
     return np.tensordot(np.asarray(b, np.float64), shapes, 1)
 
 
-SWEEP = ("smile", "jaw_open", "mouth_left", "kiss")
-PAIRS = (("mouth_left", "kiss"), ("mouth_left", "mouth_right"), ("smile", "jaw_open"), ("brows_up", "smile"))
-
-
 def section_extrapolation(params, mcfg, data: Data, weights=np.linspace(-1.0, 2.0, 13)) -> dict:
     """(d): sweep and superposition errors of the SDFM and the identity's linear blendshapes vs truth."""
     db, norm = data.db, data.dataset.normaliser
-    sweep = {e: {"weights": weights.tolist(), "sdfm": [], "linear": []} for e in SWEEP}
-    corner = int(np.argmin(np.linalg.norm(db.uv - landmark_uv("ibug68")[54], axis=1)))   # subject's left corner
+    sweeps, pairs_of = SWEEPS[data.fm.name], PAIRS[data.fm.name]
+    sweep = {e: {"weights": weights.tolist(), "sdfm": [], "linear": []} for e in sweeps}
+    corner = int(np.argmin(np.linalg.norm(db.uv - data.fm.landmark_uv("ibug68")[54], axis=1)))   # left corner
     trace = {}
     for n_i, i in enumerate(data.val):
         shapes = np.asarray(db.verts[i], np.float64)
         z = sdfm.identity_code(params, mcfg, norm, shapes[0], np.asarray(db.albedo[i, 0], np.float32))
-        for e in SWEEP:
-            b = sdfm.affine_blendweights(mcfg, [sf.INDEX[e]], weights[:, None])
-            truth = _frames(db, i, b)
+        for e in sweeps:
+            b = sdfm.affine_blendweights(mcfg, [data.index(e)], weights[:, None])
+            truth = _frames(data, i, b)
             model = np.asarray(sdfm.synthesize(params, mcfg, norm, z, b)[0])
             lin = _linear(shapes, b)
             sweep[e]["sdfm"].append([_err(model[j], truth[j], data.face) for j in range(len(b))])
@@ -319,17 +359,17 @@ def section_extrapolation(params, mcfg, data: Data, weights=np.linspace(-1.0, 2.
             if n_i == 0:
                 trace[e] = {"truth": truth[:, corner].tolist(), "sdfm": model[:, corner].tolist(),
                             "linear": lin[:, corner].tolist()}
-    for e in SWEEP:
+    for e in sweeps:
         for k in ("sdfm", "linear"):
             sweep[e][k] = np.mean(sweep[e][k], 0).tolist()
     pairs = {}
-    for a, c in PAIRS:
+    for a, c in pairs_of:
         es, el = [], []
         for i in data.val:
             shapes = np.asarray(db.verts[i], np.float64)
             z = sdfm.identity_code(params, mcfg, norm, shapes[0], np.asarray(db.albedo[i, 0], np.float32))
-            b = sdfm.affine_blendweights(mcfg, [sf.INDEX[a], sf.INDEX[c]], [1.0, 1.0])
-            truth = _frames(db, i, b[None])[0]
+            b = sdfm.affine_blendweights(mcfg, [data.index(a), data.index(c)], [1.0, 1.0])
+            truth = _frames(data, i, b[None])[0]
             es.append(_err(np.asarray(sdfm.synthesize(params, mcfg, norm, z, b)[0]), truth, data.face))
             el.append(_err(_linear(shapes, b), truth, data.face))
         pairs[f"{a}+{c}"] = {"sdfm_face_mm": float(np.mean(es)), "linear_face_mm": float(np.mean(el))}
@@ -358,8 +398,9 @@ def figure_identities(params, mcfg, data: Data, out: Path, n: int = 6) -> None:
     codes = sdfm.encode_identity(params, mcfg, jnp.asarray(data.dataset.identity_inputs))[0]
     z = sdfm.sample_identities(jax.random.PRNGKey(7), mcfg, n, codes=codes)
     imgs = []
-    for b in (np.eye(24)[0], np.eye(24)[sf.INDEX["smile"]]):
-        v, a = sdfm.synthesize(params, mcfg, norm, z, jnp.broadcast_to(b, (n, 24)))
+    eye = np.eye(mcfg.n_blend)
+    for b in (eye[0], eye[data.index(STRIP[data.fm.name][0])]):
+        v, a = sdfm.synthesize(params, mcfg, norm, z, jnp.broadcast_to(b, (n, mcfg.n_blend)))
         imgs += _panels(np.asarray(v), data.db.faces, np.asarray(a))
     _save(preview.grid_image(imgs, 2, n), out / "identities.png")
 
@@ -370,9 +411,10 @@ def figure_expression_strip(params, mcfg, data: Data, out: Path) -> None:
     norm, db = data.dataset.normaliser, data.db
     i = data.val[0]
     z = sdfm.identity_code(params, mcfg, norm, np.asarray(db.verts[i, 0]), np.asarray(db.albedo[i, 0], np.float32))
-    e = np.eye(24)
-    v1, a1, _ = sdfm.interpolate_expressions(params, mcfg, norm, z, e[0], e[sf.INDEX["smile"]], np.linspace(0, 1, 4))
-    v2, a2, _ = sdfm.interpolate_expressions(params, mcfg, norm, z, e[sf.INDEX["smile"]], e[sf.INDEX["kiss"]],
+    e = np.eye(mcfg.n_blend)
+    smile, kiss = (data.index(n) for n in STRIP[data.fm.name])
+    v1, a1, _ = sdfm.interpolate_expressions(params, mcfg, norm, z, e[0], e[smile], np.linspace(0, 1, 4))
+    v2, a2, _ = sdfm.interpolate_expressions(params, mcfg, norm, z, e[smile], e[kiss],
                                              np.linspace(0, 1, 4)[1:])
     v, a = np.concatenate([v1, v2]), np.concatenate([a1, a2])
     _save(preview.grid_image(_panels(v, db.faces, a), 1, len(v)), out / "expression_strip.png")
@@ -411,11 +453,12 @@ def figure_plots(res: dict, out: Path) -> None:
         axs[0].plot(s["weights"], s["linear"], "--", color=c, label=f"{e} linear")
     axs[0].set(xlabel="expression weight", ylabel="face error vs truth (mm)", yscale="log")
     axs[0].legend(fontsize=6, ncol=2)
-    t = d["trace"]["smile"]
-    w = d["sweep"]["smile"]["weights"]
+    smile = next(iter(d["trace"]))           # the first sweep: SynthFaceDB's smile, ICT's mouthSmile_L
+    t = d["trace"][smile]
+    w = d["sweep"][smile]["weights"]
     for k, style in (("truth", "k-"), ("sdfm", "C0-"), ("linear", "C0--")):
         axs[1].plot(w, np.asarray(t[k])[:, 1], style, label=k)
-    axs[1].set(xlabel="smile weight", ylabel="mouth-corner height y (mm)")
+    axs[1].set(xlabel=f"{smile} weight", ylabel="mouth-corner height y (mm)")
     axs[1].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(out / "extrapolation.png", dpi=120)
@@ -430,12 +473,14 @@ def _row(name, d):
 
 def report(res: dict) -> str:
     a = res["pca"]
-    L = [f"# SDFM on SynthFaceDB ({res['vertices']} vertices, {a['training_identities']} training identities, "
-         f"{res['training_samples']} training samples)", "",
+    model = MODEL_NAMES.get(res.get("face_model", "synthfaces"), res.get("face_model"))
+    nb = res.get("expressions", 24)
+    L = [f"# SDFM on {model} ({res['vertices']} vertices, {a['training_identities']} training identities, "
+         f"{nb} static expressions with the neutral, {res['training_samples']} training samples)", "",
          f"Training: {res['config']['steps']} Adam steps per model, batch {res['config']['batch']}, "
          f"{100 * res['config']['mix']:.0f}% synthetic identities per batch; main model (XYZRGB, n_id = 32, "
          f"n_exp = 256) trained in {res['train_seconds']['main']:.0f} s (2 CPU cores); its validation error over all "
-         f"24 expressions: {res['validation_all_expressions_mm']:.3f} mm.", "",
+         f"{nb} expressions: {res['validation_all_expressions_mm']:.3f} mm.", "",
          f"## (a) held-out identities ({a['validation_identities']} neutrals; mean neutral alone: "
          f"{a['mean_neutral_mm']:.3f} mm; SDFMs {'geometry-only' if a['geometry_only'] else 'XYZRGB'})", "",
          "| latent size | PCA (mm) | SDFM (mm) | gain 1 - SDFM/PCA |", "|---|---|---|---|"]
@@ -444,25 +489,41 @@ def report(res: dict) -> str:
         g = "-" if r.get("gain") is None else f"{100 * r['gain']:+.1f}%"
         L.append(f"| {r['dim']} | {r['pca_mm'] if r['pca_mm'] is None else round(r['pca_mm'], 3)} | {nl} | {g} |")
     b = res["dynamic"]
+    if res.get("face_model") == "ict":
+        L += ["", "ICT's identities are a linear Gaussian model (100 identity shapes with N(0, 1) weights), so "
+              "for them PCA is the optimal linear code: an autoencoder can only match it with a linear map, and "
+              "any gain over PCA at a latent size would have to come from the training procedure, not from "
+              "structure in the data. The ordering above is what was measured."]
     L += ["", f"Issue figure: SDFM at least {100 * ISSUE['pca_gain']:.0f}% below PCA at latent sizes "
           f"{ISSUE['pca_dims']}: " + ", ".join(f"{r['dim']}: {'holds' if r['gain'] is not None and r['gain'] >= ISSUE['pca_gain'] else 'fails'}"
                                                    for r in a["table"] if r["dim"] in ISSUE["pca_dims"]),
           "", f"## (b) held-out performance frames ({b['frames']} frames of {len(res['heldout'])} training subjects)",
           "", "| method | mean (mm) | face (mm) |", "|---|---|---|",
           _row("linear blendshapes (fitted weights)", b["linear"]), _row("SDFM, same weights", b["sdfm_same_weights"]),
-          _row("SDFM, optimised expression code", b["sdfm_optimised_code"]), "",
+          _row("SDFM, optimised expression code", b["sdfm_optimised_code"])]
+    if "sdfm_training_statics" in b:
+        L += [_row("floor: SDFM on the subjects' own training statics", b["sdfm_training_statics"]), "",
+              f"The frames move the face {b['frame_motion_face_mm']:.2f} mm from the subject's neutral on "
+              "average; the last row is the SDFM's error on shapes it was trained on."]
+    L += ["",
           f"Issue figure: SDFM with the same weights at least {100 * ISSUE['dynamic_gain']:.0f}% below the linear "
           f"fit: gain {100 * b['gain_same_weights_vs_linear']:+.1f}% -> "
           f"{'holds' if b['gain_same_weights_vs_linear'] >= ISSUE['dynamic_gain'] else 'fails'}"]
+    if "gain_optimised_code_vs_linear" in b:
+        g = b["gain_optimised_code_vs_linear"]
+        L.append(f"\nIssue 21 figure: SDFM with an optimised expression code at least "
+                 f"{100 * ISSUE['dynamic_gain']:.0f}% below the linear fit: gain {100 * g:+.1f}% -> "
+                 f"{'holds' if g >= ISSUE['dynamic_gain'] else 'fails'}")
     c = res["retarget"]
     L += ["", f"## (c) retargeting by identity-code swap ({c['pairs']} sequence x target pairs, validation targets)",
           "", "| method | mean (mm) | face (mm) |", "|---|---|---|"]
     L += [_row(k.replace("_", " "), c[k]) for k in ("sdfm_code_swap", "sdfm_true_weights", "delta_transfer",
                                                     "target_neutral")]
     d = res["extrapolation"]
+    first = next(iter(d["sweep"]))
     L += ["", "## (d) extrapolation and superposition (face-region error vs the generator, validation identities)",
-          "", "| expression | " + " | ".join(f"w={w:g}" for w in d["sweep"][SWEEP[0]]["weights"]) + " |",
-          "|---|" + "---|" * len(d["sweep"][SWEEP[0]]["weights"])]
+          "", "| expression | " + " | ".join(f"w={w:g}" for w in d["sweep"][first]["weights"]) + " |",
+          "|---|" + "---|" * len(d["sweep"][first]["weights"])]
     for e, s in d["sweep"].items():
         L.append(f"| {e} SDFM | " + " | ".join(f"{x:.2f}" for x in s["sdfm"]) + " |")
         L.append(f"| {e} linear | " + " | ".join(f"{x:.2f}" for x in s["linear"]) + " |")
@@ -489,18 +550,21 @@ def report(res: dict) -> str:
 
 
 _json = io.jsonable
+MODEL_NAMES = {"synthfaces": "SynthFaceDB", "ict": "the ICT-FaceKit model"}
 
 
 
 # ------------------------------------------------------------------------------------------------- main
 
 def run(cfg: Config, out: Path, *, progress: bool = True, reuse: bool = False) -> dict:
-    """Every SynthFaceDB section; trained parameters are kept in ``out/params_<model>.pkl`` and, with
+    """Every section of the face model's database ((e) and (f) on SynthFaceDB only); trained parameters are kept in ``out/params_<model>.pkl`` and, with
     ``reuse``, loaded from there instead of retraining (same config assumed)."""
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     data = load_data(cfg, progress)
-    res = {"config": _json(asdict(cfg)), "vertices": int(data.db.uv.shape[0]),
+    nb = len(data.expressions)
+    res = {"config": _json(asdict(cfg)), "face_model": data.fm.name, "expressions": nb,
+           "vertices": int(data.db.uv.shape[0]),
            "training_samples": int(data.dataset.b.shape[0]), "heldout": data.heldout, "train_seconds": {}}
 
     def trained(name, mcfg, d):
@@ -517,9 +581,9 @@ def run(cfg: Config, out: Path, *, progress: bool = True, reuse: bool = False) -
     # (a) compares identity models with PCA of the geometry, so its SDFMs are geometry-only by default.
     pca_data = geometry_only(data) if cfg.pca_geometry_only else data
     models = {k: trained(f"{'geo' if cfg.pca_geometry_only else 'xyzrgb'}_n_id{k}",
-                         sdfm.Config(n_id=k, albedo=not cfg.pca_geometry_only), pca_data)
+                         sdfm.Config(n_id=k, n_blend=nb, albedo=not cfg.pca_geometry_only), pca_data)
               for k in tqdm(cfg.dims, desc="training (a)'s SDFMs", disable=not progress)}
-    params, mcfg = trained("main", sdfm.Config(), data)
+    params, mcfg = trained("main", sdfm.Config(n_blend=nb), data)
     res["validation_all_expressions_mm"] = validation_error(params, mcfg, data)
     res["pca"] = section_pca(models, pca_data)
     res["pca"]["geometry_only"] = cfg.pca_geometry_only
@@ -527,7 +591,8 @@ def run(cfg: Config, out: Path, *, progress: bool = True, reuse: bool = False) -
     res["dynamic"] = section_dynamic(params, mcfg, data, cfg, frames)
     res["retarget"], strip = section_retarget(params, mcfg, data, cfg, frames)
     res["extrapolation"] = section_extrapolation(params, mcfg, data)
-    res.update(extra_sections(params, mcfg, data, cfg, frames, out, progress))
+    if data.fm.name == "synthfaces":
+        res.update(extra_sections(params, mcfg, data, cfg, frames, out, progress))
     res["seconds"] = time.perf_counter() - t0
     res = _json(res)
     if cfg.figures:
@@ -652,7 +717,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--preset", choices=sorted(PRESETS), default="default")
     ap.add_argument("--out", default="out/experiments/sdfm")
     ap.add_argument("--steps", type=int, help="override the preset's training steps per model")
-    ap.add_argument("--dataset", choices=("synthfaces", "facewarehouse"), default="synthfaces")
+    ap.add_argument("--dataset", choices=("model", "facewarehouse"), default="model",
+                    help="model: the face model's database (--face-model); facewarehouse: (g) with --path")
+    ap.add_argument("--face-model", choices=("ict", "synthfaces"), default="ict")
     ap.add_argument("--path", help="FaceWarehouse root (Tester_<i>/Blendshape/shape_<j>.obj)")
     ap.add_argument("--n-train", type=int, default=140, help="FaceWarehouse: training identities (protocol: 140)")
     ap.add_argument("--scale", type=float, default=1.0, help="FaceWarehouse: multiply coordinates to get mm")
@@ -661,7 +728,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--mix", type=float, help="fraction of synthetic identities per batch (default 0.5)")
     ap.add_argument("--pca-xyzrgb", action="store_true", help="(a) with XYZRGB models instead of geometry-only")
     args = ap.parse_args(argv)
-    cfg = replace(Config(**PRESETS[args.preset]), figures=not args.no_figures)
+    cfg = replace(Config(**PRESETS[args.preset]), figures=not args.no_figures, face_model=args.face_model)
     if args.steps:
         cfg = replace(cfg, steps=args.steps)
     if args.mix is not None:

@@ -19,7 +19,7 @@ from facejax.data.synthfaces import database as sdb
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from models.test_facewarehouse import TESTERS, fake_identities  # noqa: E402
 
-TINY = ex.Config(database=sdb.DatabaseConfig(n_identities=10, n_validation=3, resolution=600,
+TINY = ex.Config(face_model="synthfaces", database=sdb.DatabaseConfig(n_identities=10, n_validation=3, resolution=600,
                                              n_performance_subjects=3, n_sequences=6, frames=(20, 30)),
                  steps=40, dims=(4,), frame_stride=5, eval_frames=3, code_steps=10, retarget_targets=1,
                  landmark_steps=20, landmark_samples=8, sr_identities=2, sr_res=64, sr_steps=3, sr_mesh=600)
