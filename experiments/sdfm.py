@@ -35,8 +35,8 @@ Sections (each a table in ``results.md``):
 * (g) the FaceWarehouse protocol (only with ``--dataset facewarehouse``).
 
 Errors are mean per-vertex Euclidean distances (mm) over all vertices unless a column says "face"
-(the face model's ``"face"`` region). Sections (e) and (f) run on SynthFaceDB only: the landmark
-network's data builder and the albedo crops are written for its layout. Writes ``results.json``, ``results.md`` and the
+(the face model's ``"face"`` region). Section (f) runs on SynthFaceDB only: its albedo crops are
+in SynthFaceDB's UV layout. Writes ``results.json``, ``results.md`` and the
 figures (``identities.png``, ``expression_strip.png``, ``retarget_strip.png``, ``pca.png``,
 ``extrapolation.png``, ``albedo_sr.png``) into ``--out``.
 """
@@ -61,6 +61,7 @@ from facejax.data import formats
 from facejax.data import synthfaces as sf
 from facejax.data.synthfaces import database as sdb
 from facejax.data.synthfaces import layout as L
+from facejax.data.face_model import model_weights, neutral_first
 from facejax.data.face_models import get_face_model
 from facejax.models import facewarehouse as _fw
 from facejax.models import pca as _pca
@@ -164,7 +165,7 @@ def load_data(cfg: Config, progress: bool = True) -> Data:
     fm = get_face_model(cfg.face_model)
     db = face_database.face_model_database(fm, cfg.database or sdb.DatabaseConfig(), vertices=cfg.vertices,
                                            progress=progress)
-    names = face_database.database_expressions(fm)
+    names = neutral_first(fm)
     probe = Data(fm, db, None, None, None, None, None, names)   # enough for _frames
     train, val = np.asarray(db.train), np.asarray(db.validation)
     seqs = {}
@@ -591,8 +592,7 @@ def run(cfg: Config, out: Path, *, progress: bool = True, reuse: bool = False) -
     res["dynamic"] = section_dynamic(params, mcfg, data, cfg, frames)
     res["retarget"], strip = section_retarget(params, mcfg, data, cfg, frames)
     res["extrapolation"] = section_extrapolation(params, mcfg, data)
-    if data.fm.name == "synthfaces":
-        res.update(extra_sections(params, mcfg, data, cfg, frames, out, progress))
+    res.update(extra_sections(params, mcfg, data, cfg, frames, out, progress))
     res["seconds"] = time.perf_counter() - t0
     res = _json(res)
     if cfg.figures:
@@ -606,9 +606,12 @@ def run(cfg: Config, out: Path, *, progress: bool = True, reuse: bool = False) -
 
 
 def extra_sections(params, mcfg, data, cfg, frames, out, progress) -> dict:
-    """(e) landmarks and (f) albedo super-resolution."""
-    return {"landmarks": section_landmarks(params, mcfg, data, cfg, frames, progress),
-            "albedo_sr": section_albedo_sr(cfg, out, progress)}
+    """(e) landmarks and, on SynthFaceDB, (f) albedo super-resolution (its crops are in SynthFaceDB's UV
+    layout)."""
+    res = {"landmarks": section_landmarks(params, mcfg, data, cfg, frames, progress)}
+    if data.fm.name == "synthfaces":
+        res["albedo_sr"] = section_albedo_sr(cfg, out, progress)
+    return res
 
 
 def _texel_box(res: int, fx=(-70.0, 70.0), fy=(-47.0, 61.0)) -> tuple[slice, slice]:
@@ -691,7 +694,8 @@ def section_landmarks(params, mcfg, data: Data, cfg: Config, frames, progress: b
     idents = jax.tree.map(lambda a: np.asarray(a)[np.asarray(subjects)], db.identities)
     t0 = time.perf_counter()
     ldata = training_data.landmark_data(jax.random.PRNGKey(cfg.seed + 5), idents, jnp.asarray(db.uv), norm, mcfg,
-                                        cfg.landmark_samples, n_perf_frames=cfg.landmark_samples // 2)
+                                        cfg.landmark_samples, n_perf_frames=cfg.landmark_samples // 2,
+                                        face_model=data.fm)
     lcfg = ln.Config()
     params_l, res = ln.train_landmark_net(jax.random.PRNGKey(cfg.seed + 6), params, mcfg, ldata, lcfg,
                                           steps=cfg.landmark_steps, progress=progress)
@@ -700,7 +704,7 @@ def section_landmarks(params, mcfg, data: Data, cfg: Config, frames, progress: b
     for s, _, w, X, B in frames:
         shapes = np.asarray(db.verts[s], np.float64)
         alb = np.asarray(db.albedo[s, 0], np.float32)
-        lm = training_data.frontal_landmarks(_ident(db, s), w)
+        lm = training_data.frontal_landmarks(_ident(db, s), model_weights(data.fm, w), face_model=data.fm)
         Y = np.asarray(ln.track_video(params, mcfg, norm, params_l, lcfg, shapes[0], lm, neutral_albedo=alb))
         z = sdfm.identity_code(params, mcfg, norm, shapes[0], alb)
         fitted = np.asarray(sdfm.synthesize(params, mcfg, norm, z, B)[0])

@@ -24,6 +24,11 @@ Conventions, shared by every implementation:
 - **Optional** ``prepare_many(idents) -> Iterator``: the same for a list of identities, yielding once per
   identity, in order, when its work is done; a model that parallelises its own host work better than
   threads can (the ICT model uses worker processes) has one, and :func:`prepared` prefers it.
+- **Neutral first, for the models.** The SDFM's affine blendweights and one-hot statics start with the
+  neutral. A model whose :attr:`expressions` do not start with ``"neutral"`` (the ICT model's 53 shapes)
+  gets one prepended in that space: :func:`neutral_first` names its entries, and :func:`model_weights`
+  maps such weights (..., 1 + E) back to the model's (..., E) (the neutral entry carries no shape, as
+  SynthFaceDB's own neutral entry does). For SynthFaceDB both are the identity.
 - **Optional** ``from_synthfaces(b24) -> (..., E)``: SynthFaceDB's 24 expression weights as the model's own
   (the ICT model has one); :func:`facejax.synth.training_data.performance_weights` plays SynthFaceDB's
   performances on a model through it.
@@ -37,11 +42,12 @@ from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["FaceModel", "Mesh", "check_face_model", "prepared", "prepared_on_threads", "PREPARE_AHEAD", "texel_uv", "on_texels", "LANDMARK_LAYOUTS", "REQUIRED_REGIONS"]
+__all__ = ["FaceModel", "Mesh", "check_face_model", "neutral_first", "model_weights", "NEUTRAL", "prepared", "prepared_on_threads", "PREPARE_AHEAD", "texel_uv", "on_texels", "LANDMARK_LAYOUTS", "REQUIRED_REGIONS"]
 
 LANDMARK_LAYOUTS = ("ibug68", "studio89")    # the 68-point iBUG layout and the thesis's 89-point studio layout
 REQUIRED_REGIONS = ("face", "skin")           # every model names at least these
 PREPARE_AHEAD = 2                             # identities a model's ``prepare`` works on ahead, on threads
+NEUTRAL = "neutral"
 
 
 class Mesh(NamedTuple):
@@ -151,6 +157,23 @@ def check_face_model(fm) -> Any:
     if unknown:
         raise ValueError(f"face model {fm.name!r}: unknown landmark layouts {unknown}; known: {LANDMARK_LAYOUTS}")
     return fm
+
+
+def neutral_first(fm) -> tuple[str, ...]:
+    """``fm``'s expression names with ``"neutral"`` prepended unless it is first (see the module docstring)."""
+    names = tuple(fm.expressions)
+    return names if names[:1] == (NEUTRAL,) else (NEUTRAL,) + names
+
+
+def model_weights(fm, w) -> np.ndarray:
+    """Blendweights ``w`` (..., len(neutral_first(fm))) over :func:`neutral_first` as ``fm``'s own (..., E)
+    float32: the neutral entry dropped where it was prepended, unchanged otherwise."""
+    w = np.asarray(w, np.float32)
+    n_first, n_e = len(neutral_first(fm)), len(fm.expressions)
+    if w.shape[-1:] != (n_first,):
+        raise ValueError(f"neutral-first blendweights must have a last axis of {n_first} "
+                         f"({fm.name!r}'s expressions, neutral first), got shape {w.shape}")
+    return w if n_first == n_e else w[..., 1:]
 
 
 def texel_uv(res: int) -> np.ndarray:

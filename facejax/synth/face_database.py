@@ -6,11 +6,10 @@
 :func:`facejax.data.synthfaces.database.build_database` (identities, a train / validation split,
 SynthFaceDB's blendweight performances with head motion) and evaluates them with the face model:
 
-- **Expressions, neutral first.** The layout's statics start with the neutral (the SDFM's affine
-  blendweights and its one-hot statics assume it). A model whose :attr:`expressions` do not start with
-  ``"neutral"`` (the ICT model's 53 shapes) gets one prepended: :func:`database_expressions`. The
-  database's blendweights ``w`` (..., 1 + E) are the model's ``b = w[..., 1:]`` (:func:`model_weights`),
-  the neutral entry carrying no shape, as SynthFaceDB's own neutral entry does.
+- **Expressions, neutral first** (:func:`facejax.data.face_model.neutral_first`): the layout's statics
+  start with the neutral, as the SDFM assumes. The ICT model's 53 shapes get one prepended; the
+  database's blendweights ``w`` (..., 1 + E) are then the model's ``w[..., 1:]``
+  (:func:`facejax.data.face_model.model_weights`).
 - **Performances** are SynthFaceDB's animations mapped through the model's ``from_synthfaces``
   (:func:`facejax.synth.training_data.performance_weights`), stored as database weights with a zero
   neutral entry, like SynthFaceDB's.
@@ -38,31 +37,12 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from facejax.data.face_model import check_face_model, prepared
+from facejax.data.face_model import model_weights, neutral_first, prepared
 from facejax.data.face_models import get_face_model
 from facejax.data.synthfaces import database as sdb
 from facejax.synth import training_data
 
-__all__ = ["face_model_database", "database_expressions", "model_weights", "database_surfaces"]
-
-NEUTRAL = "neutral"
-
-
-def database_expressions(face_model) -> tuple[str, ...]:
-    """The database's expression names: the model's, with ``"neutral"`` prepended unless it is first."""
-    names = tuple(check_face_model(face_model).expressions)
-    return names if names[:1] == (NEUTRAL,) else (NEUTRAL,) + names
-
-
-def model_weights(face_model, w) -> np.ndarray:
-    """Database blendweights (..., len(database_expressions)) as the model's own (..., E)."""
-    fm = check_face_model(face_model)
-    w = np.asarray(w, np.float32)
-    n_db, n_e = len(database_expressions(fm)), len(fm.expressions)
-    if w.shape[-1:] != (n_db,):
-        raise ValueError(f"database blendweights must have a last axis of {n_db} "
-                         f"({fm.name!r}'s expressions, neutral first), got shape {w.shape}")
-    return w if n_db == n_e else w[..., 1:]
+__all__ = ["face_model_database", "database_surfaces"]
 
 
 def database_surfaces(face_model, ident, uv, w) -> np.ndarray:
@@ -107,7 +87,7 @@ def _build(fm, cfg: sdb.DatabaseConfig, mesh, progress: bool) -> dict:
     perfs = sdb._sample_performances(cfg, key_perf)
     b24 = perfs["weights"]
     to_model = training_data._from_synthfaces(fm)
-    n_db, n_e = len(database_expressions(fm)), len(fm.expressions)
+    n_db, n_e = len(neutral_first(fm)), len(fm.expressions)
     pw = np.asarray(to_model(b24), np.float32)
     perfs["weights"] = pw if n_db == n_e else np.concatenate([np.zeros((len(pw), 1), np.float32), pw], 1)
 

@@ -19,7 +19,7 @@ import numpy as np
 import scipy.spatial.transform
 from jaxtyping import Array, Float
 
-from facejax.data.face_model import FaceModel, check_face_model, on_texels, prepared
+from facejax.data.face_model import FaceModel, check_face_model, model_weights, neutral_first, on_texels, prepared
 from facejax.data.synthfaces import EXPRESSIONS as _SF_EXPRESSIONS
 from facejax.data.synthfaces import performance as _perf
 from facejax.data.synthfaces.model import SYNTHFACES
@@ -157,10 +157,13 @@ def landmark_data(key, idents, uv: Float[Array, "V 2"], norm: sdfm.Normaliser, s
                   face_model: FaceModel = SYNTHFACES) -> LandmarkData:
     """A landmark -> code training set of a face model for identities ``idents`` (dict, leading axis S).
 
-    Per identity: ``n_samples`` random affine blendweight vectors (see ``static_fraction``,
+    Per identity: ``n_samples`` random affine blendweight vectors over the model's expressions with
+    the neutral first (:func:`facejax.data.face_model.neutral_first`; see ``static_fraction``,
     ``max_active``) plus ``n_perf_frames`` frames of a ``perf_kind`` performance
     (:func:`facejax.data.synthfaces.performance.performance`, made affine over SynthFaceDB's 24, then
-    mapped to the model's blendweights as :func:`performance_weights` does). For each, the exact 3-D
+    mapped to the model's blendweights as :func:`performance_weights` does, with the neutral's affine
+    weight in front where the model has no neutral entry). ``b`` is stored in that neutral-first space
+    (the SDFM's); the model is evaluated at :func:`facejax.data.face_model.model_weights` of it. For each, the exact 3-D
     iBUG-68 landmarks (mm, at the face model's landmark UV points) are moved by a random head pose -- rotation about the
     origin (face centre) with each rotation-vector component uniform in +-``max_rotation_deg``,
     x / y translation uniform in +-``max_translation_mm``, and a depth change that scales the image by a
@@ -171,10 +174,10 @@ def landmark_data(key, idents, uv: Float[Array, "V 2"], norm: sdfm.Normaliser, s
     per-actor set, several a pooled one. Deterministic for ``key``.
     """
     fm = check_face_model(face_model)
-    n_blend = len(fm.expressions)
+    n_blend = len(neutral_first(fm))              # the SDFM's blendweights: the model's, neutral first
     if sdfm_cfg.n_blend != n_blend:
-        raise ValueError(f"face model {fm.name!r} has {n_blend} blendweights but the SDFM has "
-                         f"n_blend = {sdfm_cfg.n_blend}")
+        raise ValueError(f"face model {fm.name!r} has {n_blend} blendweights with the neutral first but the "
+                         f"SDFM has n_blend = {sdfm_cfg.n_blend}")
     to_model = _from_synthfaces(fm, "n_perf_frames") if n_perf_frames else None
     if int(n_samples) < 0 or int(n_perf_frames) < 0 or int(n_samples) + int(n_perf_frames) == 0:
         raise ValueError(f"need n_samples >= 0, n_perf_frames >= 0 and at least one sample, got {n_samples}, "
@@ -202,7 +205,7 @@ def landmark_data(key, idents, uv: Float[Array, "V 2"], norm: sdfm.Normaliser, s
     # Host copies: slicing device arrays eagerly would compile one gather per leaf and shape.
     idents = jax.tree.map(np.asarray, idents)
     lm_fn = landmarks_fn(fm)
-    e0 = np.eye(n_blend, dtype=np.float32)[:1]
+    e0 = model_weights(fm, np.eye(n_blend, dtype=np.float32)[:1])    # the neutral, as the model's weights
 
     bs, subject, lm3, geo, x_id = [], [], [], [], []
     perf_keys = jax.random.split(k_perf, S)
@@ -211,14 +214,16 @@ def landmark_data(key, idents, uv: Float[Array, "V 2"], norm: sdfm.Normaliser, s
         if n_perf_frames:
             p = np.asarray(_perf.performance(perf_keys[s], int(n_perf_frames), perf_kind), np.float64)
             p[:, 0] = 1.0 - p[:, 1:].sum(1)                    # SynthFaceDB ignores b[0]; the SDFM is affine
-            # then the model's own (n, E) weights: the landmarks, the targets and the stored b all use
-            # them (the mapping drops SynthFaceDB's neutral weight where the model has no neutral entry)
-            b = np.concatenate([b, np.asarray(to_model(p), np.float64)])
+            m = np.asarray(to_model(p), np.float64)           # the model's own (n, E)
+            if m.shape[1] < n_blend:                          # a prepended neutral: its affine weight
+                m = np.concatenate([1.0 - m.sum(1, keepdims=True), m], 1)
+            b = np.concatenate([b, m])
         ident = jax.tree.map(lambda a: a[s], idents)
         bs.append(b)
         subject.append(np.full(len(b), s))
-        lm3.append(_chunked(lambda c: lm_fn(ident, c), b))
-        geo.append(surfaces(fm, ident, uv, b))
+        own = model_weights(fm, b)                            # what the model is evaluated at
+        lm3.append(_chunked(lambda c: lm_fn(ident, c), own))
+        geo.append(surfaces(fm, ident, uv, own))
         neutral = surfaces(fm, ident, uv, e0)[0]
         albedo = np.asarray(fm.albedo(ident, uv, e0[0])) if sdfm_cfg.albedo else None
         x_id.append(np.asarray(sdfm.to_displacements(norm, neutral, albedo)))
@@ -251,13 +256,15 @@ def sdfm_dataset(key, uv: Float[Array, "V 2"], n_identities: int, *, n_frames: i
     ``kind`` performance (see :func:`facejax.data.synthfaces.performance.performance`; on another face
     model through its ``from_synthfaces``, :func:`performance_weights`). The frames' blendweights are
     refitted to each subject's statics (:func:`facejax.models.sdfm.build_dataset`), so ``n_blend`` is
-    the model's expression count throughout. Returns the
+    the model's expression count with the neutral first throughout
+    (:func:`facejax.data.face_model.neutral_first`: ICT's 53 shapes and a neutral, 54). Returns the
     :class:`facejax.models.sdfm.Dataset` and the identities (pytree with leading axis n_identities)."""
     fm = check_face_model(face_model)
     to_model = _from_synthfaces(fm, "performance frames") if n_frames else None
     k_id, k_perf = jax.random.split(key)
     idents = sample_identities(fm, k_id, n_identities)
-    eye = jnp.eye(len(fm.expressions))
+    # the statics, neutral first (build_dataset's convention), as the model's own weights
+    eye = jnp.asarray(model_weights(fm, np.eye(len(neutral_first(fm)))))
     host = jax.tree.map(np.asarray, idents)
     static = surfaces_of_all(fm, host, uv, eye)       # one compilation for statics and performances
     static_albedo = None

@@ -64,16 +64,22 @@ def test_model_without_mapping_raises():
 
 
 def test_ict_sdfm_and_landmark_data_with_performance_frames():
-    """Two ICT identities in all 53 shapes plus 3 performance frames each: the frames are the model's
-    surfaces under the mapped weights, and the SDFM's blendweights have the model's width. The landmark
-    set's performance samples carry the mapped (model-width) weights its targets were made with."""
+    """Two ICT identities in the neutral and all 53 shapes plus 3 performance frames each: the frames are
+    the model's surfaces under the mapped weights, and the SDFM's blendweights have the model's width plus
+    the neutral in front. The landmark set's performance samples carry the mapped weights its targets
+    were made with, behind the neutral's affine weight."""
     ict = _ict()
     uv = ict.mesh(500).uv
     key = jax.random.PRNGKey(1)
     ds, idents = sdfm_dataset(key, uv, 2, n_frames=3, kind="dialogue", albedo=False, face_model=ict)
     n_e = len(ict.expressions)
-    assert ds.b.shape == (2 * n_e + 2 * 3, n_e)
-    assert ds.target.shape == (2 * n_e + 6, len(uv), 3)
+    nb = n_e + 1                     # ICT's shapes with the neutral first (the SDFM's convention)
+    assert ds.b.shape == (2 * nb + 2 * 3, nb)
+    assert ds.target.shape == (2 * nb + 6, len(uv), 3)
+    # the first static of each identity is its neutral (the identity encoder's input), not browDown_L
+    ident0 = jax.tree.map(lambda a: np.asarray(a)[0], idents)
+    np.testing.assert_allclose(ds.normaliser.mean_neutral + ds.normaliser.sigma_geo * ds.identity_inputs[0],
+                               np.asarray(jax.jit(ict.surface)(ident0, uv)), atol=1e-3)
     np.testing.assert_array_equal(ds.subject[-6:], [0, 0, 0, 1, 1, 1])
     assert np.all(np.isfinite(ds.target))
     # the last frame is identity 1's surface under the mapped performance (as sdfm_dataset draws it)
@@ -86,15 +92,16 @@ def test_ict_sdfm_and_landmark_data_with_performance_frames():
     np.testing.assert_allclose(got, want, atol=1e-3)
 
     # landmark data on the same identities (their rigs are cached): 1 random sample + 3 frames each
-    cfg = sdfm.Config(n_blend=n_e, albedo=False)
+    cfg = sdfm.Config(n_blend=nb, albedo=False)
     lm = landmark_data(key, idents, uv, norm, cfg, 1, n_perf_frames=3, max_active=3, max_rotation_deg=0.0,
                        max_translation_mm=0.0, scale_jitter=0.0, face_model=ict)
-    assert lm.b.shape == (8, n_e) and lm.target.shape == (8, len(uv), 3)
+    assert lm.b.shape == (8, nb) and lm.target.shape == (8, len(uv), 3)
+    np.testing.assert_allclose(lm.b.sum(1), 1.0, atol=1e-6)                # affine, neutral included
     k_lm = jax.random.split(jax.random.fold_in(key, 1), 2)[1]        # identity 1's, as landmark_data draws it
     p24 = np.asarray(performance(k_lm, 3, "dialogue"), np.float64)
     p24[:, 0] = 1.0 - p24[:, 1:].sum(1)
-    np.testing.assert_allclose(lm.b[-3:], np.asarray(ict.from_synthfaces(p24)), atol=1e-6)
-    # ICT has no neutral entry: SynthFaceDB's neutral weight is dropped, not put on browDown_L
-    np.testing.assert_allclose(lm.b[-3:], performance_weights(ict, k_lm, 3, "dialogue"), atol=1e-6)
-    want = np.asarray(jax.jit(ict.surface)(ident, uv, lm.b[-1]))
+    np.testing.assert_allclose(lm.b[-3:, 1:], np.asarray(ict.from_synthfaces(p24)), atol=1e-6)
+    # ICT has no neutral entry: SynthFaceDB's neutral weight goes to the prepended neutral, not browDown_L
+    np.testing.assert_allclose(lm.b[-3:, 1:], performance_weights(ict, k_lm, 3, "dialogue"), atol=1e-6)
+    want = np.asarray(jax.jit(ict.surface)(ident, uv, lm.b[-1, 1:]))
     np.testing.assert_allclose(norm.mean_neutral + norm.sigma_geo * lm.target[-1], want, atol=1e-3)
