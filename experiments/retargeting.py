@@ -1,17 +1,34 @@
-"""Performance retargeting on SynthFaceDB (issue 6, thesis Sec. 4.2.4): ours vs global blendshapes, deformation
-transfer and delta transfer, with the thesis's ablations.
+"""Performance retargeting on a face model (issues 6 and 21, thesis Sec. 4.2.4): ours vs global blendshapes,
+deformation transfer and delta transfer, with the thesis's ablations.
 
-    python -m experiments.retargeting --out out/experiments/retargeting          # default: 5k, 5 x 6 pairs
-    python -m experiments.retargeting --quick                                      # 2 x 2 pairs, no ablations
+    python -m experiments.retargeting                                  # ICT-FaceKit, 5k, 5 x 6 pairs
+    python -m experiments.retargeting --face-model synthfaces          # the same on SynthFaceDB
+    python -m experiments.retargeting --quick                          # 2 x 2 pairs, no ablations
 
-The characters come from a face model (:data:`FACE_MODEL`, SynthFaceDB; any
-:class:`facejax.data.face_model.FaceModel` with a skull and a ``stable_weights`` method), which knows
-the exact answer: the retarget of a source frame with blendweights ``b`` is the *target* identity
-evaluated with the same ``b`` (``face_model.surface(target, uv, b)``), in the canonical frame (no head
-motion). Every character's rig is the first 20 of the face model's expressions (neutral first); sources
-and targets are distinct identities of ``training_data.sample_identities``. The performances are
-SynthFaceDB's blendweight animations (:mod:`facejax.data.synthfaces.performance`), so another face
-model needs SynthFaceDB's expression names for protocol (b).
+The characters come from a face model (``--face-model``, :data:`facejax.data.face_models.FACE_MODELS`,
+default ICT; one with a skull and a ``stable_weights`` method), which knows the exact answer: the
+retarget of a source frame with blendweights ``b`` is the *target* identity evaluated with the same
+``b`` (``face_model.surface(target, uv, b)``), in the canonical frame (no head motion). Sources and
+targets are distinct identities of ``training_data.sample_identities``.
+
+The experiment works in SynthFaceDB's expression space on every model. Every character's rig is
+SynthFaceDB's first 20 expressions by name (:data:`RIG_EXPRESSIONS`, neutral first), evaluated through
+the model's ``blendweights`` (:func:`rig_weights`), and the performances are SynthFaceDB's blendweight
+animations over its 24 expressions (:mod:`facejax.data.synthfaces.performance`) mapped to the model's
+weights by :func:`facejax.synth.training_data.performance_weights`. On SynthFaceDB both are its own
+weights, unchanged. ICT's 53 ARKit-style shapes have no neutral and other names; through its
+``SYNTHFACES_MAP`` (``ICT.from_synthfaces``, the upstream FACS table) its rig holds the same 20
+expressions (``smile`` is both ``mouthSmile`` shapes with a little ``cheekSquint``; the neutral is all
+zeros) and its performances the same animations, so the protocols, the held-out expressions and the
+per-expression tables compare between the models. ICT's own first 20 shapes would be brows, cheeks and
+eyes only, and the performances, which move the jaw and lips most, would fall mostly outside the rig.
+On ICT the ground truth is the model itself (its jaw, lip contact, composition and correctives), which
+no rig of its shapes spans exactly.
+
+The mesh (:func:`character_mesh`): SynthFaceDB's grid (``"5k"``: 5,016 vertices); ICT's skin without
+the mouth and eye sockets at about as many vertices. Errors are measured over SynthFaceDB's ``"face"``
+region and ICT's ``"narrow_face"`` (:data:`ERROR_REGION`: ICT's ``"face"`` runs down the throat and round
+the ears).
 
 Protocols.
 
@@ -36,9 +53,11 @@ rigid motion is handled alike: every method starts from one weighted Kabsch fit 
 onto the frame with temples-only weights (``stable_weights(uv, forehead=0, nose_bridge=0,
 cheekbones=0)``, see :mod:`facejax.retarget.baselines`); ours and the global rig then refine it in
 their fits, deformation and delta transfer use it as is (``rigid=True``); deformation transfer's
-translation anchor uses the same weights. Errors are per-vertex Euclidean distances (mm) over the face
-region (the face model's ``"face"`` region), pooled over frames; per-region means use its ``brows``,
-``eyes`` and ``mouth`` regions, the rest of the face counting as ``skin``.
+translation anchor uses the same weights. Errors are per-vertex Euclidean distances (mm) over the error
+region, pooled over frames; per-region means use the model's ``brows``, ``eyes`` and ``mouth`` regions
+where it has them inside the error region, the rest of the face counting as ``skin``. ICT names no brows
+and its ``"mouth"`` is the mouth socket, which its mesh leaves out: its tables have ``skin`` and ``eyes``
+(the eyelid skin over the eyeballs) only; no region is derived for it.
 
 Ablations (protocol A on the first ``ablation_sources`` x ``ablation_targets`` pairs): patch count,
 overlap rings, λ_O (source patch-fit error, patch disagreement, local-only and two-step retarget),
@@ -69,9 +88,10 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from facejax.data.face_model import check_face_model
-from facejax.data.synthfaces.model import SYNTHFACES
+from experiments.registration import template_mesh
+from facejax.data.face_models import DEFAULT_FACE_MODEL, FACE_MODELS, get_face_model
 from facejax.data.synthfaces import performance as perf
+from facejax.data.synthfaces.expressions import EXPRESSIONS as SF_EXPRESSIONS
 from facejax.retarget import alm as _alm
 from facejax.retarget import baselines as rb
 from facejax.retarget import evaluation as ev
@@ -81,18 +101,26 @@ from facejax.retarget import pipeline
 from facejax.synth import regions as synth_regions
 from facejax.synth import training_data
 
-FACE_MODEL = SYNTHFACES                        # where the characters come from
-RIG = 20                                       # shapes per character: the first 20 expressions
+RIG = 20                                       # shapes per character: SynthFaceDB's first 20 expressions
+RIG_EXPRESSIONS = tuple(SF_EXPRESSIONS[:RIG])  # by SynthFaceDB's names (neutral first), on every face model
+# The error region per face model: ICT's "face" part runs down the throat and round the ears, so its
+# "narrow_face" (as experiments.registration) is the one comparable with SynthFaceDB's "face"
+ERROR_REGION = {"ict": "narrow_face"}
+RESOLUTIONS = {"5k": 5000, "50k": 50000, "95k": 95000}    # a grid name as a vertex count (cut meshes)
 METHODS = ("ours", "ours_local", "global", "deformation", "delta")
 BASELINES = ("global", "deformation", "delta")
 REFERENCE = "neutral"
 ABLATIONS = ("patches", "rings", "lam_o", "shapes", "local_vs_global", "rigid")
-REGIONS = ("skin", "brows", "eyes", "mouth")   # per-region errors; "skin": the face outside the other three
+# per-region errors; "skin": the face outside the others. A face model's run keeps those it names with
+# vertices in its error region (Data.regions): ICT has no brows, and its "mouth" is the mouth socket,
+# which the skin mesh leaves out, so its tables show skin and eyes (its eyelids) only
+REGIONS = ("skin", "brows", "eyes", "mouth")
 LABELS = {"ours": "ours (patch retarget + ALM)", "ours_local": "ours, local only (no ALM)",
           "global": "global blendshapes (same rig)", "deformation": "deformation transfer",
           "delta": "delta transfer", "alm_coef": "ALM-coefficient transfer (rigid separated)",
           "neutral": "target neutral (reference: no retarget)"}
-ISSUE_RATIO = 0.8          # issue 6: ours <= 0.8 x the best baseline's mean error on held-out shapes
+ISSUE_RATIO = 0.8          # issue 6: ours <= 0.8 x the best baseline's mean error (held-out shapes); issue 21: on performances
+MODEL_NAMES = {"synthfaces": "SynthFaceDB", "ict": "ICT-FaceKit"}
 THESIS = {  # the thesis's findings (Ch. 4.2; qualitative, no numbers), quoted beside our tables
     "main": "ours has the lowest error; deformation and delta transfer vary between sources; the 20-shape "
             "global rig lacks expressiveness (heat maps, Fig. 4.12-4.13; user study Table 4.1: ours chosen "
@@ -111,12 +139,15 @@ THESIS = {  # the thesis's findings (Ch. 4.2; qualitative, no numbers), quoted b
 
 @dataclass(frozen=True)
 class Config:
-    """One run. ``resolution``: ``"5k"``, ``"50k"``, ``"95k"`` or a vertex count (tests); ``patches``:
+    """One run. ``face_model``: a name of :data:`facejax.data.face_models.FACE_MODELS` (see
+    :func:`character_mesh` for its mesh); ``resolution``: ``"5k"``, ``"50k"``, ``"95k"`` or a vertex
+    count (tests); ``patches``:
     None = 100 below 20k vertices, else 400 (thesis); ``rot_deg`` / ``trans_mm``: bounds of the source
     frames' rigid motion; ``noise_mm``: Gaussian noise (per coordinate) on source frames; ``lam_reg``,
     ``lam_o``: Eq. 4.10 weights; ``max_iters``: ALM steps; ``ablations``: which of :data:`ABLATIONS` to
     run on the first ``ablation_sources`` x ``ablation_targets`` pairs; ``ablate_*``: their settings
     (``ablate_patches`` None = by resolution); ``figures`` / ``figure_px``: write the PNGs, panel size."""
+    face_model: str = DEFAULT_FACE_MODEL
     resolution: str | int = "5k"
     sources: int = 5
     targets: int = 6
@@ -167,9 +198,11 @@ def ablation_patch_counts(cfg: Config, n_verts: int) -> tuple:
 
 class Data(NamedTuple):
     """Shared data: ``topology``; ``uv`` (V, 2); ``faces`` (F, 3); ``region`` (V,) bool, where errors are
-    measured; ``labels`` (V,) int into :data:`REGIONS`; ``rigid_weights`` (V,), the Kabsch weights all
+    measured (the face model's ``region_name`` region); ``labels`` (V,) int into ``regions``, the names
+    of :data:`REGIONS` this model has in ``region``; ``rigid_weights`` (V,), the Kabsch weights all
     methods start from; ``S`` (I_s, 20, V, 3) and ``T`` (I_t, 20, V, 3) float32 mm, the rigs of the
-    sources and targets; ``idents``: the identity batch (sources first, then targets)."""
+    sources and targets; ``idents``: the identity batch (sources first, then targets); ``fm``: the face
+    model."""
     topology: object
     uv: np.ndarray
     faces: np.ndarray
@@ -179,29 +212,68 @@ class Data(NamedTuple):
     S: np.ndarray
     T: np.ndarray
     idents: dict
+    fm: object
+    region_name: str
+    regions: tuple
+
+
+def character_mesh(fm, resolution):
+    """The characters' topology: SynthFaceDB's grid ``fm.mesh(resolution)``; ICT's skin cut to its
+    ``"skin"`` region (the mouth and eye sockets, inside the head, left out as a capture sees the face)
+    at about ``resolution`` vertices (:func:`experiments.registration.template_mesh`; the 5k grid's 5,016
+    against about 5,000), so both models run at comparable sizes."""
+    if fm.name == "synthfaces":
+        return fm.mesh(resolution)
+    n = RESOLUTIONS.get(resolution, resolution)
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)):
+        raise ValueError(f"resolution must be one of {sorted(RESOLUTIONS)} or a vertex count, got {resolution!r}")
+    return template_mesh(fm, int(n))
+
+
+def rig_weights(fm) -> np.ndarray:
+    """The rig's blendweights (20, E) over ``fm``'s expressions: :data:`RIG_EXPRESSIONS` by SynthFaceDB's
+    names (``fm.blendweights``: one-hot on SynthFaceDB, ICT's shapes through its ``SYNTHFACES_MAP``), so
+    every model's rig holds the same expressions, neutral first, and the performances, SynthFaceDB's
+    blendweight animations, map onto the same shapes (:func:`performance_frames`)."""
+    return np.stack([np.asarray(fm.blendweights(e), np.float32) for e in RIG_EXPRESSIONS])
 
 
 def make_data(cfg: Config) -> Data:
     """Sample ``cfg.sources + cfg.targets`` distinct identities from ``cfg.seed`` and evaluate their rigs."""
     if cfg.sources < 1 or cfg.targets < 1:
         raise ValueError(f"need at least one source and one target, got {cfg.sources} and {cfg.targets}")
-    fm = check_face_model(FACE_MODEL)
-    top = fm.mesh(cfg.resolution)
+    if cfg.face_model not in FACE_MODELS:
+        raise ValueError(f"face_model must be one of {FACE_MODELS}, got {cfg.face_model!r}")
+    fm = get_face_model(cfg.face_model)
+    if not fm.has_skull or not hasattr(fm, "stable_weights"):
+        raise ValueError(f"face model {fm.name!r} needs a skull and a stable_weights method")
+    top = character_mesh(fm, cfg.resolution)
     uv = np.asarray(top.uv)
+    region_name = ERROR_REGION.get(fm.name, "face")
+    region = np.asarray(fm.region(region_name, uv), bool)
+    labels, regions = _labels(fm, uv, region)
     ids = training_data.sample_identities(fm, jax.random.PRNGKey(cfg.seed), cfg.sources + cfg.targets)
-    data = Data(top, uv, np.asarray(top.faces), fm.region("face", uv), _labels(fm, uv),
+    data = Data(top, uv, np.asarray(top.faces), region, labels,
                 np.asarray(fm.stable_weights(uv, forehead=0.0, nose_bridge=0.0, cheekbones=0.0), np.float32),
-                None, None, ids)
-    shapes = _faces(data, np.eye(len(fm.expressions), dtype=np.float32)[:RIG])
+                None, None, ids, fm, region_name, regions)
+    shapes = _faces(data, rig_weights(fm))
     return data._replace(S=shapes[:cfg.sources], T=shapes[cfg.sources:])
 
 
-def _labels(fm, uv) -> np.ndarray:
-    """Region index (V,) into :data:`REGIONS` of every vertex (0, skin, where no other region claims it)."""
+def _labels(fm, uv, region) -> tuple[np.ndarray, tuple]:
+    """Region index (V,) of every vertex into the returned names: ``"skin"`` (0, where no other region
+    claims it), then each of :data:`REGIONS` that ``fm`` names and that has vertices in ``region`` (a
+    region the model lacks, or one outside the error region, is left out rather than reported empty)."""
     labels = np.zeros(len(uv), np.int32)
-    for k, name in enumerate(REGIONS[1:], 1):
-        labels[fm.region(name, uv)] = k
-    return labels
+    names = [REGIONS[0]]
+    for name in REGIONS[1:]:
+        if name not in fm.regions:
+            continue
+        mask = np.asarray(fm.region(name, uv), bool)
+        if (mask & region).any():
+            labels[mask] = len(names)
+            names.append(name)
+    return labels, tuple(names)
 
 
 def _ident(data: Data, i: int) -> dict:
@@ -211,7 +283,7 @@ def _ident(data: Data, i: int) -> dict:
 def skull(data: Data, who: str, i: int):
     """The cranium mesh of source or target ``i`` (``who`` ``"source"`` / ``"target"``)."""
     k = i if who == "source" else data.S.shape[0] + i
-    return synth_regions.skull_mesh(_ident(data, k), data.topology, FACE_MODEL)
+    return synth_regions.skull_mesh(_ident(data, k), data.topology, data.fm)
 
 
 def _noise(cfg: Config, shape, *tag) -> np.ndarray:
@@ -233,15 +305,21 @@ def leave_out_frames(data: Data, cfg: Config, s: int, shapes) -> tuple[np.ndarra
 
 
 def _faces(data: Data, b: np.ndarray) -> np.ndarray:
-    """Every identity (sources, then targets) under blendweights ``b`` (E, nb): (I, E, V, 3) float32 mm.
-    Evaluated in zero-padded chunks of the rig's size, so the surface compiled for the rigs is reused."""
-    return training_data.surfaces_of_all(FACE_MODEL, data.idents, data.uv, b, chunk=RIG).astype(np.float32)
+    """Every identity (sources, then targets) under the model's blendweights ``b`` (n, E): (I, n, V, 3)
+    float32 mm. Evaluated in zero-padded chunks of the rig's size, so the surface compiled for the rigs
+    is reused."""
+    return training_data.surfaces_of_all(data.fm, data.idents, data.uv, b, chunk=RIG).astype(np.float32)
 
 
 def performance_frames(data: Data, cfg: Config, s: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Source ``s``'s performance: ``(b (F, 24), X (F, V, 3) source frames with head motion and noise,
-    G (I_t, F, V, 3) the ground truth of every target, canonical frame)``."""
-    b = perf.performance(jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 2), s), cfg.perf_frames, cfg.perf_kind)
+    """Source ``s``'s performance: ``(b (F, E) the model's blendweights, X (F, V, 3) source frames with
+    head motion and noise, G (I_t, F, V, 3) the ground truth of every target, canonical frame)``. The
+    performance is SynthFaceDB's (F, 24) animation mapped to the model's weights
+    (:func:`facejax.synth.training_data.performance_weights`: unchanged on SynthFaceDB, ICT's
+    ``from_synthfaces``), the map :func:`rig_weights` uses, so a frame with one expression at full
+    strength is that rig shape."""
+    b = training_data.performance_weights(data.fm, jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 2), s),
+                                          cfg.perf_frames, cfg.perf_kind)
     rv, tt = perf.head_motion(jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 3), s), cfg.perf_frames,
                               max_rotation_deg=cfg.rot_deg, max_translation_mm=cfg.trans_mm)
     allf = _faces(data, np.asarray(b))
@@ -347,8 +425,8 @@ def region_errors(Y: np.ndarray, G: np.ndarray, region: np.ndarray) -> np.ndarra
 
 
 def summarise(err: np.ndarray, data: Data) -> dict:
-    """mean / p95 / max (mm) over pooled errors (n, V_region), and the mean of each region."""
-    return ev.error_summary(err, data.labels[data.region], REGIONS)
+    """mean / p95 / max (mm) over pooled errors (n, V_region), and the mean of each of ``data.regions``."""
+    return ev.error_summary(err, data.labels[data.region], data.regions)
 
 
 def cross_source_spread(outputs: list[np.ndarray], region: np.ndarray) -> float | None:
@@ -421,7 +499,7 @@ def run_leave_out(data: Data, cfg: Config, layout, sources, targets, methods=MET
             X, _ = leave_out_frames(data, cfg, s, val)
             G = data.T[t, val]
             Y, sec = retarget_methods(src, tgt, dt, X, w, methods, cfg.max_iters)
-            row = {"source": s, "target": t, "held_out": [FACE_MODEL.expressions[i] for i in val], "n_shapes": len(idx)}
+            row = {"source": s, "target": t, "held_out": [RIG_EXPRESSIONS[i] for i in val], "n_shapes": len(idx)}
             for m in methods:
                 e = region_errors(Y[m], G, data.region)
                 errors[m].append(e)
@@ -446,7 +524,7 @@ def run_leave_out(data: Data, cfg: Config, layout, sources, targets, methods=MET
             "spread": spread, "outputs": outputs, "val": vals, "target_models": target_split_models,
             "per_expression": {k: {"pairs": len(v[methods[0]]), **{m: float(np.mean(x)) for m, x in v.items()}}
                                for k, v in sorted(per_expr.items(),
-                                                   key=lambda kv: FACE_MODEL.expressions.index(kv[0]))},
+                                                   key=lambda kv: RIG_EXPRESSIONS.index(kv[0]))},
             "seconds_per_frame": {m: v / max(n_frames, 1) for m, v in secs.items()}}
 
 
@@ -596,10 +674,10 @@ def target_rig_fit(data: Data, cfg: Config, layout, targets, lam_reg_ls: float =
             e = region_errors(Y[m], G, data.region)
             err[m].append(e)
             for i, ek in zip(val, e):
-                per_expr.setdefault(FACE_MODEL.expressions[i], {k: [] for k in err})[m].append(float(ek.mean()))
+                per_expr.setdefault(RIG_EXPRESSIONS[i], {k: [] for k in err})[m].append(float(ek.mean()))
     mean = {m: float(np.concatenate(v).mean()) for m, v in err.items()}
     per_expr = {k: {"thesis": float(np.mean(v["ours_local"])), "least_squares": float(np.mean(v["least_squares"]))}
-                for k, v in sorted(per_expr.items(), key=lambda kv: FACE_MODEL.expressions.index(kv[0]))}
+                for k, v in sorted(per_expr.items(), key=lambda kv: RIG_EXPRESSIONS.index(kv[0]))}
     return {"thesis": {"ours": mean["ours"], "ours_local": mean["ours_local"]},
             "least_squares": mean["least_squares"], "per_expression": per_expr}
 
@@ -646,6 +724,19 @@ VIEW = dict(fov_deg=17.0, center=(0.0, -5.0, 0.0), light=(0.2, 0.3, 1.0))
 CMAP = "magma_r"
 
 
+def view(data: Data) -> dict:
+    """The figures' camera: :data:`VIEW` on SynthFaceDB; on another model, centred on the error region of
+    the first target's neutral, its height filling the frame as SynthFaceDB's face fills :data:`VIEW`'s
+    (1.2 x its half-height at the preview's 700 mm)."""
+    if data.fm.name == "synthfaces":
+        return VIEW
+    x = data.T[0, 0][data.region]
+    lo, hi = x.min(0), x.max(0)
+    half = 0.5 * max(hi[0] - lo[0], hi[1] - lo[1])
+    return {**VIEW, "center": (float(0.5 * (lo[0] + hi[0])), float(0.5 * (lo[1] + hi[1])), 0.0),
+            "fov_deg": float(2 * np.degrees(np.arctan(1.2 * half / 700.0)))}
+
+
 def heatmap(path: Path, data: Data, mesh: np.ndarray, errors: dict, title: str, size: int = 300) -> float:
     """Render the ground-truth target ``mesh`` (V, 3) once per method of ``errors`` ({method: (V,) mm}),
     coloured by that method's error (grey outside the face region) on one linear colour scale from 0 to
@@ -663,7 +754,7 @@ def heatmap(path: Path, data: Data, mesh: np.ndarray, errors: dict, title: str, 
     fig, axes = plt.subplots(1, cols, figsize=(2.7 * cols + 1.0, 3.4), squeeze=False)
     for ax, (m, e) in zip(axes[0], errors.items()):
         albedo = np.where(data.region[:, None], ev.error_heatmap_colors(e, vmax, CMAP), 0.35)
-        img = preview.render(mesh, data.faces, albedo, size=size, **VIEW)
+        img = preview.render(mesh, data.faces, albedo, size=size, **view(data))
         ax.imshow(preview.to_srgb(img))
         ax.axis("off")
         ax.set_title(f"{LABELS[m].split(' (')[0]}\nmean {e[data.region].mean():.2f} mm", fontsize=9)
@@ -685,7 +776,8 @@ def strip(path: Path, data: Data, source_frame: np.ndarray, outputs: dict, gt: n
 
     from facejax.render import preview
 
-    render = lambda v, a=None: preview.to_srgb(preview.render(v, data.faces, a, size=size, **VIEW))
+    cam = view(data)
+    render = lambda v, a=None: preview.to_srgb(preview.render(v, data.faces, a, size=size, **cam))
     e = np.linalg.norm(outputs["ours"] - gt, axis=-1)
     vmax = _vmax([e[data.region]])
     panels = [("source frame (input)", render(source_frame))]
@@ -705,8 +797,8 @@ def strip(path: Path, data: Data, source_frame: np.ndarray, outputs: dict, gt: n
 
 # ---------------------------------------------------------------------------------------------- tables
 
-def _region_cells(s: dict) -> str:
-    return " | ".join(f"{s['regions'].get(r, float('nan')):.3f}" for r in REGIONS)
+def _region_cells(s: dict, names) -> str:
+    return " | ".join(f"{s['regions'].get(r, float('nan')):.3f}" for r in names)
 
 
 def _f(x, spec=".3f"):
@@ -732,15 +824,22 @@ def _target_rig_lines(a: dict, r: dict) -> list[str]:
 def tables(res: dict) -> str:
     """The Markdown report of a :func:`run` result."""
     c, a, b = res["config"], res["leave_out"], res.get("performances")
-    L = [f"SynthFaceDB retargeting, {c['vertices']} vertices, {c['patches_actual']} patches, {c['rings']} rings; "
-         f"{c['sources']} sources x {c['targets']} targets; errors over the face region (mm), pooled over frames.",
+    names = c["regions"]
+    missing = [r for r in REGIONS if r not in names]
+    L = [f"{MODEL_NAMES.get(c['face_model'], c['face_model'])} retargeting (--face-model {c['face_model']}), "
+         f"{c['vertices']} vertices, {c['patches_actual']} patches, {c['rings']} rings; "
+         f"{c['sources']} sources x {c['targets']} targets; errors over the model's {c['error_region']!r} region "
+         f"(mm), pooled over frames"
+         + (f"; no {' or '.join(repr(r) for r in missing)} column: the model has no such region on its mesh's "
+            f"error region (skin is the rest)." if missing else "."),
          "", f"Thesis: {THESIS['main']}.", "",
          f"### (a) Leave-out: {c['n_out']} held-out shapes per target split, models from {RIG - c['n_out']} shapes",
-         "", f"| method | mean | p95 | {' | '.join(REGIONS)} | cross-source spread |",
-         "|---|---|---|" + "---|" * len(REGIONS) + "---|"]
+         "", f"| method | mean | p95 | {' | '.join(names)} | cross-source spread |",
+         "|---|---|---|" + "---|" * len(names) + "---|"]
     for m in METHODS + (REFERENCE,):
         s = a["summary"][m]
-        L.append(f"| {LABELS[m]} | {s['mean']:.3f} | {s['p95']:.3f} | {_region_cells(s)} | {_f(a['spread'][m])} |")
+        L.append(f"| {LABELS[m]} | {s['mean']:.3f} | {s['p95']:.3f} | {_region_cells(s, names)} | "
+                 f"{_f(a['spread'][m])} |")
     L += ["", "Per held-out expression (mean over the pairs that hold it out):", "",
           "| expression | pairs | " + " | ".join(METHODS) + " |", "|---|---|" + "---|" * len(METHODS)]
     for name, v in a["per_expression"].items():
@@ -759,13 +858,15 @@ def tables(res: dict) -> str:
           + ", ".join(f"{m} {a['seconds_per_frame'][m]:.3f}" for m in METHODS) + "."]
     if b:
         L += ["", f"### (b) Performances: {c['perf_frames']} frames of '{c['perf_kind']}' per pair, models on all "
-              f"{RIG} shapes", "", f"| method | mean | p95 | {' | '.join(REGIONS)} | jitter |",
-              "|---|---|---|" + "---|" * len(REGIONS) + "---|"]
+              f"{RIG} shapes", "", f"| method | mean | p95 | {' | '.join(names)} | jitter |",
+              "|---|---|---|" + "---|" * len(names) + "---|"]
         for m in METHODS + (REFERENCE,):
             s = b["summary"][m]
-            L.append(f"| {LABELS[m]} | {s['mean']:.3f} | {s['p95']:.3f} | {_region_cells(s)} | {_f(s['jitter'])} |")
+            L.append(f"| {LABELS[m]} | {s['mean']:.3f} | {s['p95']:.3f} | {_region_cells(s, names)} | "
+                     f"{_f(s['jitter'])} |")
         r = b["ratio"]
-        L += ["", f"ours / best baseline ({r['best_baseline']}), mean: **{r['ratio']:.2f}x**; "
+        L += ["", f"ours / best baseline ({r['best_baseline']}), mean: **{r['ratio']:.2f}x** (issue 21 asks <= "
+              f"{ISSUE_RATIO}x on performances: {'met' if r['ratio'] <= ISSUE_RATIO else 'not met'}); "
               "wall seconds per frame (as in (a)): "
               + ", ".join(f"{m} {b['seconds_per_frame'][m]:.3f}" for m in METHODS) + "."]
     ab = res.get("ablations", {})
@@ -861,13 +962,15 @@ def run(cfg: Config, out: Path | None = None, performances: bool = True) -> dict
     timer["leave_out"] = time.perf_counter() - t0
     leave_out = {"summary": lo["summary"], "spread": lo["spread"], "ratio": ratio_to_best_baseline(lo["summary"]),
                  "ratio_p95": ratio_to_best_baseline(lo["summary"], "p95"), "pairs": lo["pairs"],
-                 "held_out": {str(t): [FACE_MODEL.expressions[i] for i in v] for t, v in lo["val"].items()},
+                 "held_out": {str(t): [RIG_EXPRESSIONS[i] for i in v] for t, v in lo["val"].items()},
                  "per_expression": lo["per_expression"],
-                 "training": training, "training_shapes": [FACE_MODEL.expressions[i] for i in tr],
+                 "training": training, "training_shapes": [RIG_EXPRESSIONS[i] for i in tr],
                  "target_rig_fit": target_rig_fit(data, cfg, layout, targets,
                                                   target_split_models=lo["target_models"]),
                  "seconds_per_frame": lo["seconds_per_frame"]}
     res = {"config": {**asdict(cfg), "vertices": V, "patches_actual": layout.n_patches,
+                      "error_region": data.region_name, "error_region_vertices": int(data.region.sum()),
+                      "regions": list(data.regions),
                       "mean_patch_size": float(layout.sizes.mean()),
                       "ablation_pairs": len(sources[:cfg.ablation_sources]) * len(targets[:cfg.ablation_targets])},
            "labels": LABELS, "thesis": THESIS, "leave_out": leave_out}
@@ -901,7 +1004,7 @@ def run(cfg: Config, out: Path | None = None, performances: bool = True) -> dict
             # the held-out example of the first pair with the most target motion
             G, X = first["gt"], first["X"]
             k = int(np.argmax(np.linalg.norm(G - data.T[t0_, 0], axis=-1)[:, data.region].mean(1)))
-            name = FACE_MODEL.expressions[lo["val"][t0_][k]]
+            name = RIG_EXPRESSIONS[lo["val"][t0_][k]]
             errs = {m: np.linalg.norm(first[m][k] - G[k], axis=-1) for m in METHODS}
             title = f"held-out '{name}': source {s0} -> target {t0_} (rig of {RIG - cfg.n_out} shapes)"
             vmax = heatmap(out / "heatmap.png", data, G[k], errs, title, cfg.figure_px)
@@ -915,7 +1018,7 @@ def run(cfg: Config, out: Path | None = None, performances: bool = True) -> dict
 
 def config_from_args(args) -> Config:
     cfg = Config(**PRESETS["tiny" if args.quick else args.preset])
-    over = {k: getattr(args, k) for k in ("resolution", "sources", "targets", "patches", "rings", "perf_frames",
+    over = {k: getattr(args, k) for k in ("face_model", "resolution", "sources", "targets", "patches", "rings", "perf_frames",
                                           "perf_kind", "noise_mm", "seed", "ablation_sources", "ablation_targets")
             if getattr(args, k) is not None}
     if "resolution" in over and over["resolution"].isdigit():
@@ -930,7 +1033,9 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", choices=sorted(PRESETS), default="default")
     ap.add_argument("--quick", action="store_true", help="tiny run: 2 x 2 pairs, 5k, 50 patches, no ablations")
-    ap.add_argument("--out", default="out/experiments/retargeting")
+    ap.add_argument("--face-model", choices=FACE_MODELS, dest="face_model",
+                    help=f"where the characters come from (default {DEFAULT_FACE_MODEL})")
+    ap.add_argument("--out", help="output folder (default out/experiments/retargeting_<face model>)")
     ap.add_argument("--resolution", help="5k, 50k, 95k or a vertex count")
     ap.add_argument("--sources", type=int)
     ap.add_argument("--targets", type=int)
@@ -945,7 +1050,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--ablation-targets", type=int, dest="ablation_targets")
     args = ap.parse_args(argv)
     cfg = config_from_args(args)
-    res = run(cfg, Path(args.out))
+    res = run(cfg, Path(args.out or f"out/experiments/retargeting_{cfg.face_model}"))
     print(tables(res))
     return res
 

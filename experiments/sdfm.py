@@ -488,6 +488,8 @@ def report(res: dict) -> str:
     for r in a["table"]:
         nl = "-" if r.get("nonlinear_mm") is None else f"{r['nonlinear_mm']:.3f}"
         g = "-" if r.get("gain") is None else f"{100 * r['gain']:+.1f}%"
+        if r.get("pca_mm") is not None and r["pca_mm"] < 1e-4 * a["mean_neutral_mm"]:
+            g = "- (PCA exact: the identities span fewer dimensions)"   # ICT: 100 identity shapes
         L.append(f"| {r['dim']} | {r['pca_mm'] if r['pca_mm'] is None else round(r['pca_mm'], 3)} | {nl} | {g} |")
     b = res["dynamic"]
     if res.get("face_model") == "ict":

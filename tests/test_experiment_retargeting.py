@@ -49,10 +49,32 @@ def test_region_errors_and_ratio():
     assert r["best_baseline"] == "deformation" and r["ratio"] == pytest.approx(0.8)
 
 
+def test_rigs_regions_and_meshes_of_both_face_models():
+    """Every model's rig is SynthFaceDB's first 20 expressions by name, neutral first; the region columns
+    are the ones the model has inside its error region; ICT's mesh is its outer skin (no sockets)."""
+    from facejax.data.face_models import get_face_model
+    sf, ict = get_face_model("synthfaces"), get_face_model("ict")
+    np.testing.assert_array_equal(ex.rig_weights(sf), np.eye(24, dtype=np.float32)[:ex.RIG])
+    w = ex.rig_weights(ict)
+    assert w.shape == (ex.RIG, len(ict.expressions)) and not w[0].any()          # the neutral: no ICT shape
+    np.testing.assert_array_equal(w[ex.RIG_EXPRESSIONS.index("kiss")], ict.blendweights("mouthPucker"))
+    # the performances map through the same table: a one-hot SynthFaceDB frame is that rig shape
+    np.testing.assert_array_equal(np.asarray(ict.from_synthfaces(np.eye(24, dtype=np.float32)[:ex.RIG])), w)
+    m = sf.mesh(2000)
+    assert ex._labels(sf, m.uv, sf.region("face", m.uv))[1] == ex.REGIONS
+    m = ex.character_mesh(ict, 2000)
+    assert abs(len(m.uv) - 2000) < 200 and ict.region("skin", m.uv).all()
+    region = ict.region(ex.ERROR_REGION["ict"], m.uv)
+    labels, names = ex._labels(ict, m.uv, region)
+    assert names == ("skin", "eyes") and (labels[region] == 1).any()            # no brows; the socket cut away
+    with pytest.raises(ValueError, match="face_model must be one of"):
+        ex.make_data(ex.Config(face_model="flame"))
+
+
 # ------------------------------------------------------------------------------------- a tiny run
 
-TINY = ex.Config(resolution=2000, sources=2, targets=1, patches=20, rings=2, perf_frames=4, perf_kind="keyframes",
-                 ablations=(), figure_px=160)
+TINY = ex.Config(face_model="synthfaces", resolution=2000, sources=2, targets=1, patches=20, rings=2, perf_frames=4,
+                 perf_kind="keyframes", ablations=(), figure_px=160)
 
 
 @pytest.fixture(scope="module")

@@ -252,3 +252,42 @@ def test_composition_is_the_symmetric_product_of_local_rotations():
     one = np.zeros(53, np.float32)
     one[k] = 1.0
     np.testing.assert_allclose(np.asarray(only.head(ident, one)), np.asarray(plain.head(ident, one)), atol=F32_MM)
+
+
+# ------------------------------------------------------------------------------------ stable weights
+
+def test_stable_weights_sit_on_skin_the_expressions_barely_move():
+    uv = ICT.mesh().uv                                     # the skin vertices themselves
+    n = len(uv)
+    ident = _ident(12)            # not the generic head the weights are measured on; every mechanism on
+    head = jax.jit(lambda b: ICT.head(ident, b)[:n])
+    rest = np.asarray(head(jnp.zeros(53)))
+    # each vertex's motion: the mean over SynthFaceDB's 23 expressions (ICT shapes through its map)
+    motion = np.mean([np.linalg.norm(np.asarray(head(ICT.blendweights(e))) - rest, axis=1)
+                      for e in SYNTHFACES.expressions[1:]], 0)
+    outer = ICT.region("skin", uv)                         # the skin outside the sockets
+    excluded = ICT.region("eyes", uv) | ICT.region("mouth", uv) | ICT.region("mandible", uv)
+    rng = np.random.default_rng(0)
+    for kw in ({}, dict(forehead=0.0, nose_bridge=0.0, cheekbones=0.0)):
+        w = np.asarray(ICT.stable_weights(uv, **kw), np.float64)
+        assert w.shape == (n,) and w.min() >= 0.0 and w.max() > 0.5
+        assert np.all(w[excluded | ~outer] == 0.0)
+        weighted = (w * motion).sum() / w.sum()
+        # the same weights dealt at random over the outer skin: the weighted motion beats all 200 deals
+        # (p < 0.005 by chance), by the spread of the deals
+        wo = w[outer]
+        deals = np.array([(rng.permutation(wo) * motion[outer]).sum() / wo.sum() for _ in range(200)])
+        assert weighted < deals.min() - 3 * deals.std(), (kw, weighted, deals.min(), deals.std())
+    # the keywords weigh four fixed terms linearly
+    parts = {k: np.asarray(ICT.stable_weights(uv, **{j: float(j == k) for j in
+                                                     ("temples", "forehead", "nose_bridge", "cheekbones")}))
+             for k in ("temples", "forehead", "nose_bridge", "cheekbones")}
+    assert all(p.max() > 0.5 for p in parts.values())
+    np.testing.assert_allclose(np.asarray(ICT.stable_weights(uv, temples=2.0, forehead=0.5, nose_bridge=0.0,
+                                                             cheekbones=1.0)),
+                               2.0 * parts["temples"] + 0.5 * parts["forehead"] + parts["cheekbones"], atol=1e-6)
+    for bad in (-1.0, float("nan"), True, "1"):
+        with pytest.raises(ValueError, match="forehead must be a finite number"):
+            ICT.stable_weights(uv, forehead=bad)
+    with pytest.raises(ValueError, match="uv must have shape"):
+        ICT.stable_weights(uv[:, 0])

@@ -159,6 +159,11 @@ def _data(source) -> _Data:
                  index, labels)
 
 
+def _bump(a, b):
+    """C1 bump: 1 at (0, 0), exactly 0 outside the unit disc (numpy)."""
+    return np.maximum(1.0 - a * a - b * b, 0.0) ** 2
+
+
 def _hat(w):
     z = jnp.zeros_like(w[0])
     return jnp.array([[z, -w[2], w[1]], [w[2], z, -w[0]], [-w[1], w[0], z]])
@@ -525,6 +530,77 @@ class ICTFaceModel:
         t = _skull.tissue_depth(kit.neutral[:n], lm)
         t[facekit.PARTS["mouth_socket"][0]:n] = _skull.MIN_MM
         return t.astype(np.float32)
+
+    @functools.cached_property
+    def _stable_parts(self) -> dict:
+        """The four :meth:`stable_weights` terms per skin vertex, each (14062,) in [0, 1]: a zone on the
+        generic neutral times the vertex's stillness (see :meth:`stable_weights`)."""
+        d = self.data
+        kit, n = d.kit, len(d.vertex_uv)
+        x, y, z = kit.neutral[:n].astype(np.float64).T
+        ax = np.abs(x)                                                  # +x is the subject's left
+        lm = _landmarks.xyz_of(kit, *_landmarks.layout(kit, "ibug68"))
+        eye_y = lm[[36, 39, 42, 45], 1].mean()                          # the eye corners' height
+        outer = np.abs(lm[[36, 45], 0]).mean()                          # the outer corners' |x|
+        brow_y = lm[17:27, 1].mean()
+        ear_z = lm[[0, 16], 2].mean()                                   # the jaw line's top, by the ear
+        nasion = lm[27]
+        # how far the 53 upstream shapes move each vertex (RMS over the shapes, mm): the mechanisms move
+        # an identity's skin where its generic shapes do, so this ranks the skin by how still it stays
+        rms = np.sqrt(np.mean(np.sum(kit.expression[:, :n].astype(np.float64) ** 2, -1), 0))
+        # a vertex moving as much as the face's median vertex weighs half: the weights fall off with the
+        # variance of the non-rigid motion, as inverse-variance weights of a rigid fit would
+        r0 = np.median(rms[d.labels["face"]])
+        still = r0 ** 2 / (r0 ** 2 + rms ** 2)
+        side = _albedo._smoothstep(outer + 10.0, outer + 25.0, ax)      # lateral to the orbit's rim
+        zones = {
+            # the temples and the side of the cranium above the eye line, in front of the ear
+            "temples": (side * _albedo._smoothstep(eye_y - 10.0, eye_y + 5.0, y)
+                        * _albedo._smoothstep(ear_z - 35.0, ear_z - 15.0, z)),
+            # the upper forehead, well above the brows, up to the face part's edge at the hairline (it
+            # slides with the frontalis: low default weight)
+            "forehead": (1.0 - side) * _albedo._smoothstep(brow_y + 8.0, brow_y + 18.0, y) * d.labels["face"],
+            # the nasion between the eyes
+            "nose_bridge": _bump(x / 8.0, (y - nasion[1]) / 8.0),
+            # the upper zygoma, below and lateral to the outer eye corner
+            "cheekbones": _bump((ax - outer - 12.0) / 12.0, (y - eye_y + 20.0) / 10.0),
+        }
+        # exactly zero off the outer skin (sockets) and on the eyelids, the mouth and the jaw
+        keep = d.labels["skin"] & ~d.labels["eyes"] & ~d.labels["mouth"] & ~d.labels["mandible"]
+        return {k: (v * still * keep).astype(np.float32) for k, v in zones.items()}
+
+    def stable_weights(self, uv, *, temples: float = 1.0, forehead: float = 0.1, nose_bridge: float = 0.3,
+                       cheekbones: float = 0.1):
+        """Per-point weights (V,) >= 0 toward skin that expressions barely move, at UV points (V, 2), for
+        rigid stabilisation (:func:`facejax.geometry.stabilization.stabilize`, the retargeting baselines'
+        ``rigid_weights``); the keywords and defaults are SynthFaceDB's
+        (:func:`facejax.data.synthfaces.layout.stable_weights`), so ``temples=1`` with the others 0 is
+        temples only. Each term is a zone of the generic neutral, placed by its iBUG-68 landmarks,
+        times the skin's stillness:
+
+        - ``temples``: lateral to the orbit (outer eye corners + 10..25 mm), above the eye line, in front
+          of the ear;
+        - ``forehead``: above the brows (their landmarks + 8..18 mm), inside the temples, up to the face
+          part's edge (the hairline);
+        - ``nose_bridge``: a bump of 8 mm radius at the nasion (landmark 27);
+        - ``cheekbones``: a 12 x 10 mm bump 12 mm lateral to and 20 mm below the outer eye corners.
+
+        Stillness is ``r0^2 / (r0^2 + r^2)``: ``r`` is the RMS over the 53 upstream shapes of how far each
+        moves the vertex, ``r0`` its median over the ``"face"`` region (about 1 mm), so the weights
+        follow the inverse variance of the expression motion (the temples move about 0.3 mm RMS, the
+        brows' shapes moving them most). The socket, eyelid (``"eyes"``), ``"mouth"`` and
+        ``"mandible"`` vertices are exactly zero. Weights at UV points are interpolated barycentrically
+        from the skin vertices. ``tests/data/test_ict.py`` checks that the weighted skin moves less than
+        the same weights placed at random."""
+        for name, value in (("temples", temples), ("forehead", forehead), ("nose_bridge", nose_bridge),
+                            ("cheekbones", cheekbones)):
+            if isinstance(value, bool) or not (isinstance(value, (int, float, np.integer, np.floating))
+                                               and np.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+        parts = self._stable_parts
+        w = (temples * parts["temples"] + forehead * parts["forehead"] + nose_bridge * parts["nose_bridge"]
+             + cheekbones * parts["cheekbones"])
+        return self._at_uv(jnp.asarray(w, jnp.float32)[:, None], uv)[:, 0]
 
     def skull(self, ident, uv, b=None):
         """Bone (V, 3) mm under the skin at UV points: the identity's neutral skin moved inward along its
