@@ -1,9 +1,19 @@
-"""Shape Transformer experiments on SynthFaceDB (thesis Sec. 3.3.2), and the COMA / DFAUST / MANO
-protocols on user-supplied data.
+"""Shape Transformer experiments (thesis Sec. 3.3.2) on a face model's database: the ICT-FaceKit model by
+default, SynthFaceDB with ``--face-model synthfaces``; and the COMA / DFAUST / MANO protocols on
+user-supplied data.
 
-    python -m experiments.shape_transformer --preset tiny --out out/experiments/st_tiny    # tests, ~2 min
-    python -m experiments.shape_transformer --out out/experiments/st                       # SynthFaceDB
+    python -m experiments.shape_transformer --preset tiny --out out/experiments/st_tiny    # tests, minutes
+    python -m experiments.shape_transformer --preset cpu --out out/experiments/st_ict      # ICT, ~1 h on 2 cores
+    python -m experiments.shape_transformer --face-model synthfaces --steps 3600 --baseline-steps 1500 \
+        --eval-shapes 24 --out out/experiments/st                                          # docs/shape_transformer.md
     python -m experiments.shape_transformer --dataset coma --path DIR --out out/st_coma --steps N   # real data
+    experiments/gpu/shape_transformer_ict.sh OUT                                           # one GPU, <= 12 min
+
+Data: :func:`facejax.synth.face_database.face_model_database` (SynthFaceDB: its embedded default database,
+unchanged; ICT: the same layout on ``fm.mesh(vertices)``, ICT's 53 shapes with a neutral prepended). The
+ground truth at other UV points (topologies, retargeting) is the face model evaluated there. ``--budget F``
+multiplies every training run's steps (the Shape Transformers' and the baselines'), after the preset and
+``--steps`` / ``--baseline-steps``.
 
 Trained parameters are cached in ``OUT/params_<model>.pkl`` (with ``--reuse`` they are loaded instead of
 retrained) and training runs checkpoint to ``OUT/runs/<model>`` so an interrupted run resumes.
@@ -28,14 +38,20 @@ from facejax import io
 from facejax import train as _train
 from facejax.data import synthfaces as sf
 from facejax.data.synthfaces import database as sdb
+from facejax.data.face_models import get_face_model
 from facejax.geometry import resample
 from facejax.models import shape_transformer as st
+from facejax.synth import face_database
 
 
 @dataclass(frozen=True)
 class Config:
     """Experiment settings. ``st_*`` configure the Shape Transformer's training (our Adam settings,
-    with a larger learning rate and far fewer steps than the thesis's 200 epochs: this runs on 2 CPU cores)."""
+    with a larger learning rate and far fewer steps than the thesis's 200 epochs: this runs on 2 CPU cores).
+    ``face_model``: ``"ict"`` or ``"synthfaces"``; ``vertices``: the training mesh of a model other than
+    SynthFaceDB (``fm.mesh(vertices)``)."""
+    face_model: str = "ict"
+    vertices: int = 5000
     database: sdb.DatabaseConfig | None = None
     width: int = 64
     lpi: str = "dense"
@@ -68,27 +84,53 @@ PRESETS = {
                  baseline_steps=20, implicit_width=32, implicit_fit_points=64, implicit_fit_steps=10, section_shapes=2, topology_shapes=1, radius_vertices=4,
                  projection_shapes=1, projection_steps=(5, 5, 5), disentangled_steps=10),
     "default": dict(),
+    # ~1 hour in all on 2 CPU cores on ICT's default database: an estimate from measured seconds per step
+    # of each trainer at these sizes (docs/shape_transformer.md, "Budgets"); --budget scales its training
+    "cpu": dict(steps=1500, warmup=150, baseline_steps=500, disentangled_steps=300, eval_shapes=48,
+                projection_steps=(150, 150, 300)),
+    # experiments/gpu/shape_transformer_ict.sh: one GPU, <= 12 minutes with the database build; sized by an
+    # estimate made without a GPU (docs/shape_transformer.md, "On one GPU"); the thesis's fitting settings
+    "gpu": dict(steps=6000, warmup=500, baseline_steps=2000, disentangled_steps=2000, implicit_fit_steps=800,
+                projection_steps=(500, 500, 1000)),
 }
+
+
+def scale_budget(cfg: Config, factor: float) -> Config:
+    """``cfg`` with every training run's steps times ``factor``: the Shape Transformer's (and its warm-up),
+    the disentangled model's and the baselines'. The code fits at evaluation (implicit MLP codes, code
+    optimisation) are evaluation settings and keep theirs."""
+    if not (np.isfinite(factor) and factor > 0):
+        raise ValueError(f"budget must be a positive factor, got {factor}")
+    if factor == 1.0:
+        return cfg
+    n = lambda k: max(2, int(round(k * factor)))      # >= 2: a warm-up shorter than the run
+    return replace(cfg, steps=n(cfg.steps), warmup=max(1, int(round(cfg.warmup * factor))),
+                   baseline_steps=n(cfg.baseline_steps), disentangled_steps=n(cfg.disentangled_steps))
 
 
 # ------------------------------------------------------------------------------------------------ data
 
 @dataclass
 class Data:
-    """Training and validation shapes of SynthFaceDB (one topology), their canonical shape and offsets."""
+    """Training and validation shapes of a face model's database (one topology), their canonical shape and
+    offsets, and the face model (its ground truth at other UV points)."""
     db: sdb.Database
     canonical: np.ndarray          # (V, 3) mean training shape, mm
     train_offsets: np.ndarray      # (S, V, 3) mm
     val_shapes: np.ndarray         # (Sv, V, 3) mm
     normaliser: st.Normaliser
-    train_b: np.ndarray            # (S, 24) blendweights (one-hot: the static expressions)
+    train_b: np.ndarray            # (S, nb) blendweights (one-hot: the static expressions, neutral first)
     neutral_of: np.ndarray         # (S,) index of each training shape's subject neutral
     val_ids: np.ndarray            # (Sv,) validation identity of each validation shape
     encoder_idx: np.ndarray = field(default=None)
+    fm: object = None              # the face model (facejax.data.face_models.get_face_model)
 
 
 def load_data(cfg: Config, progress: bool = True) -> Data:
-    db = sdb.default_database(cfg.database or sdb.DatabaseConfig(), progress=progress)
+    fm = get_face_model(cfg.face_model)
+    # SynthFaceDB: its embedded default database, exactly as before the face-model option existed
+    db = face_database.face_model_database(fm, cfg.database or sdb.DatabaseConfig(), vertices=cfg.vertices,
+                                           progress=progress)
     n_expr = db.verts.shape[1]
     train = np.asarray(db.verts[db.train], np.float32).reshape(-1, *db.verts.shape[2:])
     val = np.asarray(db.verts[db.validation], np.float32).reshape(-1, *db.verts.shape[2:])
@@ -97,7 +139,19 @@ def load_data(cfg: Config, progress: bool = True) -> Data:
     neutral_of = np.repeat(np.arange(len(db.train)) * n_expr, n_expr)
     enc = resample.dart_throw(canonical, min(cfg.encoder_points, canonical.shape[0]), seed=cfg.seed)
     return Data(db, canonical, offsets, val, norm, b, neutral_of, np.repeat(np.asarray(db.validation), n_expr),
-                np.sort(enc))
+                np.sort(enc), fm)
+
+
+def surfaces(data: Data, i: int, uv, w, chunk: int | None = None) -> np.ndarray:
+    """Exact surfaces (T, K, 3) mm of database identity ``i`` at database blendweights ``w`` (T, nb) at UV
+    points ``uv`` (K, 2), no head motion: the face model's ground truth. SynthFaceDB goes through its
+    generator's ``faces_in_chunks`` (``chunk`` rows at a time), as its published results were made."""
+    if data.fm.name == "synthfaces":
+        ident = jax.tree.map(lambda a: jnp.asarray(a[i])[None], data.db.identities)
+        kw = {} if chunk is None else {"chunk": chunk}
+        return sf.faces_in_chunks(ident, jnp.asarray(uv), w, **kw)[0]
+    ident = jax.tree.map(lambda a: np.asarray(a)[i], data.db.identities)
+    return face_database.database_surfaces(data.fm, ident, np.asarray(uv, np.float32), np.asarray(w, np.float32))
 
 
 # ---------------------------------------------------------------------------------------------- training
@@ -120,6 +174,15 @@ def train_shape_transformer(data: Data, mcfg: st.Config, cfg: Config, run_dir: P
     keys = jax.random.split(jax.random.PRNGKey(cfg.seed + 1), 16)
     params = st.calibrate_batchnorm(res.state.params, mcfg, (sampler(i, k) for i, k in enumerate(keys)))
     return jax.device_get(params), res.history, time.perf_counter() - t0
+
+
+def _seconds_per_step(history: list) -> float | None:
+    """Steady-state seconds per training step from the logged wall times, the first record (which holds
+    the compilation) excluded; None with fewer than two records (or a reloaded run without wall times)."""
+    h = [r for r in history if "wall_time" in r]
+    if len(h) < 2 or h[-1]["step"] <= h[0]["step"]:
+        return None
+    return (h[-1]["wall_time"] - h[0]["wall_time"]) / (h[-1]["step"] - h[0]["step"])
 
 
 def trained(name: str, mcfg: st.Config, data: Data, cfg: Config, out: Path, *, reuse: bool, progress: bool):
@@ -200,18 +263,36 @@ def section_reconstruction(params, mcfg, data: Data, cfg: Config, baselines: dic
     return res
 
 
-def _val_ident_b(data: Data, k: int):
-    """Identity (dict with a leading axis of 1) and one-hot blendweights of validation shape ``k``."""
+def _val_b(data: Data, k: int):
+    """One-hot database blendweights (1, nb) of validation shape ``k`` (its identity: ``data.val_ids[k]``)."""
     n_expr = data.db.verts.shape[1]
-    ident = jax.tree.map(lambda a: jnp.asarray(a[data.val_ids[k]])[None], data.db.identities)
-    return ident, np.eye(n_expr, dtype=np.float32)[k % n_expr][None]
+    return np.eye(n_expr, dtype=np.float32)[k % n_expr][None]
 
 
-def test_topologies(cfg: Config) -> dict:
-    """Evaluation topologies, each as UV samples + triangles (exact ground truth through UV): the
-    training 5k grid, irregular (jittered, Delaunay) samplings at 5k and 20k, the midpoint subdivision
-    of the training mesh, a coarse 1k grid, and 50k and 500k grids."""
-    tiny = cfg.database is not None and cfg.database.n_identities < 50
+# Test topologies of a model other than SynthFaceDB: its meshes ``fm.mesh(spec)`` ("native": the ICT
+# artist's skin, 14,062 vertices; an int: the skin decimated or midpoint-subdivided then decimated to that
+# count). Every vertex is a UV point of the surface, so each is in exact correspondence with the truth. No
+# jittered-Delaunay sampling as on SynthFaceDB: ICT's UV layout has seams, and a Delaunay triangulation
+# in UV would bridge them; the native mesh is the independent irregular topology (other connectivity,
+# other density) and the decimations are irregular too. 50k is the largest: 500k would need the
+# decimation of a 900k-vertex subdivision.
+MESH_TOPOLOGIES = {"native_14k": "native", "coarse_1k": 1000, "mesh_20k": 20000, "mesh_50k": 50000}
+MESH_TOPOLOGIES_TINY = {"coarse_1k": 1000, "native_14k": "native"}
+MESH_FIGURE = {"native 14k (artist)": "native", "coarse 1k": 1000, "50k": 50000}
+
+
+def _is_tiny(cfg: Config) -> bool:
+    return cfg.database is not None and cfg.database.n_identities < 50
+
+
+def test_topologies(cfg: Config, data: Data | None = None) -> dict:
+    """Evaluation topologies, each as UV samples + triangles (exact ground truth through UV). SynthFaceDB
+    (``data`` None or on it): irregular (jittered, Delaunay) samplings at 5k and 20k, a coarse 1k grid,
+    and 50k and 500k grids. Another face model: :data:`MESH_TOPOLOGIES` (see there)."""
+    tiny = _is_tiny(cfg)
+    if data is not None and data.fm.name != "synthfaces":
+        specs = MESH_TOPOLOGIES_TINY if tiny else MESH_TOPOLOGIES
+        return {name: tuple(np.asarray(a) for a in data.fm.mesh(n)) for name, n in specs.items()}
     names = {"irregular_5k": ("irregular", 5000), "irregular_20k": ("irregular", 20000),
              "coarse_1k": ("grid", 1000), "grid_50k": ("grid", "50k"), "grid_500k": ("grid", "500k")}
     if tiny:
@@ -221,6 +302,27 @@ def test_topologies(cfg: Config) -> dict:
         t = sf.topology.irregular(n, seed=1) if kind == "irregular" else sf.topology.grid_for(n)
         out[name] = (np.asarray(t.uv), np.asarray(t.faces))
     return out
+
+
+def embed_topology(data: Data, uv) -> tuple[resample.Embedding, dict]:
+    """Embed UV points (K, 2) of another topology into the training mesh, to decode them at canonical
+    positions. SynthFaceDB: through its UV layout (exact: its topologies are grids over one chart). Another
+    face model: its UV layout has seams, where a training triangle's UV image is no triangle of the
+    surface, so the points are embedded in 3-D instead: evaluated on the first training identity's
+    neutral and placed at their closest point of its training mesh. That is close to, not exactly, the
+    correspondence through UV (the training mesh is a decimation, so a point lands a little off its own
+    UV place, and on the closed lips it can land on the other lip); the second dict says by how much
+    (mm on that neutral: the point's distance to its embedding)."""
+    uv0, f0 = np.asarray(data.db.uv), np.asarray(data.db.faces)
+    if data.fm.name == "synthfaces":
+        return resample.embed_uv(uv, uv0, f0), {}
+    i = int(np.asarray(data.db.train)[0])
+    ref = np.asarray(data.db.verts[i, 0], np.float64)
+    w = np.eye(data.db.verts.shape[1], dtype=np.float32)[:1]
+    at = surfaces(data, i, uv, w)[0]
+    emb = resample.embed_points(at, ref, f0)
+    d = _errors(np.asarray(resample.embedded_points(emb, ref)), at)
+    return emb, {"embedding_residual_mean": float(d.mean()), "embedding_residual_max": float(d.max())}
 
 
 def section_topology(params, mcfg, data: Data, cfg: Config, n_shapes: int = 4, chunk: int = 5000) -> dict:
@@ -233,22 +335,20 @@ def section_topology(params, mcfg, data: Data, cfg: Config, n_shapes: int = 4, c
     rec5 = st_reconstruct(params, mcfg, data, gt5)
     base = float(_errors(rec5, gt5).mean())
     res = {"training_topology_5k": {"vertices": int(data.canonical.shape[0]), "mean": base, "ratio": 1.0}}
-    uv0, f0 = np.asarray(data.db.uv), np.asarray(data.db.faces)
     canon = data.canonical
     zs = st_codes(params, mcfg, data, gt5)
-    for name, (uv, faces) in tqdm(test_topologies(cfg).items(), desc="topologies", leave=False):
-        emb = resample.embed_uv(uv, uv0, f0)
+    for name, (uv, faces) in tqdm(test_topologies(cfg, data).items(), desc="topologies", leave=False):
+        emb, residual = embed_topology(data, uv)
         q = np.asarray(resample.embedded_points(emb, canon))
         errs, interp = [], []
         for j, k in enumerate(idx):
-            ident, b = _val_ident_b(data, k)
-            gt = sf.faces_in_chunks(ident, jnp.asarray(uv), b, chunk=1)[0, 0]
+            gt = surfaces(data, data.val_ids[k], uv, _val_b(data, k), chunk=1)[0]
             pred = q + np.asarray(_decode(params, mcfg, zs[j:j + 1], q[None], chunk_size=chunk))[0]
             errs.append(_errors(pred, gt).mean())
             interp.append(_errors(np.asarray(resample.embedded_points(emb, rec5[j])), gt).mean())
         m = float(np.mean(errs))
         res[name] = {"vertices": int(len(uv)), "mean": m, "ratio": m / base,
-                     "interpolated_5k_reconstruction": float(np.mean(interp))}
+                     "interpolated_5k_reconstruction": float(np.mean(interp)), **residual}
     res["max_ratio"] = max(v["ratio"] for v in res.values() if isinstance(v, dict))
     return res
 
@@ -298,7 +398,9 @@ def section_radius(params, mcfg, data: Data, cfg: Config, radii=(10, 20, 35, 50,
                 off = apps.decode_with_radius(params, mcfg, z[j], canon, int(c), float(r), k=k, draws=draws,
                                               seed=int(c))
                 errs.append(float(np.linalg.norm(canon[c] + np.asarray(off) - data.val_shapes[sk, c])))
-        res[str(r)] = float(np.mean(errs))
+        # NaN where no centre has k points within r (ICT's 5k vertices cover the whole head, so its 10 mm
+        # balls hold fewer than 16 points; SynthFaceDB's face grid is denser)
+        res[str(r)] = float(np.mean(errs)) if errs else float("nan")
     return res
 
 
@@ -407,13 +509,14 @@ def section_codes(params, mcfg, data: Data, cfg: Config, history: list) -> dict:
 
 def section_disentangled(params, mcfg, data: Data, cfg: Config, n_ids: int = 4, n_combos: int = 8) -> dict:
     """Disentangled retargeting (thesis Fig. 3.29): held-out identities' codes from their neutral, driven
-    by blendweights (the 24 static expressions and random mixes of 2-3 expressions at weights 0.3-1),
-    against the generator's exact surfaces. Beside it: delta transfer of the mean training identity's
-    blendshapes (neutral + sum_k b_k (mean expression k - mean neutral))."""
+    by blendweights (the static expressions but the neutral, SynthFaceDB's 23 or ICT's 53, and random
+    mixes of 2-3 expressions at weights 0.3-1), against the face model's exact surfaces. Beside it: delta
+    transfer of the mean training identity's blendshapes (neutral + sum_k b_k (mean expression k - mean
+    neutral))."""
     n_expr = data.db.verts.shape[1]
     canon = data.canonical
     train = (canon + data.train_offsets).reshape(-1, n_expr, *canon.shape)
-    deltas = train.mean(0) - train.mean(0)[:1]                         # (24, V, 3), row 0 = 0
+    deltas = train.mean(0) - train.mean(0)[:1]                         # (nb, V, 3), row 0 = 0
     rng = np.random.default_rng(cfg.seed)
     bs = [np.eye(n_expr, dtype=np.float32)[1:]]
     for _ in range(n_combos):
@@ -428,8 +531,7 @@ def section_disentangled(params, mcfg, data: Data, cfg: Config, n_ids: int = 4, 
     idm = jax.jit(lambda pts, off: st.identity_code(params, mcfg, pts, off))
     for i in val:
         neutral = np.asarray(data.db.verts[i, 0], np.float32)
-        ident = jax.tree.map(lambda a: jnp.asarray(a[i])[None], data.db.identities)
-        gt = sf.faces_in_chunks(ident, jnp.asarray(data.db.uv), bs)[0]
+        gt = surfaces(data, i, data.db.uv, bs)
         z_id = idm(jnp.asarray(canon[data.encoder_idx])[None], jnp.asarray((neutral - canon)[data.encoder_idx])[None])
         z = jnp.concatenate([jnp.repeat(z_id, len(bs), 0), st.expression_code(params, mcfg, jnp.asarray(bs))], -1)
         pred = canon + np.asarray(_decode(params, mcfg, z, jnp.broadcast_to(canon, (len(bs),) + canon.shape)))
@@ -536,18 +638,21 @@ def figure_topologies(params, mcfg, data: Data, cfg: Config, out: Path) -> None:
     import matplotlib.pyplot as plt
     from facejax.render import preview
     k = int(_eval_idx(data, cfg)[0])
-    ident, b = _val_ident_b(data, k)
+    b = _val_b(data, k)
     z = st_codes(params, mcfg, data, data.val_shapes[k:k + 1])
-    tops = {"5k grid (training)": (np.asarray(data.db.uv), np.asarray(data.db.faces))}
-    for name, t in (("irregular 5k", sf.topology.irregular(5000, seed=1)), ("coarse 1k grid", sf.topology.grid_for(1000)),
-                    ("50k grid", sf.topology.grid_for("50k"))):
-        tops[name] = (np.asarray(t.uv), np.asarray(t.faces))
+    if data.fm.name == "synthfaces":
+        tops = {"5k grid (training)": (np.asarray(data.db.uv), np.asarray(data.db.faces))}
+        for name, t in (("irregular 5k", sf.topology.irregular(5000, seed=1)),
+                        ("coarse 1k grid", sf.topology.grid_for(1000)), ("50k grid", sf.topology.grid_for("50k"))):
+            tops[name] = (np.asarray(t.uv), np.asarray(t.faces))
+    else:
+        tops = {f"{len(data.db.uv) / 1000:.0f}k (training)": (np.asarray(data.db.uv), np.asarray(data.db.faces))}
+        tops.update({name: tuple(np.asarray(a) for a in data.fm.mesh(n)) for name, n in MESH_FIGURE.items()})
     panels = []
     for name, (uv, faces) in tops.items():
-        q = np.asarray(resample.embedded_points(resample.embed_uv(uv, np.asarray(data.db.uv),
-                                                                  np.asarray(data.db.faces)), data.canonical))
+        q = np.asarray(resample.embedded_points(embed_topology(data, uv)[0], data.canonical))
         pred = q + np.asarray(st.decode(params, mcfg, jnp.asarray(z), jnp.asarray(q[None]), chunk_size=5000))[0]
-        gt = sf.faces_in_chunks(ident, jnp.asarray(uv), b, chunk=1)[0, 0]
+        gt = surfaces(data, data.val_ids[k], uv, b, chunk=1)[0]
         panels.append((name, preview.render(pred, faces, size=260),
                        preview.render(pred, faces, _colour(_errors(pred, gt), 2.0), size=260)))
     fig, ax = plt.subplots(2, len(panels), figsize=(3.2 * len(panels), 6.6))
@@ -556,6 +661,7 @@ def figure_topologies(params, mcfg, data: Data, cfg: Config, out: Path) -> None:
         ax[1, j].imshow(preview.to_srgb(err)); ax[1, j].set_title("error, 0-2 mm", fontsize=9)
     for a in ax.ravel():
         a.axis("off")
+    fig.suptitle(MODEL_NAMES.get(data.fm.name, data.fm.name), fontsize=10)
     fig.tight_layout(); fig.savefig(out / "st_topologies.png", dpi=90); plt.close(fig)
 
 
@@ -595,7 +701,9 @@ def figure_strips(params, mcfg, data: Data, cfg: Config, out: Path) -> None:
                 title, v, f = items[c]
                 ax[r, c].imshow(preview.to_srgb(preview.render(v, f, size=240)))
                 ax[r, c].set_title(title, fontsize=9)
-    fig.tight_layout(); fig.savefig(out / "st_applications.png", dpi=90); plt.close(fig)
+    fig.suptitle(MODEL_NAMES.get(data.fm.name, data.fm.name), fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.97))       # room for the title above the first row's titles
+    fig.savefig(out / "st_applications.png", dpi=90); plt.close(fig)
 
 
 def figure_plots(res: dict, out: Path) -> None:
@@ -618,6 +726,7 @@ def figure_plots(res: dict, out: Path) -> None:
                 ax[2].plot([68 if "land" in k else 160], [res["sparse"][k]], "s", label=k)
         ax[2].set(xlabel="encoded points", ylabel="mean error (mm)", title="sparse encoding")
         ax[2].legend(fontsize=8)
+    fig.suptitle(MODEL_NAMES.get(res.get("face_model", "synthfaces"), res.get("face_model")), fontsize=10)
     fig.tight_layout(); fig.savefig(out / "st_curves.png", dpi=90); plt.close(fig)
 
 
@@ -627,10 +736,21 @@ THESIS = {"table_3_3_mm": {"implicit_mlp": 1.76, "deepsdf": 1.35, "shape_transfo
           "coma_mean_mm": 0.413, "dfaust_train_val_mm": [4.58, 5.31], "mano_train_val_mm": [1.628, 2.657]}
 
 
+MODEL_NAMES = {"synthfaces": "SynthFaceDB", "ict": "the ICT-FaceKit model"}
+
+
 def report(res: dict) -> str:
-    lines = ["# Shape Transformer on SynthFaceDB", "",
+    model = MODEL_NAMES.get(res.get("face_model", "synthfaces"), res.get("face_model"))
+    lines = [f"# Shape Transformer on {model}", "",
              f"Training: {res.get('train', {}).get('steps')} steps, {res.get('train', {}).get('seconds', 0):.0f} s "
              f"(thesis: 200 epochs). Units: mm.", ""]
+    if res.get("face_model") and res["face_model"] != "synthfaces":
+        lines += [f"Database: {res.get('training_shapes')} training shapes ({res.get('expressions')} per identity, "
+                  f"neutral first) at {res.get('vertices')} vertices; backend {res.get('backend')}. Topologies: the "
+                  "model's own meshes (native, decimated, subdivided), embedded in 3-D (embedding residuals in "
+                  "results.json).", ""]
+    if "stage_seconds" in res:
+        lines += ["Seconds per stage: " + ", ".join(f"{k} {v:.0f}" for k, v in res["stage_seconds"].items()), ""]
     rec = res.get("reconstruction", {})
     if rec:
         lines += [f"## Reconstruction of {rec['n_shapes']} held-out shapes (Table 3.3 ordering: thesis "
@@ -686,20 +806,25 @@ _json = io.jsonable
 
 
 def run(cfg: Config, out: Path, *, progress: bool = True, reuse: bool = False, sections=None) -> dict:
-    """Every SynthFaceDB section (or those named in ``sections``; with ``reuse`` they are merged into an
-    existing results.json); writes results.json / results.md / figures."""
+    """Every section on ``cfg.face_model``'s database (or those named in ``sections``; with ``reuse`` they are
+    merged into an existing results.json); writes results.json / results.md / figures."""
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     data = load_data(cfg, progress)
+    t_data = time.perf_counter() - t0
     mcfg = st.Config(width=cfg.width, code=cfg.width, lpi=cfg.lpi)
     rec = trained("st", mcfg, data, cfg, out, reuse=reuse, progress=progress)
     params = rec["params"]
-    res = {"config": _json(asdict(cfg)), "vertices": int(data.canonical.shape[0]),
+    res = {"config": _json(asdict(cfg)), "face_model": data.fm.name, "backend": jax.default_backend(),
+           "expressions": int(data.db.verts.shape[1]), "vertices": int(data.canonical.shape[0]),
            "training_shapes": int(len(data.train_offsets)), "thesis": THESIS,
            "train": {"steps": len(rec["history"]) and rec["history"][-1]["step"], "seconds": rec["seconds"],
                      "final_loss": rec["history"][-1]["loss"], "n_params": st.n_params(params)}}
+    stage = res["stage_seconds"] = {"load_data": t_data, "train_st": rec["seconds"]}
+    res["train"]["seconds_per_step"] = _seconds_per_step(rec["history"])
     want = (lambda name: sections is None or name in sections)
     if want("reconstruction"):
+        t = time.perf_counter()
         cache = out / "baselines.pkl"
         if reuse and cache.exists():
             preds, secs = pickle.loads(cache.read_bytes())
@@ -708,6 +833,7 @@ def run(cfg: Config, out: Path, *, progress: bool = True, reuse: bool = False, s
             cache.write_bytes(pickle.dumps((preds, secs)))
         res["reconstruction"] = section_reconstruction(params, mcfg, data, cfg, preds)
         res["baseline_train_seconds"] = secs
+        stage["reconstruction_with_baselines"] = time.perf_counter() - t
     kw = {"topology": dict(n_shapes=cfg.topology_shapes), "context": dict(n_shapes=cfg.section_shapes),
           "radius": dict(n_vertices=cfg.radius_vertices), "completion": dict(n_shapes=cfg.section_shapes),
           "sparse": dict(n_shapes=cfg.section_shapes), "projection": dict(n_shapes=cfg.projection_shapes)}
@@ -715,19 +841,24 @@ def run(cfg: Config, out: Path, *, progress: bool = True, reuse: bool = False, s
                      ("completion", section_completion), ("sparse", section_sparse),
                      ("projection", section_projection)):  # "disentangled" below trains its own model
         if want(name):
+            t = time.perf_counter()
             res[name] = fn(params, mcfg, data, cfg, **kw[name])
+            stage[name] = time.perf_counter() - t
     if want("codes"):
         log = out / "runs" / "st" / _train.METRICS_FILE      # the whole run, resumed parts included
         hist = [json.loads(line) for line in log.read_text().splitlines() if '"loss"' in line] \
             if log.exists() else rec["history"]
         res["codes"] = section_codes(params, mcfg, data, cfg, hist)
     if want("disentangled"):
-        dcfg = replace(mcfg, disentangled=True)
+        t = time.perf_counter()
+        dcfg = replace(mcfg, disentangled=True, n_blend=int(data.db.verts.shape[1]))   # neutral + E
         drec = trained("st_disentangled", dcfg, data, replace(cfg, steps=cfg.disentangled_steps), out, reuse=reuse,
                        progress=progress)
         res["disentangled"] = section_disentangled(drec["params"], dcfg, data, cfg,
                                                    n_ids=cfg.topology_shapes)
-        res["disentangled"]["train"] = {"steps": drec["history"][-1]["step"], "seconds": drec["seconds"]}
+        res["disentangled"]["train"] = {"steps": drec["history"][-1]["step"], "seconds": drec["seconds"],
+                                        "seconds_per_step": _seconds_per_step(drec["history"])}
+        stage["disentangled_with_training"] = time.perf_counter() - t
     res["seconds"] = time.perf_counter() - t0
     res = _json(res)
     previous = out / "results.json"
@@ -735,9 +866,11 @@ def run(cfg: Config, out: Path, *, progress: bool = True, reuse: bool = False, s
         # a partial rerun adds its sections to the earlier results of the same models
         res = {**json.loads(previous.read_text()), **res}
     if cfg.figures:
+        t = time.perf_counter()
         figure_topologies(params, mcfg, data, cfg, out)
         figure_strips(params, mcfg, data, cfg, out)
         figure_plots(res, out)
+        res["stage_seconds"]["figures"] = time.perf_counter() - t
     (out / "results.json").write_text(json.dumps(res, indent=1))
     (out / "results.md").write_text(report(res))
     return res
@@ -752,10 +885,16 @@ def main(argv=None) -> dict:
         return shape_transformer_protocols.main(argv)
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dataset", choices=["synthfaces", "coma", "dfaust", "mano"], default="synthfaces",
-                    help="synthfaces (default) or a real dataset with --path (see shape_transformer_protocols)")
+                    help="synthfaces (default): the database of --face-model; or a real dataset with --path "
+                         "(see shape_transformer_protocols)")
+    ap.add_argument("--face-model", choices=("ict", "synthfaces"), default="ict",
+                    help="the face model whose database is used (default ict)")
     ap.add_argument("--preset", choices=sorted(PRESETS), default="default")
     ap.add_argument("--out", type=Path, default=Path("out/experiments/shape_transformer"))
     ap.add_argument("--steps", type=int, help="override the preset's training steps")
+    ap.add_argument("--budget", type=float, default=1.0,
+                    help="multiply every training run's steps (Shape Transformer, disentangled model, baselines) "
+                         "by this factor, after the preset and --steps / --baseline-steps")
     ap.add_argument("--reuse", action="store_true", help="load cached trained parameters from --out")
     ap.add_argument("--train-only", choices=["st", "st_disentangled"], help="only train this model")
     ap.add_argument("--sections", nargs="+", help="run only these sections (reconstruction, topology, context, "
@@ -764,18 +903,21 @@ def main(argv=None) -> dict:
     ap.add_argument("--eval-shapes", type=int, help="validation shapes in the reconstruction table")
     ap.add_argument("--baseline-steps", type=int, help="training steps of each baseline")
     args = ap.parse_args(argv)
-    cfg = replace(Config(**PRESETS[args.preset]), figures=not args.no_figures)
+    cfg = replace(Config(**PRESETS[args.preset]), figures=not args.no_figures, face_model=args.face_model)
     if args.steps:
         cfg = replace(cfg, steps=args.steps)
     if args.eval_shapes:
         cfg = replace(cfg, eval_shapes=args.eval_shapes)
     if args.baseline_steps:
         cfg = replace(cfg, baseline_steps=args.baseline_steps)
+    cfg = scale_budget(cfg, args.budget)
     args.out.mkdir(parents=True, exist_ok=True)
     if args.train_only:
         data = load_data(cfg)
         mcfg = st.Config(width=cfg.width, code=cfg.width, lpi=cfg.lpi,
-                         disentangled=args.train_only == "st_disentangled")
+                         disentangled=args.train_only == "st_disentangled", n_blend=int(data.db.verts.shape[1]))
+        if args.train_only == "st_disentangled":        # as run() trains it
+            cfg = replace(cfg, steps=cfg.disentangled_steps)
         rec = trained(args.train_only, mcfg, data, cfg, args.out, reuse=args.reuse, progress=True)
         return {"seconds": rec["seconds"], "final_loss": rec["history"][-1]["loss"]}
     return run(cfg, args.out, reuse=args.reuse, sections=args.sections)

@@ -38,7 +38,9 @@ from facejax import train as _train
 from facejax.models import pca
 from facejax.models import shape_transformer as st
 
-PRESETS = {"tiny": dict(E.PRESETS["tiny"], steps=12), "default": dict(steps=600)}
+# SynthFaceDB, as docs/shape_transformer.md's probe table was made (the experiment's default is now ICT)
+PRESETS = {"tiny": dict(E.PRESETS["tiny"], steps=12, face_model="synthfaces"),
+           "default": dict(steps=600, face_model="synthfaces")}
 
 
 def _decoder_loss(mcfg: st.Config):

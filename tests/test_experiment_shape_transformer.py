@@ -20,7 +20,7 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     out = tmp_path_factory.mktemp("st")
-    cfg = exp.Config(**exp.PRESETS["tiny"])
+    cfg = exp.Config(**exp.PRESETS["tiny"], face_model="synthfaces")      # ICT: test_..._ict.py
     res = exp.run(cfg, out, progress=False)
     return cfg, out, res
 
