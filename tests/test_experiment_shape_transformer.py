@@ -35,9 +35,9 @@ def test_writes_tables_figures_and_json(run):
     assert "Topology independence" in md and "0.768" in md
 
 
-def test_pca_baseline_matches_an_independent_svd(run):
-    cfg, out, res = run
-    data = exp.load_data(cfg, progress=False)
+def check_pca_against_an_independent_svd(res, data, cfg):
+    """The PCA column against a float64 SVD of the training shapes (the library's is float32: well inside
+    1e-3 relative at these sizes); the learned models' columns finite. Shared with the ICT tests."""
     train = data.canonical + data.train_offsets
     flat = train.reshape(len(train), -1).astype(np.float64)
     mean = flat.mean(0)
@@ -49,6 +49,11 @@ def test_pca_baseline_matches_an_independent_svd(run):
     np.testing.assert_allclose(res["reconstruction"][f"pca_{cfg.width}"]["mean"], err, rtol=1e-3)
     for name in ("mlp_autoencoder", "implicit_mlp", "spiralnet", "shape_transformer"):
         assert np.isfinite(res["reconstruction"][name]["mean"])
+
+
+def test_pca_baseline_matches_an_independent_svd(run):
+    cfg, out, res = run
+    check_pca_against_an_independent_svd(res, exp.load_data(cfg, progress=False), cfg)
 
 
 def test_training_topology_error_matches_the_library_reconstruction(run):

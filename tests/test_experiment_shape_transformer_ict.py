@@ -7,6 +7,7 @@ Shape Transformers and four baselines), so run by `make test-slow`; the budget t
 
 import json
 import pickle
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -17,16 +18,22 @@ from experiments import shape_transformer as exp
 from facejax.models import shape_transformer as st
 from facejax.models import shape_transformer_apps as apps
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from test_experiment_shape_transformer import check_pca_against_an_independent_svd  # noqa: E402
+
 SECTIONS = ["reconstruction", "topology", "disentangled"]
 slow = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
+    mp = pytest.MonkeyPatch()
+    mp.setenv("FACEJAX_CACHE", str(tmp_path_factory.mktemp("cache")))    # the tiny database, not ~/.cache's
     out = tmp_path_factory.mktemp("st_ict")
     cfg = replace(exp.Config(**exp.PRESETS["tiny"]), face_model="ict", figures=False)
     res = exp.run(cfg, out, progress=False, sections=SECTIONS)
-    return cfg, out, res, exp.load_data(cfg, progress=False)
+    yield cfg, out, res, exp.load_data(cfg, progress=False)
+    mp.undo()
 
 
 @slow
@@ -43,17 +50,7 @@ def test_results_say_ict_and_its_54_shapes(run):
 @slow
 def test_pca_baseline_matches_an_independent_svd(run):
     cfg, out, res, data = run
-    train = (data.canonical + data.train_offsets).reshape(len(data.train_offsets), -1).astype(np.float64)
-    mean = train.mean(0)
-    _, _, vt = np.linalg.svd(train - mean, full_matrices=False)
-    basis = vt[:cfg.width]
-    gt = data.val_shapes[exp._eval_idx(data, cfg)].reshape(-1, train.shape[1]).astype(np.float64)
-    rec = (gt - mean) @ basis.T @ basis + mean
-    err = np.linalg.norm((rec - gt).reshape(len(gt), -1, 3), axis=-1).mean()
-    # float32 SVD in the library against float64 here: well inside 1e-3 relative at these sizes
-    np.testing.assert_allclose(res["reconstruction"][f"pca_{cfg.width}"]["mean"], err, rtol=1e-3)
-    for name in ("mlp_autoencoder", "implicit_mlp", "spiralnet", "shape_transformer"):
-        assert np.isfinite(res["reconstruction"][name]["mean"])
+    check_pca_against_an_independent_svd(res, data, cfg)
 
 
 @slow
