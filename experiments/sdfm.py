@@ -35,8 +35,8 @@ Sections (each a table in ``results.md``):
 * (g) the FaceWarehouse protocol (only with ``--dataset facewarehouse``).
 
 Errors are mean per-vertex Euclidean distances (mm) over all vertices unless a column says "face"
-(the face model's ``"face"`` region). Section (f) runs on SynthFaceDB only: its albedo crops are
-in SynthFaceDB's UV layout. Writes ``results.json``, ``results.md`` and the
+(the face model's ``"face"`` region). Sections (e) and (f) run on SynthFaceDB only
+(:func:`extra_sections` says why). Writes ``results.json``, ``results.md`` and the
 figures (``identities.png``, ``expression_strip.png``, ``retarget_strip.png``, ``pca.png``,
 ``extrapolation.png``, ``albedo_sr.png``) into ``--out``.
 """
@@ -608,12 +608,15 @@ def run(cfg: Config, out: Path, *, progress: bool = True, reuse: bool = False) -
 
 
 def extra_sections(params, mcfg, data, cfg, frames, out, progress) -> dict:
-    """(e) landmarks and, on SynthFaceDB, (f) albedo super-resolution (its crops are in SynthFaceDB's UV
-    layout)."""
-    res = {"landmarks": section_landmarks(params, mcfg, data, cfg, frames, progress)}
-    if data.fm.name == "synthfaces":
-        res["albedo_sr"] = section_albedo_sr(cfg, out, progress)
-    return res
+    """(e) landmarks and (f) albedo super-resolution, on SynthFaceDB only. (f)'s crops are in SynthFaceDB's
+    UV layout. (e)'s landmark sets pose the head about the origin in front of a frontal camera 700 mm
+    away, SynthFaceDB's face centre; ICT's face lies about 100 mm in front of its origin and its chin
+    reaches 124 mm from the axis with the jaw open, so posed samples leave the frame
+    (``training_data.landmark_data`` refuses them)."""
+    if data.fm.name != "synthfaces":
+        return {}
+    return {"landmarks": section_landmarks(params, mcfg, data, cfg, frames, progress),
+            "albedo_sr": section_albedo_sr(cfg, out, progress)}
 
 
 def _texel_box(res: int, fx=(-70.0, 70.0), fy=(-47.0, 61.0)) -> tuple[slice, slice]:
