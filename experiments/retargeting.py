@@ -530,10 +530,15 @@ def run_leave_out(data: Data, cfg: Config, layout, sources, targets, methods=MET
 
 def run_performances(data: Data, cfg: Config, layout, sources, targets, methods=METHODS + (REFERENCE,)) -> dict:
     """Protocol B: each source's performance onto every target, models on every rig shape of ``data``.
-    Returns ``summary`` {method: error summary plus ``jitter``}, ``pairs`` (per-pair means and jitter)
-    and ``seconds_per_frame``."""
+    Returns ``summary`` {method: error summary plus ``jitter``}, ``pairs`` (per-pair means and jitter),
+    ``seconds_per_frame`` and ``perfect_source`` {method: mean}: every target retargeted onto itself from
+    its own ground-truth frames (its rig as the source; no noise, no motion) by ours, ours without the
+    ALM and the global rig, i.e. what each method's use of the 20 rig shapes cannot represent of the
+    performances, the floor under its row."""
     w = data.rigid_weights
     errors = {m: [] for m in methods}
+    floor_methods = ("ours", "ours_local", "global")
+    floor = {m: [] for m in floor_methods}
     pairs, secs, n_frames = [], {m: 0.0 for m in methods}, 0
     tgts = {t: target_models(data.T[t], layout, data.faces, skull(data, "target", t)) for t in targets}
     bar = tqdm(total=len(sources) * len(targets), desc="performances", leave=False)
@@ -554,11 +559,19 @@ def run_performances(data: Data, cfg: Config, layout, sources, targets, methods=
             n_frames += len(X)
             bar.update()
     bar.close()
+    own = {t: source_models(data.T[t], layout, lam_reg=cfg.lam_reg, lam_o=cfg.lam_o) for t in targets}
+    for s in tqdm(sources, desc="performances, perfect source", leave=False):
+        G_all = performance_frames(data, cfg, s)[2]
+        for t in targets:
+            Y, _ = retarget_methods(own[t], tgts[t], None, G_all[t], w, floor_methods, cfg.max_iters)
+            for m in floor_methods:
+                floor[m].append(region_errors(Y[m], G_all[t], data.region))
     errors = {m: np.concatenate(v) for m, v in errors.items()}
     summary = {m: summarise(e, data) for m, e in errors.items()}
     for m in methods:
         summary[m]["jitter"] = float(np.nanmean([p[f"{m}_jitter"] for p in pairs]))
-    return {"summary": summary, "pairs": pairs, "seconds_per_frame": {m: v / max(n_frames, 1) for m, v in secs.items()}}
+    return {"summary": summary, "pairs": pairs, "seconds_per_frame": {m: v / max(n_frames, 1) for m, v in secs.items()},
+            "perfect_source": {m: float(np.concatenate(v).mean()) for m, v in floor.items()}}
 
 
 # ---------------------------------------------------------------------------------------------- ablations
@@ -869,6 +882,12 @@ def tables(res: dict) -> str:
               f"{ISSUE_RATIO}x on performances: {'met' if r['ratio'] <= ISSUE_RATIO else 'not met'}); "
               "wall seconds per frame (as in (a)): "
               + ", ".join(f"{m} {b['seconds_per_frame'][m]:.3f}" for m in METHODS) + "."]
+        if "perfect_source" in b:
+            f = b["perfect_source"]
+            L.append(f"A perfect source (each target retargeted onto itself from its true frames, no noise or "
+                     f"motion) leaves: ours {f['ours']:.3f} mm, local only {f['ours_local']:.3f}, global rig "
+                     f"{f['global']:.3f}; the ratio of those floors, ours / global, is "
+                     f"{f['ours'] / f['global']:.2f}x.")
     ab = res.get("ablations", {})
     if ab:
         L += ["", f"### Ablations (protocol A, {c['ablation_pairs']} pairs)"]
