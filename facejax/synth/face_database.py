@@ -84,9 +84,9 @@ def _build(fm, cfg: sdb.DatabaseConfig, mesh, progress: bool) -> dict:
     key_id, key_perf, key_split = jax.random.split(jax.random.PRNGKey(cfg.seed), 3)   # as build_database
     idents = jax.tree.map(np.asarray, training_data.sample_identities(fm, key_id, cfg.n_identities))
     order = np.asarray(jax.random.permutation(key_split, cfg.n_identities))
-    perfs = sdb._sample_performances(cfg, key_perf)
+    perfs = sdb.sample_performances(cfg, key_perf)
     b24 = perfs["weights"]
-    to_model = training_data._from_synthfaces(fm)
+    to_model = training_data.synthfaces_mapping(fm)
     n_db, n_e = len(neutral_first(fm)), len(fm.expressions)
     pw = np.asarray(to_model(b24), np.float32)
     perfs["weights"] = pw if n_db == n_e else np.concatenate([np.zeros((len(pw), 1), np.float32), pw], 1)

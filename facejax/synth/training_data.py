@@ -27,7 +27,7 @@ from facejax.models import sdfm, uv_texture
 from facejax.models.landmark_net import N_LANDMARKS, LandmarkData, normalize_landmarks
 from facejax.render import camera as cam_mod
 
-__all__ = ["sdfm_dataset", "landmark_data", "performance_weights", "frontal_landmarks", "landmarks_fn",
+__all__ = ["sdfm_dataset", "landmark_data", "performance_weights", "synthfaces_mapping", "frontal_landmarks", "landmarks_fn",
            "sr_data", "random_blendweights", "sample_identities", "surfaces", "surfaces_of_all",
            "FRONTAL_DISTANCE_MM"]
 
@@ -68,7 +68,7 @@ def surfaces_of_all(face_model: FaceModel, idents, uv: Float[Array, "V 2"], bs: 
     return np.stack(out)
 
 
-def _from_synthfaces(fm, what: str = "performances"):
+def synthfaces_mapping(fm, what: str = "performances"):
     """``fm``'s map of SynthFaceDB blendweights (T, 24) to its own (T, E), as a host function: its
     ``from_synthfaces`` when it has one, else the identity when its expressions are SynthFaceDB's; else
     ValueError (``what`` names the request in the message)."""
@@ -98,7 +98,7 @@ def performance_weights(face_model: FaceModel, key, n_frames: int, kind: str) ->
     Deterministic for ``key``. A model with other expressions and no ``from_synthfaces`` raises
     ValueError."""
     fm = check_face_model(face_model)
-    to_model = _from_synthfaces(fm)
+    to_model = synthfaces_mapping(fm)
     return to_model(np.asarray(_perf.performance(key, n_frames, kind)))
 
 
@@ -178,7 +178,7 @@ def landmark_data(key, idents, uv: Float[Array, "V 2"], norm: sdfm.Normaliser, s
     if sdfm_cfg.n_blend != n_blend:
         raise ValueError(f"face model {fm.name!r} has {n_blend} blendweights with the neutral first but the "
                          f"SDFM has n_blend = {sdfm_cfg.n_blend}")
-    to_model = _from_synthfaces(fm, "n_perf_frames") if n_perf_frames else None
+    to_model = synthfaces_mapping(fm, "n_perf_frames") if n_perf_frames else None
     if int(n_samples) < 0 or int(n_perf_frames) < 0 or int(n_samples) + int(n_perf_frames) == 0:
         raise ValueError(f"need n_samples >= 0, n_perf_frames >= 0 and at least one sample, got {n_samples}, "
                          f"{n_perf_frames}")
@@ -260,7 +260,7 @@ def sdfm_dataset(key, uv: Float[Array, "V 2"], n_identities: int, *, n_frames: i
     (:func:`facejax.data.face_model.neutral_first`: ICT's 53 shapes and a neutral, 54). Returns the
     :class:`facejax.models.sdfm.Dataset` and the identities (pytree with leading axis n_identities)."""
     fm = check_face_model(face_model)
-    to_model = _from_synthfaces(fm, "performance frames") if n_frames else None
+    to_model = synthfaces_mapping(fm, "performance frames") if n_frames else None
     k_id, k_perf = jax.random.split(key)
     idents = sample_identities(fm, k_id, n_identities)
     # the statics, neutral first (build_dataset's convention), as the model's own weights

@@ -53,7 +53,7 @@ def test_split_and_performances_are_synthfacedbs_draws(ict, db):
     order = np.asarray(jax.random.permutation(key_split, CFG.n_identities))
     assert db.validation.tolist() == sorted(order[:2].tolist())
     assert sorted(db.train.tolist() + db.validation.tolist()) == list(range(5))
-    perfs = sdb._sample_performances(CFG, key_perf)
+    perfs = sdb.sample_performances(CFG, key_perf)
     w = db.performances["weights"]
     assert w.shape == (len(perfs["weights"]), 1 + len(ict.expressions))
     assert np.all(w[:, 0] == 0.0)

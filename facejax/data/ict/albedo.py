@@ -50,7 +50,7 @@ from facejax.data import formats
 from facejax.data.ict import facekit
 from facejax.data.synthfaces.expressions import soft_clip
 
-__all__ = ["Fields", "fields", "sample_params", "albedo", "vertex_albedo", "iris_colour", "PART_ALBEDO",
+__all__ = ["Fields", "fields", "smoothstep", "sample_params", "albedo", "vertex_albedo", "iris_colour", "PART_ALBEDO",
            "EXPRESSION_NAMES", "N_FRECKLES", "N_MOLES", "FRECKLE_BOX", "MOLE_BOX", "IRIS_MM", "PUPIL_MM"]
 
 N_FRECKLES, N_MOLES = 96, 5                 # as SynthFaceDB
@@ -143,7 +143,8 @@ class Fields(NamedTuple):
 
 # ------------------------------------------------------------------------------------ host-side fields
 
-def _smoothstep(e0, e1, x):
+def smoothstep(e0, e1, x):
+    """0 at ``e0``, 1 at ``e1``, C1 in between (numpy; ``e0 > e1`` falls instead of rising)."""
     t = np.clip((x - e0) / (e1 - e0), 0.0, 1.0)
     return t * t * (3.0 - 2.0 * t)
 
@@ -208,8 +209,8 @@ def _brow(p: np.ndarray, lm_xy: np.ndarray) -> np.ndarray:
         off = ((p - curve[near]) * normal[near]).sum(1)             # + above the upper edge
         u = s[near] / length                                        # 0 inner landmark .. 1 tail landmark
         thick = 9.5 - 6.0 * np.clip(u, 0.0, 1.0) ** 1.5
-        density = (_smoothstep(-0.08, 0.12, u) * (1.0 - 0.3 * _smoothstep(0.55, 1.05, u))
-                   * _smoothstep(1.12, 0.98, u))
+        density = (smoothstep(-0.08, 0.12, u) * (1.0 - 0.3 * smoothstep(0.55, 1.05, u))
+                   * smoothstep(1.12, 0.98, u))
         band = 1.0 / (1.0 + np.exp(off / 0.7)) / (1.0 + np.exp(-(off + thick) / 0.9))
         out = np.maximum(out, density * band)
     return out
@@ -248,7 +249,7 @@ def _scalp(phi_deg: np.ndarray, y: np.ndarray, radius: float) -> np.ndarray:
     q = np.stack([np.radians(phi_deg) * radius, y], 1)
     dist = _segments_distance(q, line[:-1], line[1:])
     signed = np.where(y > _hairline(phi_deg), dist, -dist)
-    return _smoothstep(-6.0, 6.0, signed)
+    return smoothstep(-6.0, 6.0, signed)
 
 
 def _eye_discs(x: np.ndarray, sclera: np.ndarray, ball: np.ndarray):
@@ -263,7 +264,7 @@ def _eye_discs(x: np.ndarray, sclera: np.ndarray, ball: np.ndarray):
     along = q @ axis
     rho = np.linalg.norm(q - along[:, None] * axis, axis=1)
     fore = along > 0
-    return fore * _smoothstep(IRIS_MM + 0.3, IRIS_MM - 0.3, rho), fore * _smoothstep(PUPIL_MM + 0.2, PUPIL_MM - 0.2, rho)
+    return fore * smoothstep(IRIS_MM + 0.3, IRIS_MM - 0.3, rho), fore * smoothstep(PUPIL_MM + 0.2, PUPIL_MM - 0.2, rho)
 
 
 def _tongue(kit) -> np.ndarray:
@@ -312,23 +313,23 @@ def fields(kit) -> Fields:
     band = outer_skin & (np.abs(p[:, 1] - 30.0) < 10.0)
     zc = 0.5 * (p[band, 2].min() + p[band, 2].max())
     phi = np.degrees(np.arctan2(p[:, 0], p[:, 2] - zc))
-    front = outer_skin * _smoothstep(80.0, 60.0, np.abs(phi))
-    left = skin * _smoothstep(-20.0, 20.0, p[:, 0])
+    front = outer_skin * smoothstep(80.0, 60.0, np.abs(phi))
+    left = skin * smoothstep(-20.0, 20.0, p[:, 0])
 
     # lips, the seam and the inner lip (face part only: nothing else of it lies inside the outline)
     outer, inner = _lip_contours(lxy)
     fx = xy[face]
     sd = _signed_distance(fx, outer)
-    lip_face = _smoothstep(0.6, -0.6, sd)
+    lip_face = smoothstep(0.6, -0.6, sd)
     contact = np.concatenate([[lm[48]], lm[60:68], [lm[54]]])
     zc_x = np.interp(fx[:, 0], *zip(*sorted(zip(xy[contact, 0], p[contact, 2]))))   # contact line depth
     behind = np.clip(zc_x - p[face, 2], 0.0, None)
-    region = _smoothstep(1.5, -1.5, sd)
+    region = smoothstep(1.5, -1.5, sd)
     seam = np.exp(-(_segments_distance(fx, inner, np.roll(inner, -1, 0)) / 0.9) ** 2) * region
-    seam = np.maximum(seam, _smoothstep(0.3, -0.3, _signed_distance(fx, inner)) * region)
+    seam = np.maximum(seam, smoothstep(0.3, -0.3, _signed_distance(fx, inner)) * region)
     width = 0.5 * (lxy[54, 0] - lxy[48, 0])
-    seam *= _smoothstep(1.05, 0.8, np.abs(fx[:, 0]) / width)
-    inside_face = np.maximum(0.8 * seam, region * _smoothstep(1.5, 5.0, behind))
+    seam *= smoothstep(1.05, 0.8, np.abs(fx[:, 0]) / width)
+    inside_face = np.maximum(0.8 * seam, region * smoothstep(1.5, 5.0, behind))
     lip, mouth_inside = np.zeros(n_v), np.zeros(n_v)
     lip[face] = lip_face
     mouth_inside[face] = inside_face
@@ -349,8 +350,8 @@ def fields(kit) -> Fields:
     scalp = np.zeros(n_v)
     scalp[outer_skin] = _scalp(phi[outer_skin], xy[outer_skin, 1], radius)
     brow_top = lxy[17:27, 1].max()
-    forehead = (face * _smoothstep(brow_top + 2.0, brow_top + 12.0, xy[:, 1]) * (1.0 - scalp)
-                * _smoothstep(70.0, 50.0, np.abs(xy[:, 0])) * front)
+    forehead = (face * smoothstep(brow_top + 2.0, brow_top + 12.0, xy[:, 1]) * (1.0 - scalp)
+                * smoothstep(70.0, 50.0, np.abs(xy[:, 0])) * front)
     glabella = front * _gauss2(xy[:, 0] / 12.0, (xy[:, 1] - (0.5 * (lxy[21, 1] + lxy[22, 1]) - 4.0)) / 9.0)
     perioral = front * _gauss2(xy[:, 0] / 26.0, (xy[:, 1] - mouth_y) / 16.0)
     eye_socket = (part("eye_socket_left") | part("eye_socket_right")).astype(np.float64)

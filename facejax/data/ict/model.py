@@ -552,14 +552,14 @@ class ICTFaceModel:
         # variance of the non-rigid motion, as inverse-variance weights of a rigid fit would
         r0 = np.median(rms[d.labels["face"]])
         still = r0 ** 2 / (r0 ** 2 + rms ** 2)
-        side = _albedo._smoothstep(outer + 10.0, outer + 25.0, ax)      # lateral to the orbit's rim
+        side = _albedo.smoothstep(outer + 10.0, outer + 25.0, ax)      # lateral to the orbit's rim
         zones = {
             # the temples and the side of the cranium above the eye line, in front of the ear
-            "temples": (side * _albedo._smoothstep(eye_y - 10.0, eye_y + 5.0, y)
-                        * _albedo._smoothstep(ear_z - 35.0, ear_z - 15.0, z)),
+            "temples": (side * _albedo.smoothstep(eye_y - 10.0, eye_y + 5.0, y)
+                        * _albedo.smoothstep(ear_z - 35.0, ear_z - 15.0, z)),
             # the upper forehead, well above the brows, up to the face part's edge at the hairline (it
             # slides with the frontalis: low default weight)
-            "forehead": (1.0 - side) * _albedo._smoothstep(brow_y + 8.0, brow_y + 18.0, y) * d.labels["face"],
+            "forehead": (1.0 - side) * _albedo.smoothstep(brow_y + 8.0, brow_y + 18.0, y) * d.labels["face"],
             # the nasion between the eyes
             "nose_bridge": _bump(x / 8.0, (y - nasion[1]) / 8.0),
             # the upper zygoma, below and lateral to the outer eye corner

@@ -48,7 +48,7 @@ from facejax.data import synthfaces as sf
 from facejax.data.synthfaces.landmarks import landmark_uv
 from facejax.data.synthfaces import performance as perf
 
-__all__ = ["DatabaseConfig", "Database", "build_database", "load_database", "default_database",
+__all__ = ["DatabaseConfig", "Database", "build_database", "load_database", "default_database", "sample_performances",
            "performance_meshes", "cache_dir", "DATA_FILES", "MANIFEST"]
 
 
@@ -142,7 +142,10 @@ def _per_identity(ident, uv, lm68, lm89, bs):
     return verts, alb, l68, l89, sf.surface.skull(ident, uv), sf.skin_thickness(ident, uv)
 
 
-def _sample_performances(cfg: DatabaseConfig, key):
+def sample_performances(cfg: DatabaseConfig, key):
+    """The performances of ``cfg`` drawn from ``key`` (blendweights over the 24 expressions, head motion,
+    offsets, subjects, kinds), as :func:`build_database` stores them; other face models' databases draw
+    the same (:mod:`facejax.synth.face_database`)."""
     subjects = np.arange(min(cfg.n_performance_subjects, cfg.n_identities))
     rng = np.random.default_rng(cfg.seed + 1)
     weights, rot, trans, offsets, subj, kinds = [], [], [], [0], [], []
@@ -228,7 +231,7 @@ def _inputs(cfg: DatabaseConfig) -> _Inputs:
     top = sf.topology.grid_for(cfg.resolution)
     return _Inputs(sf.sample_identities(key_id, cfg.n_identities), top, jnp.asarray(top.uv),
                    jnp.eye(sf.N_EXPRESSIONS), jnp.asarray(landmark_uv("ibug68")),
-                   jnp.asarray(landmark_uv("studio89")), _sample_performances(cfg, key_perf),
+                   jnp.asarray(landmark_uv("studio89")), sample_performances(cfg, key_perf),
                    np.asarray(jax.random.permutation(key_split, cfg.n_identities)))
 
 
