@@ -150,14 +150,13 @@ def _ident(db, i):
     return jax.tree.map(lambda a: jnp.asarray(a[i]), db.identities)
 
 
-def _frames(data: Data, subject: int, weights: np.ndarray) -> np.ndarray:
-    """Stabilised meshes (T, V, 3) of ``subject`` at database blendweights (T, nb), exactly as the face
-    model makes them (no head motion: the SDFM works on stabilised shapes)."""
-    db = data.db
-    if data.fm.name == "synthfaces":          # SynthFaceDB's own path, as the issue-7 results were made
+def _frames(fm, db, subject: int, weights: np.ndarray) -> np.ndarray:
+    """Stabilised meshes (T, V, 3) of ``subject`` of database ``db`` at database blendweights (T, nb),
+    exactly as the face model ``fm`` makes them (no head motion: the SDFM works on stabilised shapes)."""
+    if fm.name == "synthfaces":          # SynthFaceDB's own path, as the issue-7 results were made
         one = jax.tree.map(lambda a: a[None], _ident(db, subject))
         return sf.faces_in_chunks(one, jnp.asarray(db.uv), weights)[0]
-    return face_database.database_surfaces(data.fm, jax.tree.map(lambda a: np.asarray(a)[subject], db.identities),
+    return face_database.database_surfaces(fm, jax.tree.map(lambda a: np.asarray(a)[subject], db.identities),
                                            db.uv, weights)
 
 
@@ -166,7 +165,6 @@ def load_data(cfg: Config, progress: bool = True) -> Data:
     db = face_database.face_model_database(fm, cfg.database or sdb.DatabaseConfig(), vertices=cfg.vertices,
                                            progress=progress)
     names = neutral_first(fm)
-    probe = Data(fm, db, None, None, None, None, None, names)   # enough for _frames
     train, val = np.asarray(db.train), np.asarray(db.validation)
     seqs = {}
     for k in range(db.n_sequences):
@@ -179,7 +177,7 @@ def load_data(cfg: Config, progress: bool = True) -> Data:
         heldout.append((ks[-1], s))
         for k in ks[:-1]:
             w = db.sequence(k)["weights"][:: cfg.frame_stride]
-            frames.append(_frames(probe, s, w))
+            frames.append(_frames(fm, db, s, w))
             subjects.append(np.full(len(w), row[s]))
     static = np.asarray(db.verts[train], np.float32)
     albedo = np.asarray(db.albedo[train], np.float32)
@@ -271,7 +269,7 @@ def _heldout_frames(data: Data, cfg: Config):
     for k, s in data.heldout:
         w = data.db.sequence(k)["weights"]
         idx = np.linspace(0, len(w) - 1, min(cfg.eval_frames, len(w))).round().astype(int)
-        X = _frames(data, s, w[idx])
+        X = _frames(data.fm, data.db, s, w[idx])
         shapes = np.asarray(data.db.verts[s], np.float64)
         out.append((s, idx, w[idx], X, np.stack([sdfm.fit_blendweights(shapes, x) for x in X])))
     return out
@@ -321,7 +319,7 @@ def section_retarget(params, mcfg, data: Data, cfg: Config, frames) -> dict:
         for t in targets:
             T0 = np.asarray(db.verts[t, 0], np.float64)
             z_t = sdfm.identity_code(params, mcfg, norm, T0, np.asarray(db.albedo[t, 0], np.float32))
-            truth = _frames(data, t, w)
+            truth = _frames(data.fm, data.db, t, w)
             preds = {"sdfm_code_swap": np.asarray(sdfm.synthesize(params, mcfg, norm, z_t, b_fit)[0]),
                      "sdfm_true_weights": np.asarray(sdfm.synthesize(params, mcfg, norm, z_t, w)[0]),
                      "delta_transfer": T0 + (X - shapes[0]), "target_neutral": np.broadcast_to(T0, X.shape)}
@@ -352,7 +350,7 @@ def section_extrapolation(params, mcfg, data: Data, weights=np.linspace(-1.0, 2.
         z = sdfm.identity_code(params, mcfg, norm, shapes[0], np.asarray(db.albedo[i, 0], np.float32))
         for e in sweeps:
             b = sdfm.affine_blendweights(mcfg, [data.index(e)], weights[:, None])
-            truth = _frames(data, i, b)
+            truth = _frames(data.fm, data.db, i, b)
             model = np.asarray(sdfm.synthesize(params, mcfg, norm, z, b)[0])
             lin = _linear(shapes, b)
             sweep[e]["sdfm"].append([_err(model[j], truth[j], data.face) for j in range(len(b))])
@@ -370,7 +368,7 @@ def section_extrapolation(params, mcfg, data: Data, weights=np.linspace(-1.0, 2.
             shapes = np.asarray(db.verts[i], np.float64)
             z = sdfm.identity_code(params, mcfg, norm, shapes[0], np.asarray(db.albedo[i, 0], np.float32))
             b = sdfm.affine_blendweights(mcfg, [data.index(a), data.index(c)], [1.0, 1.0])
-            truth = _frames(data, i, b[None])[0]
+            truth = _frames(data.fm, data.db, i, b[None])[0]
             es.append(_err(np.asarray(sdfm.synthesize(params, mcfg, norm, z, b)[0]), truth, data.face))
             el.append(_err(_linear(shapes, b), truth, data.face))
         pairs[f"{a}+{c}"] = {"sdfm_face_mm": float(np.mean(es)), "linear_face_mm": float(np.mean(el))}
