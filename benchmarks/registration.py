@@ -70,7 +70,7 @@ def step_costs(setup, case, repeats: int = 3) -> dict:
     from facejax.geometry import icp, laplacian, mesh
 
     X = ex.run_facejax(setup, case)[0][1]
-    target = icp.make_target(case.scan.verts, case.scan.faces, case.scan.confidence > ex.SCAN_CONFIDENCE)
+    target = icp.make_target(case.scan.verts, case.scan.faces, confidence=case.scan.confidence)   # as run_facejax
     L = laplacian.row_normalized_laplacian(case.template, setup.faces)
     normals = np.asarray(mesh.vertex_normals(X, setup.faces), np.float64)
     match = lambda: icp.match(X, target, normals=normals, valid=setup.template_valid, d_max=3.0, tau_n=0.5)

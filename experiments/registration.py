@@ -87,7 +87,8 @@ PRESETS = {
 }
 EXPRESSIONS = tuple(sf.EXPRESSIONS)    # the cases' expressions, by SynthFaceDB's names (index 0 the neutral)
 FIGURE_EXPRESSION = "jaw_open"          # the heat-map example: subject 0 under this expression
-SCAN_CONFIDENCE = 0.3                  # scan vertices at or below this confidence are not matched (facejax)
+SCAN_CONFIDENCE = 0.3                  # --scan-confidence threshold: scan vertices at or below it are not matched
+CONFIDENCE_MODES = ("weights", "threshold")   # facejax gets the scan's confidence as match weights, or a cut-off
 GAP_MM = 2.0                           # issue 21: no part of the face farther than this from the scan (mm)
 STAGES = ("stage1", "stage2", "stage3", "stage4")
 NOBASIS = ("nobasis_stage2", "nobasis_stage4")   # no-basis stage 1 is the rigid start ("rigid")
@@ -237,15 +238,19 @@ def make_case(setup: Setup, subject: int, expression: str, scan_vertices: int, s
 
 
 def run_facejax(setup: Setup, case: Case, schedule: reg.Schedule = reg.DEFAULT_SCHEDULE, *, basis: bool = True,
-                stage2_no_farther: bool = False) -> tuple[list[np.ndarray], float]:
+                stage2_no_farther: bool = False, confidence: str = "weights") -> tuple[list[np.ndarray], float]:
     """The four-stage registration, with the generic basis or (``basis=False``) a rigid stage 1, stage 2
-    guarded or not (``register``'s ``stage2_no_farther``): (the mesh after each stage, 4 x (V, 3), wall
-    seconds)."""
+    guarded or not (``register``'s ``stage2_no_farther``), the scan's confidence as match weights
+    (``"weights"``: ``register``'s ``scan_confidence``) or as a cut-off at :data:`SCAN_CONFIDENCE`
+    (``"threshold"``: ``scan_valid``): (the mesh after each stage, 4 x (V, 3), wall seconds)."""
+    if confidence not in CONFIDENCE_MODES:
+        raise ValueError(f"confidence must be one of {CONFIDENCE_MODES}, got {confidence!r}")
+    conf = np.asarray(case.scan.confidence, np.float64)
+    scan = dict(scan_confidence=conf) if confidence == "weights" else dict(scan_valid=conf > SCAN_CONFIDENCE)
     t0 = time.perf_counter()
     r = reg.register(case.template, setup.faces, case.scan.verts, case.scan.faces, case.landmarks,
                      setup.landmark_index, setup.basis if basis else None, template_valid=setup.template_valid,
-                     scan_valid=case.scan.confidence > SCAN_CONFIDENCE, schedule=schedule,
-                     stage2_no_farther=stage2_no_farther)
+                     schedule=schedule, stage2_no_farther=stage2_no_farther, **scan)
     return [np.asarray(x, np.float64) for x in r.stage_verts], time.perf_counter() - t0
 
 
@@ -291,10 +296,15 @@ def error_stats(X: np.ndarray, case: Case, setup: Setup) -> dict:
             "flipped_triangles": flipped_triangles(X, case.gt, setup.faces, setup.region)}
 
 
-def gap_target(scan: sf_scan.Scan) -> icp.Target:
+def gap_target(scan: sf_scan.Scan, seen: bool = False) -> icp.Target:
     """The scan's surface for :func:`scan_gap`: its triangles without an outlier vertex (a spike is no
-    surface) and off its border and the holes' borders (beyond them there is nothing to match)."""
-    return icp.make_target(scan.verts, scan.faces, ~np.asarray(scan.is_outlier, bool))
+    surface) and off its border and the holes' borders (beyond them there is nothing to match); with
+    ``seen``, also without a vertex of zero confidence (surface the scanner reports but says it did not
+    see: the simulated scanner's view factor is 0 where the normal turns 84 degrees or more from the view)."""
+    valid = ~np.asarray(scan.is_outlier, bool)
+    if seen:
+        valid &= np.asarray(scan.confidence) > 0
+    return icp.make_target(scan.verts, scan.faces, valid)
 
 
 def scan_distances(X: np.ndarray, target: icp.Target, region: np.ndarray) -> np.ndarray:
@@ -320,17 +330,18 @@ def excess_gap(X: np.ndarray, gt: np.ndarray, target: icp.Target, region: np.nda
 
 
 def register_all(setup: Setup, case: Case, bases: tuple[str, ...], baselines: bool,
-                 stage2_no_farther: bool = False) -> tuple[dict, dict]:
+                 stage2_no_farther: bool = False, confidence: str = "weights") -> tuple[dict, dict]:
     """Every method on one case: ({method: (V, 3) mesh}, {method: wall seconds or None}). ``bases``: which
-    facejax runs, ``"generic"`` (stages 1-4) and/or ``"none"`` (:data:`NOBASIS`); ``stage2_no_farther``:
-    facejax's stage 2 guarded (:func:`facejax.geometry.registration.register`)."""
+    facejax runs, ``"generic"`` (stages 1-4) and/or ``"none"`` (:data:`NOBASIS`); ``stage2_no_farther``,
+    ``confidence``: as in :func:`run_facejax`."""
     meshes, times = {"rigid": rigid_start(setup, case)}, {"rigid": None}
     if "generic" in bases:
-        stages, seconds = run_facejax(setup, case, stage2_no_farther=stage2_no_farther)
+        stages, seconds = run_facejax(setup, case, stage2_no_farther=stage2_no_farther, confidence=confidence)
         meshes.update(zip(STAGES, stages))
         times.update({m: None for m in STAGES[:-1]}, stage4=seconds)
     if "none" in bases:
-        stages, seconds = run_facejax(setup, case, basis=False, stage2_no_farther=stage2_no_farther)
+        stages, seconds = run_facejax(setup, case, basis=False, stage2_no_farther=stage2_no_farther,
+                                      confidence=confidence)
         meshes.update(nobasis_stage2=stages[1], nobasis_stage4=stages[3])
         times.update(nobasis_stage2=None, nobasis_stage4=seconds)
     if baselines:
@@ -364,9 +375,10 @@ def summarise(rows: list[dict], methods) -> dict:
         s["registrations"] = len(errs)
         s["max_gap_mm"] = float(np.nanmax(gaps)) if np.isfinite(gaps).any() else None
         s["gap_over_2mm"] = int((gaps > GAP_MM).sum())
-        excess = np.array([e["excess_gap_mm"] for e in errs])
-        s["max_excess_gap_mm"] = float(np.nanmax(excess)) if np.isfinite(excess).any() else None
-        s["excess_gap_over_2mm"] = int((excess > GAP_MM).sum())
+        for key in ("excess_gap", "seen_excess_gap"):
+            excess = np.array([e.get(f"{key}_mm", np.nan) for e in errs])
+            s[f"max_{key}_mm"] = float(np.nanmax(excess)) if np.isfinite(excess).any() else None
+            s[f"{key}_over_2mm"] = int((excess > GAP_MM).sum())
         secs = [e["seconds"] for e in errs if e["seconds"] is not None]
         s["seconds_median"] = float(np.median(secs)) if secs else None
         s["seconds_mean"] = float(np.mean(secs)) if secs else None
@@ -455,16 +467,17 @@ def table(summary: dict, setup: Setup, cold_s: float, vs: dict, gt_gap: float) -
              f"the registrations each method ran (the thesis reports no quantitative registration numbers, "
              f"only Figs. 2.6-2.9). Gap: the largest distance from that region to the scan surface; beyond the "
              f"truth: the largest amount by which a vertex is farther from the scan than the same vertex of the "
-             f"ground truth (what the registration left, not the scan's own gaps).", "",
+             f"ground truth (what the registration left, not the scan's own gaps); seen: the same over the "
+             f"scan's surface of nonzero confidence.", "",
              "| method | registrations | mean (mm) | median (mm) | p95 (mm) | flipped triangles | largest gap (mm) | "
              f"gaps > {GAP_MM:g} mm | largest gap beyond the truth (mm) | beyond the truth > {GAP_MM:g} mm | "
-             "s / registration (median) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             f"seen: beyond the truth > {GAP_MM:g} mm | s / registration (median) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for m, s in summary.items():
         lines.append(f"| {LABELS[m]} | {s['registrations']} | {s['mean_mm']:.3f} | {s['median_mm']:.3f} | "
                      f"{s['p95_mm']:.3f} | {s['flipped_triangles']:.1f} | {_fmt(s['max_gap_mm'], '.2f')} | "
                      f"{s['gap_over_2mm']} | {_fmt(s['max_excess_gap_mm'], '.2f')} | {s['excess_gap_over_2mm']} | "
-                     f"{_fmt(s['seconds_median'], '.2f')} |")
+                     f"{s['seen_excess_gap_over_2mm']} | {_fmt(s['seconds_median'], '.2f')} |")
     lines += ["", f"facejax's time covers all four stages (stages 1-3 are its intermediate meshes); its first, "
               f"untimed warm-up registration (jit compilation) took {cold_s:.1f} s. The ground truth itself is "
               f"up to {gt_gap:.2f} mm from the scan (noise, the scan's chords across curved skin, surface it never saw)."]
@@ -491,6 +504,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--stage2-no-farther", action="store_true",
                     help="guard facejax's stage 2 against ending farther from the scan than stage 1 (register's "
                          "stage2_no_farther; off by default, as in register)")
+    ap.add_argument("--scan-confidence", choices=CONFIDENCE_MODES, default="weights",
+                    help="facejax gets the scan's confidence as match weights (register's scan_confidence, "
+                         f"default) or as a cut-off at {SCAN_CONFIDENCE} (scan_valid)")
     ap.add_argument("--baseline-cases", type=int, default=None,
                     help="run the peers on this many cases only (default: the preset's; tiny and default: all)")
     args = ap.parse_args(argv)
@@ -515,11 +531,12 @@ def main(argv=None) -> dict:
     for k, (i, e) in enumerate(tqdm(jobs, desc="registrations")):
         case = make_case(setup, i, e, p["scan_vertices"], args.seed)
         if cold_s is None:          # warm up the jitted parts once, so per-registration times exclude compilation
-            cold_s = run_facejax(setup, case, basis="generic" in bases)[1]
-        meshes, times = register_all(setup, case, bases, k in peers_on, args.stage2_no_farther)
-        target = gap_target(case.scan)
+            cold_s = run_facejax(setup, case, basis="generic" in bases, confidence=args.scan_confidence)[1]
+        meshes, times = register_all(setup, case, bases, k in peers_on, args.stage2_no_farther, args.scan_confidence)
+        target, seen = gap_target(case.scan), gap_target(case.scan, seen=True)
         stats = {m: {**error_stats(X, case, setup), "max_gap_mm": scan_gap(X, target, setup.region),
                      "excess_gap_mm": excess_gap(X, case.gt, target, setup.region),
+                     "seen_excess_gap_mm": excess_gap(X, case.gt, seen, setup.region),
                      "seconds": times[m]} for m, X in meshes.items()}
         rows.append({"identity": i, "expression": e, "scan_vertices": len(case.scan.verts),
                      "gt_max_gap_mm": scan_gap(case.gt, target, setup.region), "methods": stats})
@@ -535,7 +552,8 @@ def main(argv=None) -> dict:
               "template_vertices_actual": len(setup.uv), "template_region": TEMPLATE_REGION.get(fm.name),
               "error_region": setup.region_name, "icp_region_vertices": int(setup.template_valid.sum()),
               "error_region_vertices": int(setup.region.sum()), "scanner": scanner_name(fm),
-              "basis": list(bases), "stage2_no_farther": args.stage2_no_farther, "basis_shapes": len(setup.basis), "scan_confidence_threshold": SCAN_CONFIDENCE,
+              "basis": list(bases), "stage2_no_farther": args.stage2_no_farther, "basis_shapes": len(setup.basis), "scan_confidence": args.scan_confidence,
+              "scan_confidence_threshold": SCAN_CONFIDENCE if args.scan_confidence == "threshold" else None,
               "gap_mm": GAP_MM}
     res = {"preset": args.preset, "seed": args.seed, "config": config,
            "baselines": {"run": baselines, "cases": sorted(peers_on), **({"skipped": skipped} if skipped else {})},

@@ -956,8 +956,9 @@ def run(cfg: Config, out: Path | None = None, performances: bool = True) -> dict
     if cfg.ablations and (cfg.ablation_sources < 1 or cfg.ablation_targets < 1):
         raise ValueError(f"ablations need ablation_sources and ablation_targets >= 1, got "
                          f"{cfg.ablation_sources} and {cfg.ablation_targets}")
-    if cfg.perf_frames < 0 or cfg.noise_mm < 0:
-        raise ValueError(f"perf_frames and noise_mm must be >= 0, got {cfg.perf_frames} and {cfg.noise_mm}")
+    if cfg.perf_frames < 0 or cfg.noise_mm < 0 or cfg.rot_deg < 0 or cfg.trans_mm < 0:
+        raise ValueError(f"perf_frames, noise_mm, rot_deg and trans_mm must be >= 0, got {cfg.perf_frames}, "
+                         f"{cfg.noise_mm}, {cfg.rot_deg} and {cfg.trans_mm}")
     timer = {}
     t0 = time.perf_counter()
     data = make_data(cfg)
@@ -1038,7 +1039,8 @@ def run(cfg: Config, out: Path | None = None, performances: bool = True) -> dict
 def config_from_args(args) -> Config:
     cfg = Config(**PRESETS["tiny" if args.quick else args.preset])
     over = {k: getattr(args, k) for k in ("face_model", "resolution", "sources", "targets", "patches", "rings", "perf_frames",
-                                          "perf_kind", "noise_mm", "seed", "ablation_sources", "ablation_targets")
+                                          "perf_kind", "noise_mm", "rot_deg", "trans_mm", "seed", "ablation_sources",
+                                          "ablation_targets")
             if getattr(args, k) is not None}
     if "resolution" in over and over["resolution"].isdigit():
         over["resolution"] = int(over["resolution"])
@@ -1063,6 +1065,10 @@ def main(argv=None) -> dict:
     ap.add_argument("--perf-frames", type=int, dest="perf_frames")
     ap.add_argument("--perf-kind", choices=perf.KINDS, dest="perf_kind")
     ap.add_argument("--noise-mm", type=float, dest="noise_mm")
+    ap.add_argument("--rot-deg", type=float, dest="rot_deg",
+                    help="bound of the source frames' head rotation (degrees; default 10, 0: no rotation)")
+    ap.add_argument("--trans-mm", type=float, dest="trans_mm",
+                    help="bound of the source frames' head translation (mm; default 10, 0: none)")
     ap.add_argument("--seed", type=int)
     ap.add_argument("--ablations", help=f"'all', 'none' or a comma list of {','.join(ABLATIONS)}")
     ap.add_argument("--ablation-sources", type=int, dest="ablation_sources")

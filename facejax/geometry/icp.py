@@ -1,8 +1,8 @@
 """Iterative closest points: correspondences with validity masks, rigid ICP, and one non-rigid step.
 
 Correspondences are found on the host (libigl's AABB tree for meshes, a KD-tree for point clouds) and
-weighted (thesis Sec. 2.2.2; our form): ``c_i = exp(-d_i^2 / (2 sigma^2)) * max(0, n_i . n_k)`` with
-``sigma = d_max / 2``; a match is rejected when ``d_i > d_max``, ``n_i . n_k < tau_n``, or either end is
+weighted (thesis Sec. 2.2.2; our form): ``c_i = exp(-d_i^2 / (2 sigma^2)) * max(0, n_i . n_k) * k_i`` with
+``sigma = d_max / 2`` and ``k_i`` the target's confidence at the match (1 unless given); a match is rejected when ``d_i > d_max``, ``n_i . n_k < tau_n``, or either end is
 invalid (source mask; target vertices flagged invalid, e.g. low scan confidence, inner mouth and eyes,
 or on a hole / scan boundary). Units are millimetres.
 """
@@ -31,31 +31,38 @@ class Target(NamedTuple):
     """What correspondences are searched on: an AABB ``index`` of the target mesh (or, for a point
     cloud, None and a KD-tree ``cloud``), its unit vertex ``normals`` (Vt, 3), and ``valid`` (Vt,) bool
     (False on invalid and, for a mesh, boundary vertices); for a cloud, ``spacing`` is its median
-    nearest-neighbour distance (mm)."""
+    nearest-neighbour distance (mm); ``confidence`` (Vt,) in [0, 1] or None (all 1): each vertex's
+    weight on the matches that land next to it."""
     index: object
     normals: np.ndarray
     valid: np.ndarray
     cloud: cKDTree | None = None
     spacing: float | None = None
+    confidence: np.ndarray | None = None
 
 
 class Matches(NamedTuple):
     """Per source point: matched target ``points`` (n, 3), target ``normals`` (n, 3), ``weights`` (n,)
     (0 = rejected) and ``distance`` (n,); invalid source points are not searched (zero point and
-    normal, infinite distance, weight 0)."""
+    normal, infinite distance, weight 0). ``confidence`` (n,): the target's confidence at each match
+    (None: the target has none), a factor of ``weights`` that :func:`reweight` keeps."""
     points: np.ndarray
     normals: np.ndarray
     weights: np.ndarray
     distance: np.ndarray
+    confidence: np.ndarray | None = None
 
 
-def make_target(verts: Float[np.ndarray, "Vt 3"], faces, valid=None, *, normals=None,
+def make_target(verts: Float[np.ndarray, "Vt 3"], faces, valid=None, *, normals=None, confidence=None,
                 exclude_boundary: bool = True) -> Target:
     """Prepare a target (e.g. a scan) for repeated :func:`match` calls: a mesh (``faces`` (Ft, 3)) or a
     point cloud (``faces=None``, with unit ``normals`` (Vt, 3), which a cloud cannot give itself).
     ``valid`` (Vt,) bool marks usable vertices; for a mesh with ``exclude_boundary``, vertices on holes
     and the scan border are invalid too, since closest points there slide along the border instead of
-    matching real surface (a cloud has no known border: mask it in ``valid``)."""
+    matching real surface (a cloud has no known border: mask it in ``valid``). ``confidence`` (Vt,) in
+    [0, 1]: a scanner's per-vertex confidence, a weight on the matches next to each vertex (interpolated
+    over the matched triangle; a cloud: the nearest point's) instead of a cut-off: low-confidence
+    surface still pulls, weakly, so a region seen only at grazing angles is not left without matches."""
     v = np.asarray(verts, np.float64)
     if faces is None:
         if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0 or not np.isfinite(v).all():
@@ -81,12 +88,18 @@ def make_target(verts: Float[np.ndarray, "Vt 3"], faces, valid=None, *, normals=
         ok[_mesh.boundary_vertices(np.asarray(faces))] = False
     if not ok.any():
         raise ValueError("the target has no valid vertex")
+    conf = None
+    if confidence is not None:
+        conf = np.asarray(confidence, np.float64)
+        if conf.shape != (len(v),) or not np.isfinite(conf).all() or conf.min() < 0.0 or conf.max() > 1.0:
+            raise ValueError(f"confidence must be ({len(v)},) with values in [0, 1], got shape {conf.shape}"
+                             + (f", range [{conf.min():.3g}, {conf.max():.3g}]" if conf.size else ""))
     if faces is None:
         tree = cKDTree(v)
         spacing = float(np.median(tree.query(v, k=2)[0][:, 1])) if len(v) > 1 else 0.0
-        return Target(None, n, ok, tree, spacing)
+        return Target(None, n, ok, tree, spacing, conf)
     normals = np.asarray(_mesh.vertex_normals(v, np.asarray(faces)), np.float64)
-    return Target(_mesh.surface_index(_mesh.Mesh(v, faces)), normals, ok)
+    return Target(_mesh.surface_index(_mesh.Mesh(v, faces)), normals, ok, confidence=conf)
 
 
 def _weights(src_normals, tgt_normals, dist, ok, d_max, tau_n):
@@ -134,7 +147,11 @@ def match(points, target: Target, *, normals=None, valid=None, d_max: float = 10
         # surface point (off by curvature x spacing^2), not the sample itself (off by up to half a spacing)
         points_[rows], normals_[rows], dist[rows] = p[rows] + along * nq, nq, np.abs(along[:, 0])
         good[rows] = target.valid[idx] & (np.linalg.norm(r - along * nq, axis=1) <= CLOUD_REACH * target.spacing)
-        return Matches(points_, normals_, _weights(n, normals_, dist, good, d_max, tau_n), dist)
+        conf = None
+        if target.confidence is not None:
+            conf = np.zeros(len(p))
+            conf[rows] = target.confidence[idx]
+        return _matches(points_, normals_, dist, good, conf, n, d_max, tau_n)
     # only valid source points are searched (invalid ones get weight 0 and distance inf)
     rows = np.flatnonzero(ok)
     loc = _mesh.locate(p[rows], target.index)
@@ -145,19 +162,30 @@ def match(points, target: Target, *, normals=None, valid=None, d_max: float = 10
     dist, good = np.full(len(p), np.inf), np.zeros(len(p), bool)
     points_[rows], normals_[rows], dist[rows] = loc.points, tn, loc.distance
     good[rows] = target.valid[tri].all(axis=1)
-    return Matches(points_, normals_, _weights(n, normals_, dist, good, d_max, tau_n), dist)
+    conf = None
+    if target.confidence is not None:
+        conf = np.zeros(len(p))
+        conf[rows] = np.einsum("kj,kj->k", loc.bary, target.confidence[tri])
+    return _matches(points_, normals_, dist, good, conf, n, d_max, tau_n)
+
+
+def _matches(points, normals, dist, good, conf, src_normals, d_max, tau_n) -> Matches:
+    w = _weights(src_normals, normals, dist, good, d_max, tau_n)
+    return Matches(points, normals, w if conf is None else w * conf, dist, conf)
 
 
 def reweight(matches: Matches, *, normals=None, valid=None, d_max: float = 10.0, tau_n: float = 0.5) -> Matches:
     """The weights :func:`match` would give the same correspondences under other source ``normals``,
     ``valid`` mask, ``d_max`` and ``tau_n``. ``matches`` must come from an unrestricted search of the
     same points (``d_max=inf``, ``tau_n <= -1``, no normals), so its nonzero weights mark exactly the
-    matches whose target triangle is valid; no closest-point query is repeated."""
+    matches whose target triangle is valid (and, with a confidence, nonzero there); no closest-point
+    query is repeated. The target's confidence at each match stays a factor of the new weights."""
     good = matches.weights > 0
     if valid is not None:
         good = good & np.asarray(valid, bool)
     n = None if normals is None else np.asarray(normals, np.float64)
-    return matches._replace(weights=_weights(n, matches.normals, matches.distance, good, d_max, tau_n))
+    w = _weights(n, matches.normals, matches.distance, good, d_max, tau_n)
+    return matches._replace(weights=w if matches.confidence is None else w * matches.confidence)
 
 
 def _point_to_plane_rigid(p, q, nq, w):

@@ -361,8 +361,8 @@ def _stage1(X0, lm, idx, basis):
 
 
 def register(template, faces, scan_verts, scan_faces, landmarks, landmark_index, basis=None, *,
-             template_valid=None, scan_valid=None, scan_normals=None, stage2_no_farther: bool = False,
-             schedule: Schedule = DEFAULT_SCHEDULE,
+             template_valid=None, scan_valid=None, scan_confidence=None, scan_normals=None,
+             stage2_no_farther: bool = False, schedule: Schedule = DEFAULT_SCHEDULE,
              laplacian: sp.spmatrix | None = None, units: str = "mm", progress: bool = False) -> Registration:
     """Register ``template`` (V, 3) with ``faces`` onto a scan: a mesh (``scan_verts`` (Vs, 3),
     ``scan_faces``) or a point cloud (``scan_faces=None`` and its unit ``scan_normals`` (Vs, 3)).
@@ -370,7 +370,10 @@ def register(template, faces, scan_verts, scan_faces, landmarks, landmark_index,
     landmarks: (L, 3) scan-frame 3-D landmarks, matched to template vertices ``landmark_index`` (L,);
     basis: (B, V, 3) expression deltas for stage 1 (None: rigid only); template_valid: (V,) bool,
     vertices that may take ICP constraints (the rest get shape preservation); scan_valid: (Vs,) bool
-    (low confidence, holes); laplacian: (V, V), default the row-normalised cotangent Laplacian of
+    (holes, parts not to match); scan_confidence: (Vs,) in [0, 1], a scanner's per-vertex confidence,
+    weighting each correspondence by the confidence where it lands (:func:`facejax.geometry.icp.make_target`)
+    rather than cutting low-confidence surface away, which leaves a region the scanner saw only at a
+    grazing angle (under the chin of an open jaw) with no correspondence at all; laplacian: (V, V), default the row-normalised cotangent Laplacian of
     the template rest pose; stage2_no_farther: keep only as much of stage 2's step as does not end
     farther from the scan than stage 1 (:func:`_no_farther`; off by default here: the template is the
     subject's own neutral, whose landmarks mean what the scan's do). units: of the template, scan, landmarks and basis, ``"mm"`` (default),
@@ -395,7 +398,8 @@ def register(template, faces, scan_verts, scan_faces, landmarks, landmark_index,
     with ThreadPoolExecutor(max_workers=1) as pool:
         stage2 = pool.submit(_lap.prepare, X0, faces, handles=idx, handle_weight=schedule.landmark_weight,
                              laplacian_weight=schedule.laplacian_weight, laplacian=L, factor_method="superlu")
-        target = _icp.make_target(scan_verts, scan_faces, scan_valid, normals=scan_normals)
+        target = _icp.make_target(scan_verts, scan_faces, scan_valid, normals=scan_normals,
+                                  confidence=scan_confidence)
         X1, w = _stage1(X0, lm, idx, basis)
         d = stage2.result()
     stages, stage_verts = [], []
@@ -414,14 +418,16 @@ def register(template, faces, scan_verts, scan_faces, landmarks, landmark_index,
 
 
 def register_neutral(template, faces, scan_verts, scan_faces, landmarks, landmark_index, *, contours=(),
-                     template_valid=None, scan_valid=None, scan_normals=None, stage2_no_farther: bool = True,
+                     template_valid=None, scan_valid=None, scan_confidence=None, scan_normals=None,
+                     stage2_no_farther: bool = True,
                      schedule: Schedule = DEFAULT_SCHEDULE,
                      contour_spacing_mm: float = 2.0, units: str = "mm", progress: bool = False) -> Registration:
     """Neutral registration: similarity alignment on landmarks (Umeyama), a Laplacian deformation with
     landmark and contour constraints (w = 100 each, Laplacian weight 1: fixed, ``schedule``'s
     ``landmark_weight`` and ``laplacian_weight`` are :func:`register`'s stage 2 only), then the dense
     ICP stages of ``schedule``. The scan is a mesh or,
-    with ``scan_faces=None``, a point cloud with unit ``scan_normals``, as in :func:`register`.
+    with ``scan_faces=None``, a point cloud with unit ``scan_normals``, and ``scan_valid`` and
+    ``scan_confidence`` are as in :func:`register`.
     stage2_no_farther (on by default): stage 2 never ends farther from the scan than the similarity
     start; a template from another person or model may carry landmarks that mean other places.
 
@@ -437,7 +443,7 @@ def register_neutral(template, faces, scan_verts, scan_faces, landmarks, landmar
         contours = [(path, np.asarray(poly, np.float64) * k) for path, poly in contours]
     V = len(X0)
     tv = np.ones(V, bool) if template_valid is None else np.asarray(template_valid, bool)
-    target = _icp.make_target(scan_verts, scan_faces, scan_valid, normals=scan_normals)
+    target = _icp.make_target(scan_verts, scan_faces, scan_valid, normals=scan_normals, confidence=scan_confidence)
     s, R, t = (np.asarray(a, np.float64) for a in _rigid.umeyama(X0[idx], lm))
     X1 = s * X0 @ R.T + t
     L = _lap.row_normalized_laplacian(X1, faces)

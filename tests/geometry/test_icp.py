@@ -191,3 +191,33 @@ def test_gram_state_is_explicit():
     a = icp.nonrigid_step(SRC, m, L, SRC, laplacian_gram=grams[0], **kw)
     b = icp.nonrigid_step(SRC, m, L2, SRC, laplacian_gram=grams[1], **kw)
     assert np.abs(a - b).max() > 1e-6                   # the two patterns really are different problems
+
+
+def test_a_target_confidence_weights_each_match_where_it_lands():
+    """With a per-vertex confidence, a match's weight is the plain weight times the confidence
+    interpolated over the matched triangle: for a confidence linear in position that is the linear
+    function at the matched point itself. A fresh search and a reweighted unrestricted one agree, and
+    a point cloud takes its nearest point's confidence."""
+    lo, hi = TGT[:, 0].min(), TGT[:, 0].max()
+    conf_at = lambda p: (p[:, 0] - lo) / (hi - lo)
+    target = icp.make_target(TGT, TGT_TOP.faces, confidence=conf_at(TGT))
+    normals = np.asarray(vertex_normals(SRC, TEMPLATE.faces))[FACE]
+    p = SRC[FACE] + 1.0 * normals
+    plain = icp.match(p, TARGET, normals=normals, d_max=10.0)
+    weighted = icp.match(p, target, normals=normals, d_max=10.0)
+    assert (plain.weights > 0).mean() > 0.9
+    np.testing.assert_allclose(weighted.weights, plain.weights * conf_at(plain.points), atol=1e-9)
+    np.testing.assert_allclose(weighted.confidence, conf_at(plain.points), atol=1e-9)
+    free = icp.match(p, target, d_max=np.inf, tau_n=-1.0)
+    np.testing.assert_allclose(icp.reweight(free, normals=normals, d_max=10.0).weights, weighted.weights, atol=1e-12)
+    assert icp.match(p, TARGET).confidence is None                  # no confidence given, none reported
+
+    tgt_n = np.asarray(vertex_normals(TGT, TGT_TOP.faces))
+    cloud = icp.make_target(TGT, None, normals=tgt_n, confidence=conf_at(TGT))
+    cm = icp.match(p, cloud, normals=normals, d_max=10.0)
+    nearest = cloud.cloud.query(p)[1]
+    np.testing.assert_allclose(cm.confidence, conf_at(TGT)[nearest])
+    with pytest.raises(ValueError, match="confidence"):
+        icp.make_target(TGT, TGT_TOP.faces, confidence=np.full(len(TGT), 1.5))
+    with pytest.raises(ValueError, match="confidence"):
+        icp.make_target(TGT, TGT_TOP.faces, confidence=np.ones(3))

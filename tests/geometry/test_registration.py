@@ -294,3 +294,36 @@ def registered_unmatched_is_counted(r, target) -> bool:
     n = np.asarray(reg._mesh.vertex_normals(X, TOP.faces), np.float64)
     cap = icp.match(X, target, normals=n, valid=VALID, d_max=st.d_max[1], tau_n=st.tau_n)
     return r.stages[-1].unmatched == int(((m.weights > 0) & ~(cap.weights > 0)).sum())
+
+
+def test_scan_confidence_as_weights_reaches_surface_a_cutoff_leaves_unmatched(setup):
+    """A scan region seen only at low confidence (0.2 over a swelling 16 mm out over one cheek, as the
+    simulated scanner gives grazing surface such as the underside of an open jaw) takes no match under
+    a cut-off at 0.3, so the registration leaves it where stage 2 put it; with the confidence as match
+    weights it is pulled onto the scan, weakly weighted, and the rest of the face registers as before."""
+    neutral, basis, sc, landmarks, gt = setup
+    face = (np.asarray(sc.verts) - np.asarray(sc.t)) @ np.asarray(sc.R)
+    fx, fy = sf.layout.uv_to_face(np.asarray(sc.uv_gt))
+    bump = 16.0 * np.exp(-((fx - 40.0) ** 2 + (fy - 20.0) ** 2) / (2 * 14.0 ** 2))
+    verts = (face + bump[:, None] * np.asarray(sc.normals) @ np.asarray(sc.R)) @ np.asarray(sc.R).T + np.asarray(sc.t)
+    conf = np.where(bump > 1.0, 0.2, np.asarray(sc.confidence, np.float64))
+    cut = reg.register(neutral, TOP.faces, verts, sc.faces, landmarks, LM_IDX, None, template_valid=VALID,
+                       scan_valid=conf > 0.3)
+    weighted = reg.register(neutral, TOP.faces, verts, sc.faces, landmarks, LM_IDX, None, template_valid=VALID,
+                            scan_confidence=conf)
+    surface = icp.make_target(verts, sc.faces)                        # the whole scan, every vertex valid
+    dist = lambda X: icp.match(X, surface, valid=VALID, d_max=np.inf, tau_n=-1.0)
+    top = np.asarray(sf.layout.uv_to_face(TOP.uv))
+    over = VALID & (16.0 * np.exp(-((top[0] - 40.0) ** 2 + (top[1] - 20.0) ** 2) / (2 * 14.0 ** 2)) > 4.0)
+    # over surface the scan has (a closest point off its border and its holes' borders)
+    seen = lambda m: np.where(m.weights > 0, m.distance, np.nan)[over]
+    d_cut, d_w = seen(dist(cut.verts)), seen(dist(weighted.verts))
+    assert np.nanmedian(d_cut) > 3.0                                  # the cut-off leaves the swelling off the scan
+    assert np.nanmedian(d_w) < 0.1 * np.nanmedian(d_cut), (np.nanmedian(d_w), np.nanmedian(d_cut))
+    # measured: three quarters of the 26 within 0.01 mm with weights (the rest stay 3-10 mm off),
+    # none within 3 mm under the cut-off
+    near = lambda d: float(np.mean(d[np.isfinite(d)] < 0.5))
+    assert near(d_w) > 0.6 and near(d_cut) < 0.2, (near(d_w), near(d_cut))
+    rest = VALID & ~over & (np.hypot(top[0] - 40.0, top[1] - 20.0) > 60.0)
+    err = lambda X: np.linalg.norm(X - gt, axis=1)[rest].mean()       # far from the swelling: the scan is the truth
+    assert err(weighted.verts) < 1.1 * err(cut.verts) + 0.02, (err(weighted.verts), err(cut.verts))
