@@ -11,7 +11,9 @@ Figures (each a row of ``results.md``, both models):
 * **non-additivity**: for ``--identities`` identities and ``--combos`` random combinations of 2-5
   expressions with weights in [0.3, 1], the best linear fit of the combination from the identity's own
   one-hot shapes (least squares, per identity); the residual at the worst vertex, averaged over
-  combinations, and the relative residual where the face moves (displacement above 1 mm);
+  combinations, and the relative residual where the face moves (displacement above 1 mm); also split
+  by whether the combination's shapes overlap (some vertex moved over 1 mm by two or more of them, each
+  at its weight) or move separate parts of the face, where no physical interaction is expected;
 * **identity specificity**: for every expression, the relative RMS difference of two identities'
   displacement fields over the face region (``|d1 - d2| / |d1|``, averaged over pairs);
 * **speed**: ``--speed-identities`` identities x 24 expressions at about 5k vertices (extrapolated to 224
@@ -38,6 +40,7 @@ from facejax.data.synthfaces.model import SYNTHFACES
 from facejax.synth.training_data import sample_identities, surfaces_of_all
 
 MODELS = {"synthfaces": SYNTHFACES, "ict": ICT}
+FIGURES = ("pcs_95", "non_additivity", "specificity", "speed")
 MOVING_MM = 1.0
 
 
@@ -76,6 +79,13 @@ def random_combinations(fm, rng, n: int) -> np.ndarray:
     return out
 
 
+def shapes_overlap(basis: np.ndarray, weights: np.ndarray, moving_mm: float = MOVING_MM) -> np.ndarray:
+    """(C,) bool: whether some vertex is moved more than ``moving_mm`` by two or more of a combination's
+    shapes, each at its weight; ``basis`` (E, V, 3) the one-hot displacements, ``weights`` (C, E)."""
+    moved = np.linalg.norm(weights[:, :, None, None] * basis[None], axis=-1) > moving_mm      # (C, E, V)
+    return (moved.sum(1) >= 2).any(1)
+
+
 def non_additivity(fm, key, n_ident: int, n_combo: int, seed: int) -> dict:
     """Best linear fit of random combinations from each identity's own one-hot shapes (face region)."""
     mesh = _mesh(fm)
@@ -85,7 +95,7 @@ def non_additivity(fm, key, n_ident: int, n_combo: int, seed: int) -> dict:
     idents = sample_identities(fm, key, n_ident)
     rng = np.random.default_rng(seed)
     surf = jax.jit(jax.vmap(lambda i, b: fm.surface(i, mesh.uv, b), in_axes=(None, 0)))
-    worst, rel = [], []
+    worst, rel, overlap = [], [], []
     for i in tqdm(range(n_ident), desc=f"{fm.name} non-additivity"):
         ident = _one(idents, i)
         base = np.asarray(surf(ident, jnp.zeros((1, len(fm.expressions)))))[0][face]
@@ -98,10 +108,15 @@ def non_additivity(fm, key, n_ident: int, n_combo: int, seed: int) -> dict:
         r = np.linalg.norm(resid, axis=-1)
         moving = np.linalg.norm(target, axis=-1) > MOVING_MM
         worst += list(r.max(1))
+        overlap += list(shapes_overlap(basis, combos @ onehot.T))
         rel += [np.linalg.norm(resid[c][moving[c]]) / max(np.linalg.norm(target[c][moving[c]]), 1e-12)
                 for c in range(n_combo) if moving[c].any()]
+    worst, overlap = np.asarray(worst), np.asarray(overlap, bool)
+    part = lambda m: float(worst[m].mean()) if m.any() else None
     return {"worst_vertex_mm_mean": float(np.mean(worst)), "worst_vertex_mm_median": float(np.median(worst)),
-            "relative_residual_moving": float(np.mean(rel)), "n": len(worst)}
+            "relative_residual_moving": float(np.mean(rel)), "n": len(worst),
+            "overlapping": int(overlap.sum()), "worst_vertex_mm_mean_overlapping": part(overlap),
+            "worst_vertex_mm_mean_separate": part(~overlap)}
 
 
 def identity_specificity(fm, key, n_pairs: int) -> dict:
@@ -171,44 +186,58 @@ def main(argv=None) -> dict:
     ap.add_argument("--pairs", type=int, default=10)
     ap.add_argument("--speed-identities", type=int, default=224)
     ap.add_argument("--models", default="synthfaces,ict")
+    ap.add_argument("--figures", default=",".join(FIGURES),
+                    help=f"a comma list of {','.join(FIGURES)} (default all; the table shows the rows measured)")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     key = jax.random.PRNGKey(args.seed)
     k_div, k_add, k_spec, k_speed = jax.random.split(key, 4)
+    figures = [f.strip() for f in args.figures.split(",") if f.strip()]
+    if unknown := set(figures) - set(FIGURES):
+        ap.error(f"unknown figures {sorted(unknown)}; expected a subset of {FIGURES}")
     results = {"args": vars(args)}
     for name in args.models.split(","):
         fm = MODELS[name]
-        results[name] = {
-            "pcs_95": pcs_for_variance(fm, k_div, args.neutrals),
-            "non_additivity": non_additivity(fm, k_add, args.identities, args.combos, args.seed),
-            "specificity": identity_specificity(fm, k_spec, args.pairs),
-            "speed": speed(fm, k_speed, args.speed_identities),
-        }
+        run = {"pcs_95": lambda: pcs_for_variance(fm, k_div, args.neutrals),
+               "non_additivity": lambda: non_additivity(fm, k_add, args.identities, args.combos, args.seed),
+               "specificity": lambda: identity_specificity(fm, k_spec, args.pairs),
+               "speed": lambda: speed(fm, k_speed, args.speed_identities)}
+        results[name] = {f: run[f]() for f in FIGURES if f in figures}
         (out / "results.json").write_text(json.dumps(results, indent=1))
     (out / "results.md").write_text(table(results))
     print(table(results))
     return results
 
 
+def _fmt_mm(x) -> str:
+    return "-" if x is None else f"{x:.2f}"
+
+
 def table(results: dict) -> str:
     models = [m for m in MODELS if m in results]
-    rows = [("PCs for 95% of neutral variance (face)", lambda r: f"{r['pcs_95']}"),
-            ("non-additivity: worst vertex, mean over combinations (mm)",
+    rows = [("PCs for 95% of neutral variance (face)", "pcs_95", lambda r: f"{r['pcs_95']}"),
+            ("non-additivity: worst vertex, mean over combinations (mm)", "non_additivity",
              lambda r: f"{r['non_additivity']['worst_vertex_mm_mean']:.2f}"),
-            ("non-additivity: relative residual where the face moves",
+            ("non-additivity: combinations whose shapes overlap", "non_additivity",
+             lambda r: f"{r['non_additivity'].get('overlapping', '-')} of {r['non_additivity']['n']}"),
+            ("non-additivity: worst vertex, overlapping / separate shapes (mm)", "non_additivity",
+             lambda r: " / ".join(_fmt_mm(r['non_additivity'].get(k)) for k in
+                                  ("worst_vertex_mm_mean_overlapping", "worst_vertex_mm_mean_separate"))),
+            ("non-additivity: relative residual where the face moves", "non_additivity",
              lambda r: f"{100 * r['non_additivity']['relative_residual_moving']:.1f}%"),
-            ("identity specificity: smallest per-expression relative difference",
+            ("identity specificity: smallest per-expression relative difference", "specificity",
              lambda r: f"{100 * r['specificity']['min']:.0f}% ({r['specificity']['min_expression']})"),
-            ("identity specificity: median over expressions", lambda r: f"{100 * r['specificity']['median']:.0f}%"),
-            ("224 identities x 24 expressions at ~5k vertices (s)", lambda r: f"{r['speed']['seconds_224']:.1f}"),
-            ("rig worker processes started, once per process (s)",
+            ("identity specificity: median over expressions", "specificity", lambda r: f"{100 * r['specificity']['median']:.0f}%"),
+            ("224 identities x 24 expressions at ~5k vertices (s)", "speed", lambda r: f"{r['speed']['seconds_224']:.1f}"),
+            ("rig worker processes started, once per process (s)", "speed",
              lambda r: "-" if r["speed"].get("worker_start_seconds") is None else f"{r['speed']['worker_start_seconds']:.1f}"),
-            ("one full head, compiled, rig cached / new identity (s)",
+            ("one full head, compiled, rig cached / new identity (s)", "speed",
              lambda r: (f"{r['speed']['full_head_seconds_cached_rig']:.3f} / {r['speed']['full_head_seconds_new_identity']:.3f}"
                         if "full_head_seconds_cached_rig" in r["speed"] else "-"))]
     lines = ["| figure | " + " | ".join(models) + " |", "|---|" + "---|" * len(models)]
-    lines += ["| " + label + " | " + " | ".join(fn(results[m]) for m in models) + " |" for label, fn in rows]
+    lines += ["| " + label + " | " + " | ".join(fn(results[m]) for m in models) + " |" for label, key, fn in rows
+              if all(key in results[m] for m in models)]
     return "\n".join(lines) + "\n"
 
 

@@ -22,3 +22,16 @@ def test_random_combinations_follow_the_recipe():
     active = (combos > 0).sum(1)
     assert active.min() >= 2 and active.max() <= 5
     assert combos[combos > 0].min() >= 0.3 and combos.max() <= 1.0
+
+
+def test_shapes_overlap_when_two_shapes_move_one_vertex_over_a_millimetre():
+    import numpy as np
+    basis = np.zeros((3, 4, 3))
+    basis[0, 0, 0] = 2.0          # shape 0 moves vertex 0 by 2 mm
+    basis[1, 0, 1] = 1.5          # shape 1 moves vertex 0 too, by 1.5 mm
+    basis[2, 3, 2] = 5.0          # shape 2 moves vertex 3 only
+    w = np.array([[1.0, 1.0, 0.0],     # 0 and 1 share vertex 0
+                  [1.0, 0.0, 1.0],     # separate vertices
+                  [1.0, 0.5, 0.0],     # shape 1 at half weight moves vertex 0 by 0.75 mm: not over 1 mm
+                  [0.0, 1.0, 1.0]])
+    np.testing.assert_array_equal(F.shapes_overlap(basis, w), [True, False, False, False])
