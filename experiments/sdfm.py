@@ -35,7 +35,7 @@ Sections (each a table in ``results.md``):
 * (g) the FaceWarehouse protocol (only with ``--dataset facewarehouse``).
 
 Errors are mean per-vertex Euclidean distances (mm) over all vertices unless a column says "face"
-(the face model's ``"face"`` region). Sections (e) and (f) run on SynthFaceDB only
+(the face model's ``"face"`` region). Section (f) runs on SynthFaceDB only
 (:func:`extra_sections` says why). Writes ``results.json``, ``results.md`` and the
 figures (``identities.png``, ``expression_strip.png``, ``retarget_strip.png``, ``pca.png``,
 ``extrapolation.png``, ``albedo_sr.png``) into ``--out``.
@@ -558,7 +558,7 @@ MODEL_NAMES = {"synthfaces": "SynthFaceDB", "ict": "the ICT-FaceKit model"}
 # ------------------------------------------------------------------------------------------------- main
 
 def run(cfg: Config, out: Path, *, progress: bool = True, reuse: bool = False) -> dict:
-    """Every section of the face model's database ((e) and (f) on SynthFaceDB only); trained parameters are kept in ``out/params_<model>.pkl`` and, with
+    """Every section of the face model's database ((f) on SynthFaceDB only); trained parameters are kept in ``out/params_<model>.pkl`` and, with
     ``reuse``, loaded from there instead of retraining (same config assumed)."""
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -605,16 +605,19 @@ def run(cfg: Config, out: Path, *, progress: bool = True, reuse: bool = False) -
     return res
 
 
+# (e)'s frontal camera, distance from the model's origin (mm): ICT's head is larger, and with the jaw
+# open its chin leaves the frame at 700 mm (5 of 7,200 posed samples of 24 identities did with the
+# section's jitter; none at 850)
+LANDMARK_CAMERA_MM = {"synthfaces": training_data.FRONTAL_DISTANCE_MM, "ict": 850.0}
+
+
 def extra_sections(params, mcfg, data, cfg, frames, out, progress) -> dict:
-    """(e) landmarks and (f) albedo super-resolution, on SynthFaceDB only. (f)'s crops are in SynthFaceDB's
-    UV layout. (e)'s landmark sets pose the head about the origin in front of a frontal camera 700 mm
-    away, SynthFaceDB's face centre; ICT's face lies about 100 mm in front of its origin and its chin
-    reaches 124 mm from the axis with the jaw open, so posed samples leave the frame
-    (``training_data.landmark_data`` refuses them)."""
-    if data.fm.name != "synthfaces":
-        return {}
-    return {"landmarks": section_landmarks(params, mcfg, data, cfg, frames, progress),
-            "albedo_sr": section_albedo_sr(cfg, out, progress)}
+    """(e) landmarks on every model, and (f) albedo super-resolution on SynthFaceDB only: (f)'s crops
+    and face box are in SynthFaceDB's UV layout."""
+    res = {"landmarks": section_landmarks(params, mcfg, data, cfg, frames, progress)}
+    if data.fm.name == "synthfaces":
+        res["albedo_sr"] = section_albedo_sr(cfg, out, progress)
+    return res
 
 
 def _texel_box(res: int, fx=(-70.0, 70.0), fy=(-47.0, 61.0)) -> tuple[slice, slice]:
@@ -696,9 +699,10 @@ def section_landmarks(params, mcfg, data: Data, cfg: Config, frames, progress: b
     subjects = sorted({s for _, s in data.heldout})
     idents = jax.tree.map(lambda a: np.asarray(a)[np.asarray(subjects)], db.identities)
     t0 = time.perf_counter()
+    distance = LANDMARK_CAMERA_MM.get(data.fm.name, training_data.FRONTAL_DISTANCE_MM)
     ldata = training_data.landmark_data(jax.random.PRNGKey(cfg.seed + 5), idents, jnp.asarray(db.uv), norm, mcfg,
                                         cfg.landmark_samples, n_perf_frames=cfg.landmark_samples // 2,
-                                        face_model=data.fm)
+                                        face_model=data.fm, camera_distance_mm=distance)
     lcfg = ln.Config()
     params_l, res = ln.train_landmark_net(jax.random.PRNGKey(cfg.seed + 6), params, mcfg, ldata, lcfg,
                                           steps=cfg.landmark_steps, progress=progress)
@@ -707,7 +711,8 @@ def section_landmarks(params, mcfg, data: Data, cfg: Config, frames, progress: b
     for s, _, w, X, B in frames:
         shapes = np.asarray(db.verts[s], np.float64)
         alb = np.asarray(db.albedo[s, 0], np.float32)
-        lm = training_data.frontal_landmarks(_ident(db, s), model_weights(data.fm, w), face_model=data.fm)
+        lm = training_data.frontal_landmarks(_ident(db, s), model_weights(data.fm, w), face_model=data.fm,
+                                             camera_distance_mm=distance)
         Y = np.asarray(ln.track_video(params, mcfg, norm, params_l, lcfg, shapes[0], lm, neutral_albedo=alb))
         z = sdfm.identity_code(params, mcfg, norm, shapes[0], alb)
         fitted = np.asarray(sdfm.synthesize(params, mcfg, norm, z, B)[0])

@@ -139,14 +139,16 @@ def _project_fn():
 
 
 def frontal_landmarks(ident, bs: Float[Array, "T nb"], image_size: int = 512, *,
-                      face_model: FaceModel = SYNTHFACES) -> np.ndarray:
+                      face_model: FaceModel = SYNTHFACES, camera_distance_mm: float = FRONTAL_DISTANCE_MM
+                      ) -> np.ndarray:
     """Exact iBUG-68 landmarks of one identity at blendweights (T, nb) seen by the training sets' frontal
-    camera (700 mm, no head motion, no detector noise): (T, 68, 2) pixels (a noise-free "video")."""
+    camera (``camera_distance_mm`` from the origin, no head motion, no detector noise): (T, 68, 2)
+    pixels (a noise-free "video")."""
     fm = check_face_model(face_model)
     ident = jax.tree.map(np.asarray, ident)
     bs = np.asarray(bs, np.float32).reshape(-1, len(fm.expressions))
     lm3 = _chunked(lambda c: landmarks_fn(fm)(ident, c), bs)
-    cam = cam_mod.camera(image_size, image_size, eye=(0.0, 0.0, FRONTAL_DISTANCE_MM))
+    cam = cam_mod.camera(image_size, image_size, eye=(0.0, 0.0, _distance(camera_distance_mm)))
     return np.asarray(_project_fn()(jnp.asarray(lm3, jnp.float32), cam)[0])
 
 
@@ -154,7 +156,7 @@ def landmark_data(key, idents, uv: Float[Array, "V 2"], norm: sdfm.Normaliser, s
                   n_samples: int, *, static_fraction: float = 0.25, max_active: int = 4, n_perf_frames: int = 0,
                   perf_kind: str = "dialogue", max_rotation_deg: float = 5.0, max_translation_mm: float = 15.0,
                   scale_jitter: float = 0.1, noise_px: float = 0.0, image_size: int = 512,
-                  face_model: FaceModel = SYNTHFACES) -> LandmarkData:
+                  face_model: FaceModel = SYNTHFACES, camera_distance_mm: float = FRONTAL_DISTANCE_MM) -> LandmarkData:
     """A landmark -> code training set of a face model for identities ``idents`` (dict, leading axis S).
 
     Per identity: ``n_samples`` random affine blendweight vectors over the model's expressions with
@@ -168,7 +170,8 @@ def landmark_data(key, idents, uv: Float[Array, "V 2"], norm: sdfm.Normaliser, s
     origin (face centre) with each rotation-vector component uniform in +-``max_rotation_deg``,
     x / y translation uniform in +-``max_translation_mm``, and a depth change that scales the image by a
     factor uniform in [1 - scale_jitter, 1 + scale_jitter] -- and projected with a frontal 85 mm camera
-    700 mm away (``image_size`` square pixels, :mod:`facejax.render.camera`), plus optional Gaussian
+    ``camera_distance_mm`` from the origin (default 700; a larger head, such as ICT's with the jaw
+    open, needs more to stay in frame; ``image_size`` square pixels, :mod:`facejax.render.camera`), plus optional Gaussian
     detector noise of ``noise_px`` pixels. Targets are the identity's faces at ``uv`` (V, 2) for the same
     blendweights, as normalised displacements of ``norm`` (geometry only). One identity makes a
     per-actor set, several a pooled one. Deterministic for ``key``.
@@ -234,18 +237,27 @@ def landmark_data(key, idents, uv: Float[Array, "V 2"], norm: sdfm.Normaliser, s
     rot = scipy.spatial.transform.Rotation.from_rotvec(
         rng.uniform(-1.0, 1.0, (N, 3)) * np.deg2rad(max_rotation_deg)).as_matrix()
     scale = rng.uniform(1.0 - scale_jitter, 1.0 + scale_jitter, N)
+    d = _distance(camera_distance_mm)
     t = np.concatenate([rng.uniform(-1.0, 1.0, (N, 2)) * max_translation_mm,
-                        (FRONTAL_DISTANCE_MM - FRONTAL_DISTANCE_MM / scale)[:, None]], -1)   # d -> d / s scales by s
+                        (d - d / scale)[:, None]], -1)                   # distance d -> d / s scales by s
     posed = np.einsum("nij,nkj->nki", rot, lm3) + t[:, None, :]
-    cam = cam_mod.camera(image_size, image_size, eye=(0.0, 0.0, FRONTAL_DISTANCE_MM))
+    cam = cam_mod.camera(image_size, image_size, eye=(0.0, 0.0, d))
     px, _, visible = _project_fn()(jnp.asarray(posed, jnp.float32), cam)
     if not bool(jnp.all(visible)):
-        raise ValueError("some landmarks fall outside the image: reduce the pose jitter or enlarge image_size")
+        out = int((~np.asarray(visible)).any(1).sum())
+        raise ValueError(f"landmarks of {out} of {N} samples fall outside the image (the camera's field of view "
+                         f"at {d:g} mm): reduce the pose jitter or move the camera back (camera_distance_mm)")
     px = np.asarray(px, np.float64) + noise_px * rng.standard_normal((N, N_LANDMARKS, 2))
     px = px.astype(np.float32)
     target = np.asarray(sdfm.to_displacements(norm, np.concatenate(geo)), np.float32)
     return LandmarkData(np.asarray(normalize_landmarks(px), np.float32), px, b.astype(np.float32),
                         subject.astype(np.int32), np.stack(x_id).astype(np.float32), target)
+
+
+def _distance(mm) -> float:
+    if not (np.isfinite(mm) and mm > 0):
+        raise ValueError(f"camera_distance_mm must be finite and > 0, got {mm}")
+    return float(mm)
 
 
 def sdfm_dataset(key, uv: Float[Array, "V 2"], n_identities: int, *, n_frames: int = 0,
