@@ -303,18 +303,35 @@ class CholmodSolver(lx.AbstractLinearSolver):
     :func:`operator`); only its size is checked, its values are not read. lineax then provides
     forward- and reverse-mode derivatives with respect to ``b`` and vmap. For least squares with a
     tall operator J whose normal matrix ``JᵀJ`` was factorised, use ``lineax.Normal(CholmodSolver(f))``.
+
+    Two layouts of the unknowns are accepted: any pytree with ``n`` entries in all (raveled, the
+    factor is the whole matrix), or a single ``(n, k)`` array, for which the operator stands for
+    ``A ⊗ I_k``, the factorised ``A`` acting on each of the k columns (e.g. the x, y, z columns of
+    (V, 3) positions sharing one V x V Laplacian system): one k-column solve.
     """
 
     factor: Factor = eqx.field(static=True)
 
+    def _columns(self, structure) -> bool:
+        """True when ``structure`` is a single (n, k) array: solve column by column."""
+        leaves = jax.tree.leaves(structure)
+        return len(leaves) == 1 and len(leaves[0].shape) == 2 and leaves[0].shape[0] == self.factor.n
+
     def init(self, operator: lx.AbstractLinearOperator, options: dict[str, Any]):
-        if operator.in_size() != self.factor.n or operator.out_size() != self.factor.n:
-            raise ValueError(f"CholmodSolver factor is {self.factor.n}x{self.factor.n}, operator is "
-                             f"{operator.out_size()}x{operator.in_size()}")
+        n = self.factor.n
+        square = operator.in_size() == operator.out_size()
+        if not square or not (operator.in_size() == n or self._columns(operator.in_structure())):
+            raise ValueError(f"CholmodSolver factor is {n}x{n}, operator is "
+                             f"{operator.out_size()}x{operator.in_size()} (expected {n}x{n}, or {n}k x {n}k "
+                             f"on a single ({n}, k) array)")
         return None
 
     def compute(self, state, vector, options):
         flat, unflatten = jfu.ravel_pytree(vector)
+        if flat.shape[0] != self.factor.n and self._columns(vector):
+            leaf, = jax.tree.leaves(vector)
+            return jax.tree.unflatten(jax.tree.structure(vector), [solve(self.factor, leaf)]), \
+                lx.RESULTS.successful, {}
         return unflatten(solve(self.factor, flat)), lx.RESULTS.successful, {}
 
     def transpose(self, state, options):
