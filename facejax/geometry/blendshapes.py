@@ -36,7 +36,7 @@ from jaxtyping import Array, Float, Int
 from facejax import checks
 from facejax.geometry import rigid
 
-__all__ = ["evaluate", "fit_to_landmarks", "FitResult"]
+__all__ = ["evaluate", "fit_to_landmarks", "FitResult", "check_model", "weight_bounds"]
 
 
 class FitResult(NamedTuple):
@@ -51,7 +51,8 @@ class FitResult(NamedTuple):
     steps: Array
 
 
-def _check_model(neutral, deltas):
+def check_model(neutral, deltas):
+    """A blendshape model as arrays: neutral (V, 3), deltas (B, V, 3), B >= 1; ValueError otherwise."""
     neutral, deltas = jnp.asarray(neutral), jnp.asarray(deltas)
     if neutral.ndim != 2 or neutral.shape[1] != 3:
         raise ValueError(f"neutral must be (V, 3), got shape {neutral.shape}")
@@ -68,7 +69,7 @@ def evaluate(neutral: Float[Array, "V 3"], deltas: Float[Array, "B V 3"], w: Flo
              ) -> Float[Array, "V 3"]:
     """Linear blendshape model ``neutral + sum_j w_j deltas_j``: neutral (V, 3), deltas (B, V, 3),
     w (B,) -> (V, 3). vmap over w for many frames."""
-    neutral, deltas = _check_model(neutral, deltas)
+    neutral, deltas = check_model(neutral, deltas)
     w = jnp.asarray(w)
     if w.shape != deltas.shape[:1]:
         raise ValueError(f"w must have shape ({deltas.shape[0]},) to match deltas, got {w.shape}")
@@ -217,7 +218,8 @@ def _fit(target, neutral, deltas, idx, c, lo, hi, reg, R0, t0, max_steps, tol, q
 _fit_jit = jax.jit(_fit, static_argnames=("qp_iter",))
 
 
-def _bounds(bounds, nb, dtype):
+def weight_bounds(bounds, nb: int, dtype):
+    """(lo, hi), each (nb,), from ``bounds``: None (unbounded) or a pair of scalars or (nb,) arrays with lo <= hi."""
     if bounds is None:
         return jnp.full((nb,), -jnp.inf, dtype), jnp.full((nb,), jnp.inf, dtype)
     try:
@@ -257,7 +259,7 @@ def fit_to_landmarks(target: Float[Array, "L 3"], neutral: Float[Array, "V 3"], 
 
     Returns a :class:`FitResult`. Shapes are static, so the fit jit-compiles once per (L, V, B).
     """
-    neutral, deltas = _check_model(neutral, deltas)
+    neutral, deltas = check_model(neutral, deltas)
     target = jnp.asarray(target)
     nb, nv = deltas.shape[0], neutral.shape[0]
     if target.ndim != 2 or target.shape[1] != 3:
@@ -278,7 +280,7 @@ def fit_to_landmarks(target: Float[Array, "L 3"], neutral: Float[Array, "V 3"], 
     # Weights and the landmark geometry (>= 3 non-collinear points on both sides).
     _, target, c = rigid.check_correspondences(neutral[idx], target, weights,
                                                names=("neutral landmarks", "target"))
-    lo, hi = _bounds(bounds, nb, dtype)
+    lo, hi = weight_bounds(bounds, nb, dtype)
     if checks.is_concrete(reg) and not (np.isfinite(reg) and float(reg) >= 0):
         raise ValueError(f"reg must be a finite number >= 0, got {reg!r}")
     if not isinstance(max_steps, numbers.Integral) or isinstance(max_steps, bool) or max_steps < 1:

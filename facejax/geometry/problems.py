@@ -353,7 +353,7 @@ def _unbound(w, lo, hi, margin=1e-4):
 
 def _check_landmark_inputs(target, neutral, deltas, landmark_index, weights, bounds, reg):
     """fit_to_landmarks' checks: (target, neutral, deltas, idx, c, lo, hi, reg) in a common float dtype."""
-    neutral, deltas = _bs._check_model(neutral, deltas)
+    neutral, deltas = _bs.check_model(neutral, deltas)
     target = jnp.asarray(target)
     if target.ndim != 2 or target.shape[1] != 3:
         raise ValueError(f"target must be (L, 3) landmark positions, got shape {target.shape}")
@@ -370,7 +370,7 @@ def _check_landmark_inputs(target, neutral, deltas, landmark_index, weights, bou
     for name, a in (("target", target), ("neutral", neutral), ("deltas", deltas)):
         checks.finite(a, name)
     _, target, c = _rigid.check_correspondences(neutral[idx], target, weights, names=("neutral landmarks", "target"))
-    lo, hi = _bs._bounds(bounds, nb, dtype)
+    lo, hi = _bs.weight_bounds(bounds, nb, dtype)
     if checks.is_concrete(reg):
         r = np.asarray(reg)
         if r.shape != () or not (np.isfinite(r) and float(r) >= 0):
