@@ -313,7 +313,8 @@ class Transfer:
         comp = np.full(len(tr), -1, np.int64)
         comp[lay.solved] = lay.labels
         self.components = comp
-        self.factor = _sparse.factorize(A, method="cholmod")
+        # cholespy: slower to factorise than the default, faster to solve, and this factor serves every pose
+        self.factor = _sparse.factorize(A, method="cholespy")
         self._face_ids, self._local_faces, self._g = lay.face_ids, lay.local_faces, g
         self._pins, self._n_comp, self._labels = lay.pins, lay.n_comp, lay.labels
         # Dᵀ as a sparse (n, 3F) matrix over the stacked gradient rows (f, s), so Dᵀ q_d for every pose

@@ -119,8 +119,8 @@ def prepare(rest_verts, faces, *, handles=None, handle_weight: float = 100.0, ha
     (:func:`selection_matrix`, :func:`vertex_path_selection`, stacked with ``scipy.sparse.vstack``)
     weighted by ``contour_weight``; shape_weights: (V,) non-negative per-vertex weights pulling towards
     shape targets; laplacian: a precomputed (V, V) Laplacian (default: :func:`row_normalized_laplacian`);
-    factor_method: :func:`facejax.geometry.sparse.factorize`'s ``method`` ("superlu" factorises
-    faster and solves slower than the default CHOLMOD: for a deformer applied once or twice).
+    factor_method: :func:`facejax.geometry.sparse.factorize`'s ``method`` (the default factorises
+    fastest; "cholespy" solves faster, for a deformer applied many dozens of times).
     """
     v = np.asarray(rest_verts, np.float64)
     _mesh.validate(v, faces)

@@ -393,11 +393,11 @@ def register(template, faces, scan_verts, scan_faces, landmarks, landmark_index,
         raise ValueError(f"template_valid must be ({V},) with at least one True")
     L = _lap.row_normalized_laplacian(X0, faces) if laplacian is None else sp.csr_matrix(laplacian)
     # Stage 2's matrix depends only on L and the landmark indices, so it is factorised on the second
-    # core while the scan's search tree is built and stage 1 runs (SuperLU releases the GIL; libigl's
-    # tree build does not, so the two overlap). SuperLU: its factorisation is faster than CHOLMOD's.
+    # core while the scan's search tree is built and stage 1 runs (the factorisation's BLAS work runs
+    # outside the GIL, so the two overlap).
     with ThreadPoolExecutor(max_workers=1) as pool:
         stage2 = pool.submit(_lap.prepare, X0, faces, handles=idx, handle_weight=schedule.landmark_weight,
-                             laplacian_weight=schedule.laplacian_weight, laplacian=L, factor_method="superlu")
+                             laplacian_weight=schedule.laplacian_weight, laplacian=L)
         target = _icp.make_target(scan_verts, scan_faces, scan_valid, normals=scan_normals,
                                   confidence=scan_confidence)
         X1, w = _stage1(X0, lm, idx, basis)
@@ -456,7 +456,7 @@ def register_neutral(template, faces, scan_verts, scan_faces, landmarks, landmar
         pts.append(_lap.resample_polyline(poly, n))
     sel = sp.vstack(sels).tocsr() if sels else None
     d = _lap.prepare(X1, faces, handles=idx, handle_weight=100.0, contours=sel, contour_weight=100.0,
-                     laplacian_weight=1.0, laplacian=L, factor_method="superlu")
+                     laplacian_weight=1.0, laplacian=L)
     first = StageReport(1, "landmark_fit", "similarity on landmarks", solves=0, scale=float(s),
                         **_distance_report(X1, target, tv))
     X2 = _lap.apply_host(d, X1, handle_targets=lm, contour_targets=None if sel is None else np.concatenate(pts))

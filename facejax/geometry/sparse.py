@@ -2,29 +2,38 @@
 
 Laplacian deformation (thesis Sec. 2.2.2; Sorkine 2005) solves the same normal matrix ``A`` (V×V, e.g.
 ``L M⁻¹ L + w Sᵀ S``) for many right-hand sides. :func:`factorize` computes a sparse Cholesky
-factor of ``A`` on the host (CHOLMOD through ``cholespy``); :func:`solve` applies it from JAX:
+factor of ``A`` on the host (CHOLMOD through ``cvxopt``); :func:`solve` applies it from JAX:
 
     factor = factorize(A)                      # scipy.sparse (n, n), SPD; host work, not traced
     x = solve(factor, b)                       # b: (n,) or (n, k); jit, grad (reverse mode), vmap
     x = lineax.linear_solve(operator(factor), b, CholmodSolver(factor)).value   # lineax / optimistix
 
-Methods (``factorize(..., method=...)``):
+Methods (``factorize(..., method=...)``), measured by ``python -m benchmarks laplacian_solve``:
 
-* ``"cholmod"`` (the default on CPU): ``cholespy.CholeskySolverD`` factors the lower triangle once;
-  each solve is a ``jax.pure_callback`` into the cached factor, always in float64 on the host
-  (inputs are upcast and the result cast back to ``b``'s dtype).
+* ``"cvxopt"`` (the default on CPU): CHOLMOD's supernodal Cholesky from ``cvxopt``'s wheel, which
+  bundles SuiteSparse with OpenBLAS. On SynthFaceDB's bi-Laplacian systems it factorises about 5x
+  faster than cholespy's CHOLMOD (the same library, but that wheel's BLAS is a reference build) and
+  about 3x faster than SPD-tuned SuperLU; its solves cost about 1.2x (10k) to 2x (50k unknowns, 3
+  right-hand sides) cholespy's, because cvxopt solves the columns one by one. cvxopt keeps one
+  CHOLMOD workspace for the whole process, so its solves are serialised by one lock.
+* ``"cholespy"``: ``cholespy.CholeskySolverD``, CHOLMOD as well (the default when cvxopt is not
+  installed). Slow to factorise, fastest to solve: for a factor that serves many dozens of solves
+  of a large system (about 60 at 50k unknowns, where the factorisation gap is repaid) it wins.
 * ``"superlu"``: SciPy's SuperLU with SPD settings (symmetric mode, minimum-degree ordering of
-  ``A + Aᵀ``, diagonal pivots); used like ``"cholmod"``. On SynthFaceDB's bi-Laplacian systems it
-  factorises about 1.8x faster than cholespy's CHOLMOD (whose wheel bundles reference BLAS) but each
-  solve is about 2.5x slower: the better choice for a factor used once or twice. LU solves any
-  nonsingular matrix, so indefiniteness is not detected (the symmetry and diagonal checks apply).
+  ``A + Aᵀ``, diagonal pivots). LU solves any nonsingular matrix, so indefiniteness is not detected
+  (the symmetry and diagonal checks apply).
 * ``"jax"`` (the default when ``jax.default_backend() == "gpu"``): the matrix is kept as CSR arrays
   and every solve calls ``jax.experimental.sparse.linalg.spsolve``, which is cuSOLVER's sparse QR
   on CUDA GPUs (refactorising on every call: no factor reuse) and SciPy's ``spsolve`` on CPU. Enable
   float64 (``jax.enable_x64``) for it: float32 QR of a bi-Laplacian loses most digits. Plain CG is
   not offered: on the 41k-vertex bi-Laplacian it does not converge in 20,000 steps (float32 lineax CG, 90 s).
-  This path is exercised on CPU only; no GPU timing or accuracy is claimed. ``"cholmod"`` also
-  works on a GPU backend (the right-hand sides make a host round trip).
+  This path is exercised on CPU only; no GPU timing or accuracy is claimed. The host methods also
+  work on a GPU backend (the right-hand sides make a host round trip).
+
+The host methods run each solve as a ``jax.pure_callback`` into the cached factor, always in float64
+on the host (inputs are upcast and the result cast back to ``b``'s dtype). Licences: cvxopt is
+GPL-3; CHOLMOD's supernodal module is GPL-2+ in every build. Uninstalling cvxopt makes
+``"cholespy"`` the default.
 
 Differentiation: for SPD ``A`` the adjoint of ``x = A⁻¹ b`` is ``b̄ = A⁻¹ x̄`` (one more solve with
 the same factor), implemented with ``jax.custom_vjp``. The matrix is a constant: there is no
@@ -49,10 +58,10 @@ import scipy.sparse as sp
 from jax.experimental import sparse as jsparse
 from jaxtyping import Array, Float
 
-__all__ = ["Factor", "factorize", "solve", "solve_host", "operator", "CholmodSolver", "WarmSolver"]
+__all__ = ["HOST_METHODS", "Factor", "factorize", "solve", "solve_host", "operator", "CholmodSolver", "WarmSolver"]
 
-_METHODS = ("auto", "cholmod", "superlu", "jax")
-_HOST_METHODS = ("cholmod", "superlu")
+_METHODS = ("auto", "cvxopt", "cholespy", "superlu", "jax")
+HOST_METHODS = ("cvxopt", "cholespy", "superlu")  # factorised on the host, solved by callback
 
 
 @dataclass(frozen=True, eq=False)  # eq=False: hashed by identity, so it can be a static jit argument
@@ -60,7 +69,7 @@ class Factor:
     """A factorised SPD matrix: what :func:`solve` needs, plus the matrix itself.
 
     ``n``: size; ``dtype``: the dtype ``A`` was given in (the factor itself is float64);
-    ``method``: ``"cholmod"``, ``"superlu"`` or ``"jax"``; ``matrix``: float64 CSR copy of the symmetrised ``A``
+    ``method``: one of ``"cvxopt"``, ``"cholespy"``, ``"superlu"``, ``"jax"``; ``matrix``: float64 CSR copy of the symmetrised ``A``
     (for validation, matrix-vector products and fallbacks). The host solver is private.
     """
 
@@ -68,8 +77,8 @@ class Factor:
     dtype: np.dtype
     method: str
     matrix: sp.csr_matrix = field(repr=False)
-    _host: Any = field(default=None, repr=False)  # CholeskySolverD ("cholmod") or _SuperLU ("superlu")
-    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)  # one CHOLMOD workspace
+    _host: Any = field(default=None, repr=False)  # an object with solve(b, x) (x written in place)
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)  # one workspace per lock
 
 
 def factorize(A, *, method: str = "auto", sym_rtol: float | None = None, check: bool = True) -> Factor:
@@ -80,15 +89,17 @@ def factorize(A, *, method: str = "auto", sym_rtol: float | None = None, check: 
     max|A|`` (default 1e-10 for float64, 1e-5 for float32, i.e. ~100 ulp; CHOLMOD reads only the
     lower triangle, so an asymmetric matrix would otherwise be solved silently as a different one;
     within tolerance ``A`` is replaced by ``(A + Aᵀ)/2``); a strictly positive diagonal (necessary
-    for SPD). With ``method="cholmod"`` CHOLMOD then rejects a non-positive pivot (its "not
-    positive definite" warning is printed by the C library), and with ``check=True`` one probe
-    solve of a random vector must be finite with relative residual
-    ``‖Ax - r‖∞ / (‖A‖∞ ‖x‖∞ + ‖r‖∞) <= 1e-8``. The ``"jax"`` method stops after the diagonal test.
+    for SPD). The CHOLMOD methods then reject a non-positive pivot (cholespy's C library prints its
+    "not positive definite" warning), and with ``check=True`` one probe solve of a random vector
+    ``r`` must be finite with relative residual ``‖Ax - r‖∞ / (‖A‖∞ ‖x‖∞ + ‖r‖∞) <= 1e-8`` and a
+    condition estimate ``‖A‖∞ ‖x‖∞ / ‖r‖∞`` (a lower bound) at most 1e14: a singular positive
+    semi-definite matrix can pass the pivot test on rounding, and is caught here. The ``"jax"``
+    method stops after the diagonal test.
     """
     if method not in _METHODS:
         raise ValueError(f"method must be one of {_METHODS}, got {method!r}")
     if method == "auto":
-        method = "jax" if jax.default_backend() == "gpu" else "cholmod"
+        method = "jax" if jax.default_backend() == "gpu" else "cvxopt" if _has_cvxopt() else "cholespy"
     A = A if sp.issparse(A) else _dense_to_sparse(A)
     if A.ndim != 2 or A.shape[0] != A.shape[1] or A.shape[0] == 0:
         raise ValueError(f"factorize needs a non-empty square matrix, got shape {A.shape}")
@@ -116,9 +127,11 @@ def factorize(A, *, method: str = "auto", sym_rtol: float | None = None, check: 
         raise ValueError(f"factorize needs a positive definite matrix, but diagonal entry A[{i},{i}] = "
                          f"{diag[i]:.3g} is not positive")
     A.sort_indices()  # canonical CSR: operator() builds a sorted BCOO from it
-    host = _cholmod(A) if method == "cholmod" else _SuperLU(A) if method == "superlu" else None
-    factor = Factor(n=n, dtype=in_dtype, method=method, matrix=A, _host=host)
-    if check and method in _HOST_METHODS:
+    host = _HOST_FACTORS[method](A) if method in HOST_METHODS else None
+    # cvxopt's CHOLMOD workspace is one per process: all its factors share one lock
+    lock = _CVXOPT_LOCK if method == "cvxopt" else threading.Lock()
+    factor = Factor(n=n, dtype=in_dtype, method=method, matrix=A, _host=host, _lock=lock)
+    if check and method in HOST_METHODS:
         _probe(factor)
     return factor
 
@@ -139,7 +152,7 @@ def solve(factor: Factor, b: Float[Array, "n *k"]) -> Float[Array, "n *k"]:
     if not jnp.issubdtype(b.dtype, jnp.floating):
         raise ValueError(f"solve needs a real floating b, got dtype {b.dtype}")
     b2 = b[:, None] if b.ndim == 1 else b
-    if factor.method in _HOST_METHODS and not isinstance(b, jax.core.Tracer):
+    if factor.method in HOST_METHODS and not isinstance(b, jax.core.Tracer):
         # Eager call (nothing traces it): solve directly, skipping a per-factor callback compile.
         x = jnp.asarray(_host_solve(factor, np.asarray(b2)))
     else:
@@ -258,7 +271,7 @@ def _pcg(A, b, x, factor, rtol, max_iterations, direction=None):
         r -= Ad @ step
         rr = norms2(r)
     z, p, zr_old = np.zeros_like(r), None, None
-    with factor._lock:   # one CHOLMOD workspace; direct calls skip _host_solve's copies
+    with factor._lock:   # one solver workspace; direct calls skip _host_solve's copies
         for it in range(max_iterations + 1):
             if np.all(rr <= stop2):
                 return x, it
@@ -354,7 +367,7 @@ def _dense_to_sparse(A) -> sp.csr_matrix:
     return sp.csr_matrix(a)
 
 
-def _cholmod(A: sp.csr_matrix):
+def _cholespy(A: sp.csr_matrix):
     from cholespy import CholeskySolverD, MatrixType
 
     low = sp.tril(A).tocoo()  # CHOLMOD reads only the lower triangle
@@ -364,6 +377,41 @@ def _cholmod(A: sp.csr_matrix):
                                np.ascontiguousarray(low.data, np.float64), MatrixType.COO)
     except (ValueError, RuntimeError) as e:  # cholespy raises ValueError on a non-positive pivot
         raise ValueError(f"factorize needs a positive definite matrix; CHOLMOD failed: {e}") from e
+
+
+_CVXOPT_LOCK = threading.Lock()
+
+
+def _has_cvxopt() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("cvxopt") is not None
+
+
+class _Cvxopt:
+    """CHOLMOD (supernodal, OpenBLAS) from cvxopt behind the ``solve(b, x)`` interface."""
+
+    def __init__(self, A: sp.csr_matrix):
+        import cvxopt
+        from cvxopt import cholmod
+
+        low = sp.tril(A).tocoo()  # CHOLMOD reads only the lower triangle
+        M = cvxopt.spmatrix(low.data, low.row.astype(np.int64), low.col.astype(np.int64), A.shape)
+        with _CVXOPT_LOCK:
+            try:
+                self._factor = cholmod.symbolic(M)
+                cholmod.numeric(M, self._factor)
+            except ArithmeticError as e:  # cvxopt's "not positive definite"; its argument is the column
+                raise ValueError(f"factorize needs a positive definite matrix; CHOLMOD (cvxopt) met a non-positive "
+                                 f"pivot at column {e}") from e
+
+    def solve(self, b: np.ndarray, x: np.ndarray) -> None:
+        import cvxopt
+        from cvxopt import cholmod
+
+        X = cvxopt.matrix(b)          # a column-major copy, solved in place
+        cholmod.solve(self._factor, X)
+        x[...] = np.asarray(X)
 
 
 class _SuperLU:
@@ -382,20 +430,33 @@ class _SuperLU:
         x[...] = self._lu.solve(b)
 
 
+_HOST_FACTORS = {"cvxopt": _Cvxopt, "cholespy": _cholespy, "superlu": _SuperLU}
+
+
+_SINGULAR = 1e14   # condition estimate past which fewer than 2 digits of a float64 solve are right
+
+
 def _probe(factor: Factor) -> None:
     r = np.random.default_rng(0).standard_normal(factor.n)
     x = _host_solve(factor, r[:, None])[:, 0]
     A = factor.matrix
     # max-norms: no BLAS calls (numpy's threaded dot costs more here than the probe solve itself)
+    norm_A, norm_x, norm_r = abs(A).sum(axis=1).max(), np.abs(x).max(), np.abs(r).max()
     res = np.abs(A @ x - r).max()
-    scale = abs(A).sum(axis=1).max() * np.abs(x).max() + np.abs(r).max()
+    scale = norm_A * norm_x + norm_r
     if not (np.all(np.isfinite(x)) and res <= 1e-8 * scale):
         raise ValueError(f"factorize: the factor fails a probe solve (relative residual {res / scale:.3g} "
                          f"> 1e-8); the matrix is likely singular or not positive definite")
+    # A singular PSD matrix can pass the pivot test on rounding (a pivot of about eps ||A||), and then
+    # x = A^-1 r is huge: ||A|| ||x|| / ||r|| is a lower bound on the condition number.
+    if norm_A * norm_x > _SINGULAR * norm_r:
+        raise ValueError(f"factorize needs a positive definite matrix, but it is numerically singular (condition "
+                         f"number at least {norm_A * norm_x / norm_r:.2g} > {_SINGULAR:.0g}); e.g. a Laplacian "
+                         f"with no handle or weight that fixes its null space")
 
 
 def _host_solve(factor: Factor, b: np.ndarray) -> np.ndarray:
-    """CHOLMOD solve of ``b`` (*batch, n, k); batch dims come from vmap ("expand_dims")."""
+    """Host solve of ``b`` (*batch, n, k); batch dims come from vmap ("expand_dims")."""
     n, lead, k = factor.n, b.shape[:-2], b.shape[-1]
     # writable C-order float64 (cholespy rejects read-only, JAX-owned, buffers; it only reads b): copied
     # only when b is not already so, which saves a host caller's large right-hand sides a copy
@@ -415,7 +476,7 @@ def _host_solve_bits(factor: Factor, bits) -> np.ndarray:
 
 
 def _apply(factor: Factor, b: Float[Array, "n k"]) -> Float[Array, "n k"]:
-    if factor.method in _HOST_METHODS and b.dtype == jnp.float64:
+    if factor.method in HOST_METHODS and b.dtype == jnp.float64:
         # JAX converts callback operands and results to the callback thread's default dtypes, which
         # a scoped `jax.enable_x64` does not reach (float64 would be rounded to float32): ship the
         # float64 bits as uint32 pairs both ways.
@@ -423,7 +484,7 @@ def _apply(factor: Factor, b: Float[Array, "n k"]) -> Float[Array, "n k"]:
         bits = jax.pure_callback(partial(_host_solve_bits, factor), out, jax.lax.bitcast_convert_type(b, jnp.uint32),
                                  vmap_method="expand_dims")
         return jax.lax.bitcast_convert_type(bits, jnp.float64)
-    if factor.method in _HOST_METHODS:
+    if factor.method in HOST_METHODS:
         return jax.pure_callback(partial(_host_solve, factor), jax.ShapeDtypeStruct(b.shape, b.dtype), b,
                                  vmap_method="expand_dims")
     csr = factor.matrix

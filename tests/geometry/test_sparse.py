@@ -51,7 +51,7 @@ def _small_spd(n=12, seed=0):
 
 def test_factor_metadata(system):
     A, factor, _ = system
-    assert factor.n == A.shape[0] and factor.dtype == np.float64 and factor.method == "cholmod"
+    assert factor.n == A.shape[0] and factor.dtype == np.float64 and factor.method == "cvxopt"
     M = factor.matrix  # float64 copy, symmetrised exactly: (A + Aᵀ)/2
     assert abs(M - M.T).max() == 0 and abs(M - A).max() <= 1e-15 * abs(A).max()
     assert hash(factor) == hash(factor)  # usable as a static jit argument
@@ -225,12 +225,21 @@ def test_factorize_rejects_bad_matrices(matrix, message):
         sparse.factorize(matrix)
 
 
+@pytest.mark.parametrize("method", sparse.HOST_METHODS)
+def test_a_numerically_singular_matrix_is_rejected_although_its_pivots_are_positive(method):
+    # diagonal: every pivot is exact and positive, but the condition number is 1e17 (float64 keeps no digit)
+    A = sp.diags([1.0, 1.0, 1e-17]).tocsr()
+    with pytest.raises(ValueError, match="numerically singular"):
+        sparse.factorize(A, method=method)
+    assert sparse.factorize(sp.diags([1.0, 1.0, 1e-12]).tocsr(), method=method).n == 3   # 1e12: still solvable
+
+
 def test_probe_solve_catches_a_wrong_factor(monkeypatch):
     class Wrong:  # stands in for a factor that returns garbage (here: x = b, the identity's solve)
         def solve(self, b, x):
             x[...] = b
 
-    monkeypatch.setattr(sparse, "_cholmod", lambda A: Wrong())
+    monkeypatch.setitem(sparse._HOST_FACTORS, "cvxopt", lambda A: Wrong())
     A, _ = _small_spd()
     with pytest.raises(ValueError, match="probe"):
         sparse.factorize(A)
@@ -281,10 +290,20 @@ def test_benchmark_main_tiny(tmp_path):
     rec = json.loads(Path(path).read_text())
     assert rec["name"] == "laplacian_solve" and rec["settings"]["sizes"] == [2000]
     rows = {r["name"]: r for r in rec["rows"]}
-    assert set(rows) == {"factor_solve", "factor_solve_spd", "cached_solve", "cached_solve_splu"}
+    methods = {f"factor_solve_method_{m}" for m in sparse.HOST_METHODS}
+    assert set(rows) == {"factor_solve", "factor_solve_spd", "factor_solve_cholespy", "factor_solve_pypardiso",
+                         "factor_solve_qdldl", "factor_solve_best_peer", "cached_solve", "cached_solve_splu",
+                         "cached_solve_cholespy"} | methods
     for r in rows.values():
-        assert r["sizes"]["vertices"] > 1900 and r["sizes"]["rhs"] == 3 and r["rel_diff"] < 1e-8
-        assert r["ratio"] == pytest.approx(r["median_s"] / r["peer"]["median_s"])
+        assert r["sizes"]["vertices"] > 1900 and r["sizes"]["rhs"] == 3
+        if "skipped" in r["peer"]:     # an optional peer that is not installed
+            assert r["name"] in ("factor_solve_pypardiso", "factor_solve_qdldl") and "ratio" not in r
+            continue
+        assert r["rel_diff"] < 1e-8 and r["ratio"] == pytest.approx(r["median_s"] / r["peer"]["median_s"])
+    timed = [r for r in rows.values() if r["name"].startswith("factor_solve_") and "ratio" in r
+             and not r["name"].startswith(("factor_solve_best", "factor_solve_method"))]
+    best = rows["factor_solve_best_peer"]
+    assert best["peer"]["median_s"] == min(r["peer"]["median_s"] for r in timed + [rows["factor_solve"]])
     # A cached factor solve is >10x faster than a fresh SciPy factor-and-solve even at 2k vertices;
     # ratio < 1 leaves a wide margin for a loaded machine.
     assert rows["cached_solve"]["peer"]["name"] == "spsolve" and rows["cached_solve"]["ratio"] < 1
@@ -407,17 +426,22 @@ def test_warm_solver_factorises_the_given_preconditioner_and_still_solves_a(syst
         sparse.WarmSolver()(A, B, preconditioner=lambda: sp.eye(n + 1))
 
 
-def test_superlu_method_solves_like_cholmod_in_jit_vmap_and_grad(system):
+@pytest.mark.parametrize("method", ["cholespy", "superlu"])
+def test_every_host_method_solves_like_the_default_in_jit_vmap_and_grad(system, method):
     A, factor, B = system
-    lu = sparse.factorize(A, method="superlu")
-    assert lu.method == "superlu"
+    other = sparse.factorize(A, method=method)
+    assert other.method == method and factor.method != method
     with jax.enable_x64(True):
         ref = spla.spsolve(A, B)
-        assert _rel(sparse.solve(lu, B), ref) < 1e-8
-        assert _rel(sparse.solve_host(lu, B), ref) < 1e-8
-        batch = np.stack([B, 2 * B])
-        assert _rel(jax.jit(jax.vmap(lambda bb: sparse.solve(lu, bb)))(batch), np.stack([ref, 2 * ref])) < 1e-8
-        g = jax.grad(lambda bb: jnp.sum(sparse.solve(lu, bb) ** 2))(jnp.asarray(B[:, 0]))
-        assert _rel(g, 2 * spla.spsolve(A, ref[:, 0])) < 1e-8
+        for f in (factor, other):
+            assert _rel(sparse.solve(f, B), ref) < 1e-8
+            assert _rel(sparse.solve_host(f, B), ref) < 1e-8
+            batch = np.stack([B, 2 * B])
+            assert _rel(jax.jit(jax.vmap(lambda bb: sparse.solve(f, bb)))(batch), np.stack([ref, 2 * ref])) < 1e-8
+            g = jax.grad(lambda bb: jnp.sum(sparse.solve(f, bb) ** 2))(jnp.asarray(B[:, 0]))
+            assert _rel(g, 2 * spla.spsolve(A, ref[:, 0])) < 1e-8
     with pytest.raises(ValueError, match="positive definite"):
-        sparse.factorize(_path_laplacian(10), method="superlu")     # exactly singular
+        sparse.factorize(_path_laplacian(10), method=method)     # exactly singular
+    if method == "cholespy":   # a Cholesky detects indefiniteness; LU does not (documented)
+        with pytest.raises(ValueError, match="positive definite"):  # indefinite with a positive diagonal
+            sparse.factorize(sp.csr_matrix(np.array([[1.0, 2.0], [2.0, 1.0]])), method=method)
