@@ -97,6 +97,7 @@ def test_xca_vs_attention_cli_tiny(tmp_path):
     assert "exceeds" in big["peer"]["skipped"] and big["median_s"] > 0
 
 
+@pytest.mark.slow   # about 75 s; the harness itself is covered by the tests above
 def test_shape_transformer_cli_quick(tmp_path):
     # --quick: a 1-block, 16-wide model, M = 1000 and 4000 decoder points (chunks of 500), one small
     # training step; every decode runs in its own subprocess, so this takes a while on 2 loaded cores.

@@ -36,6 +36,7 @@ def run(tmp_path_factory):
     mp.undo()
 
 
+@pytest.mark.slow   # the module's end-to-end run (about 3 min): make test-slow
 def test_outputs_written(run):
     res, out, _ = run
     assert json.loads((out / "results.json").read_text())["vertices"] == res["vertices"]
@@ -51,6 +52,7 @@ def test_outputs_written(run):
         assert (out / png).stat().st_size > 1000
 
 
+@pytest.mark.slow   # the module's end-to-end run (about 3 min): make test-slow
 def test_pca_column_matches_an_svd(run):
     res, _, data = run
     db = data.db
@@ -66,6 +68,7 @@ def test_pca_column_matches_an_svd(run):
     assert row["nonlinear_mm"] > 0 and row["gain"] == pytest.approx(1 - row["nonlinear_mm"] / row["pca_mm"])
 
 
+@pytest.mark.slow   # the module's end-to-end run (about 3 min): make test-slow
 def test_linear_and_transfer_baselines_match_the_generator(run):
     """(b)'s linear column: an unconstrained delta-blendshape least-squares fit (the affine fit in another
     form); (c)'s delta transfer and target-neutral rows: recomputed from the generator's truth."""
@@ -92,6 +95,7 @@ def test_linear_and_transfer_baselines_match_the_generator(run):
     assert res["retarget"]["target_neutral"]["mean_mm"] == pytest.approx(np.mean(neutral), rel=1e-3)
 
 
+@pytest.mark.slow   # the module's end-to-end run (about 3 min): make test-slow
 def test_extrapolation_linear_column_is_exact_inside_the_rig(run):
     """At weights 0 and 1 the identity's own linear blendshapes are the truth (error 0); beyond, the
     generator saturates (soft clip) and the linear model does not."""
