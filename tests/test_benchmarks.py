@@ -125,3 +125,42 @@ def test_shape_transformer_cli_quick(tmp_path):
     assert step["finite"] and step["loss"] > 0 and step["median_s"] > 0 and step["compile_s"] > 0
     assert step["holds"] is None                                # the issue's 1 s target is for C = 64 only
     assert len(rec["settings"]["loadavg_start"]) == 3
+
+
+@pytest.mark.slow   # about a minute; the problems' agreement with the fast paths is tests/geometry/test_problems.py's
+def test_geometry_problems_cli_quick(tmp_path):
+    # --quick: 68 points / landmarks and the 10k-vertex mesh, the sparse fits with a cached system
+    # only, one timed call per path after the compiling one: about a minute on 2 idle cores, a quarter
+    # of it making the SynthFaceDB faces (the generous timeout is for a loaded machine).
+    cmd = [sys.executable, "-m", "benchmarks", "geometry_problems", "--quick", "--repeats", "1",
+           "--out", str(tmp_path)]
+    subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True, timeout=600)
+    rec = json.loads((tmp_path / "geometry_problems.json").read_text())
+    s, rows = rec["settings"], rec["rows"]
+    assert s["quick"] and s["points"] == [68] and s["meshes"] == [10_000]
+    linear = {"laplacian_soft", "laplacian_hard", "icp_point_to_point", "icp_point_to_plane"}
+    assert sorted((r["name"], r["sizes"].get("mode", "")) for r in rows) == sorted(
+        [("rigid", ""), ("similarity", ""), ("blendshapes", "")] + [(n, "cached") for n in linear])
+    # LM and Gauss-Newton stop once a step is below atol + rtol |y| per entry; the distance left to
+    # the optimum is at most that step over (1 - contraction), and 100 allows a contraction of 0.99
+    # per step. Positions gain the lever arm (rotation errors) or are themselves that large (mesh
+    # extent): scale_mm. The fast paths are closed forms, direct solves, or (fit_to_landmarks, run to
+    # tol 1e-8 mm) within ~1e-7 of the optimal weights on this problem, so they add less than that.
+    step = 100 * (s["atol"] + s["rtol"])
+    for r in rows:
+        assert r["runs"] == 1 and r["median_s"] > 0 and r["peer"]["median_s"] > 0
+        assert r["first_call_s"]["optimistix"] > 0 and r["first_call_s"]["fast"] > 0
+        assert r["ratio"] == pytest.approx(r["median_s"] / r["peer"]["median_s"])
+        assert r["verdict"] == ("within 1.5x" if r["ratio"] <= 1.5 else "fast path stays")
+        assert r["converged"], r["name"]
+        it = r["iterations"]
+        assert it["optimistix"] >= 1 and (it["fast"] == "closed form" or it["fast"] >= 1)
+        assert r["max_abs_mm"] <= step * (1 + r["scale_mm"]), (r["name"], r["sizes"], r["max_abs_mm"])
+        if r["name"] in linear:
+            assert it["optimistix"] <= 3          # linear residuals: the first Gauss-Newton step is exact
+            assert r["setup"]["optimistix"]["seconds"] > 0 and r["setup"]["fast"]["seconds"] > 0
+        else:
+            assert "setup" not in r
+    (bs,) = [r for r in rows if r["name"] == "blendshapes"]
+    assert bs["sizes"]["shapes"] == 53 and bs["sizes"]["landmarks"] == 68
+    assert bs["max_weight_diff"] <= step and bs["weights_on_bound"] > 0

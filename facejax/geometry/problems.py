@@ -551,7 +551,7 @@ def solve_blendshapes(target: Float[Array, "L 3"], neutral: Float[Array, "V 3"],
                       landmark_index: Int[Array, "L"], *, weights: Float[Array, "L"] | None = None,
                       bounds=(0.0, 1.0), reg: float = 0.0, rotation: Float[Array, "3 3"] | None = None,
                       init_weights: Float[Array, "B"] | None = None,
-                      solver: optx.AbstractLeastSquaresSolver | None = None, max_rounds: int = 10,
+                      solver: optx.AbstractLeastSquaresSolver | None = None, max_rounds: int | None = None,
                       max_steps: int = 100, rtol: float | None = None, atol: float | None = None) -> BlendshapeFit:
     """Eq. 2.1 (rigid + bounded blendweights to landmarks) by Levenberg-Marquardt on
     :func:`blendshape_residuals`; arguments as :func:`facejax.geometry.blendshapes.fit_to_landmarks`
@@ -563,7 +563,8 @@ def solve_blendshapes(target: Float[Array, "L 3"], neutral: Float[Array, "V 3"],
     Method (see :func:`blendshape_residuals` for why): a first solve with every weight in the sigmoid
     parametrisation; the weights whose sigmoid saturated (within ~1e-3 of the box width of a bound)
     with the gradient pushing outwards are then fixed on that bound and the rest become plain unknowns
-    (``w = z``). Active-set rounds follow (at most ``max_rounds``, in a ``lax.while_loop``), each a
+    (``w = z``). Active-set rounds follow (at most ``max_rounds``, default ``4 B + 30`` as the fast
+    path's inner solver, in a ``lax.while_loop`` that stops at the first KKT point), each a
     solve with the current set and then a bounded-variable least-squares update (Stark & Parker 1995,
     as the fast path's inner solver): a solution that leaves the box is cut back to the first bound on
     the way from the round's start and the weights reaching a bound are fixed; a feasible one releases
@@ -585,7 +586,11 @@ def solve_blendshapes(target: Float[Array, "L 3"], neutral: Float[Array, "V 3"],
     rtol, atol = _tolerances(dtype, rtol, atol)
     solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol) if solver is None else solver
     return _solve_blendshapes(args, y0, jnp.asarray(neutral, dtype), jnp.asarray(deltas, dtype), solver,
-                              _max_steps(max_steps), checks.integer(max_rounds, "max_rounds", lo=0))
+                              _max_steps(max_steps),
+                              # a round releases at most one weight: with many on a bound (29 of 53 in
+                              # benchmarks/geometry_problems.py) a small cap stops outside the box
+                              4 * args.lo.shape[0] + 30 if max_rounds is None
+                              else checks.integer(max_rounds, "max_rounds", lo=0))
 
 
 @eqx.filter_jit
