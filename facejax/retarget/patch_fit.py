@@ -216,13 +216,18 @@ def evaluate_patches(model: PatchModel, coeffs: Float[Array, "... P M"]) -> Floa
 # ------------------------------------------------------------------------------------------ the fit
 
 def prepare_fit(model: PatchModel, gamma=None, *, lam_fit: float = 1.0, lam_reg: float = 35.0,
-                lam_o: float = 100.0) -> PatchFitSystem:
+                lam_o: float = 100.0, dtype=jnp.float32) -> PatchFitSystem:
     """Assemble and factor the normal matrix of the alpha-step for ``model`` and preference weights
     ``gamma`` (None = 1; (N-1,) per shape or (P, N-1) per patch, in [0, 1]) with the energy weights of
     Eq. 4.10, ``A = lam_fit blockdiag(Gamma_p G_p Gamma_p) + lam_reg I + 2 lam_o (L_P (x) I)``.
     Host work (sparse CHOLMOD factorisation in float64, about 1 s for P (N-1) = 7,600); reuse the
-    result for every frame. Raises if A is not positive definite (e.g. lam_reg = 0 with a zero gamma)."""
+    result for every frame. Raises if A is not positive definite (e.g. lam_reg = 0 with a zero gamma).
+    ``dtype``: of the stored arrays (float32; float64 under ``jax.enable_x64`` keeps the precomputed
+    solves exact to float64, so that :func:`fit_frame` on a float64 model and frame converges to the
+    float64 minimiser, e.g. to check it against another solver)."""
     P, M = model.deltas.shape[:2]
+    if not jnp.issubdtype(dtype, jnp.floating):
+        raise ValueError(f"dtype must be a float dtype, got {dtype!r}")
     lam_fit, lam_reg, lam_o = (_check_lam(n, x) for n, x in (("lam_fit", lam_fit), ("lam_reg", lam_reg),
                                                                 ("lam_o", lam_o)))
     g = np.asarray(_check_per_patch("gamma", gamma, P, M, 0.0, 1.0), np.float64)
@@ -244,11 +249,11 @@ def prepare_fit(model: PatchModel, gamma=None, *, lam_fit: float = 1.0, lam_reg:
     rhs = lam_fit * g[..., None] * np.concatenate([sum_delta, base_dot_delta[..., None],
                                                    np.swapaxes(dx, 2, 3).reshape(P, M, 9)], -1)
     sol = _sparse.solve_host(factor, rhs.reshape(P * M, -1)).reshape(P, M, -1)
-    f32 = lambda a: jnp.asarray(a, jnp.float32)
-    return PatchFitSystem(cholesky=_FactorKey(factor), gamma=f32(g), lam=f32([lam_fit, lam_reg, lam_o]),
-                          centre=f32(centre), n_pairs=f32(mask.sum()), sum_base=f32(bc.sum((0, 1))), sum_delta=f32(sum_delta),
-                          base_dot_delta=f32(base_dot_delta), inv_d=f32(sol[..., :3]), inv_e=f32(sol[..., 3]),
-                          inv_dx=f32(sol[..., 4:].reshape(P, M, 3, 3)))
+    cast = lambda a: jnp.asarray(a, dtype)
+    return PatchFitSystem(cholesky=_FactorKey(factor), gamma=cast(g), lam=cast([lam_fit, lam_reg, lam_o]),
+                          centre=cast(centre), n_pairs=cast(mask.sum()), sum_base=cast(bc.sum((0, 1))), sum_delta=cast(sum_delta),
+                          base_dot_delta=cast(base_dot_delta), inv_d=cast(sol[..., :3]), inv_e=cast(sol[..., 3]),
+                          inv_dx=cast(sol[..., 4:].reshape(P, M, 3, 3)))
 
 
 def _rotation_from_cov(cov):
