@@ -395,8 +395,13 @@ class _Cvxopt:
         import cvxopt
         from cvxopt import cholmod
 
-        low = sp.tril(A).tocoo()  # CHOLMOD reads only the lower triangle
-        M = cvxopt.spmatrix(low.data, low.row.astype(np.int64), low.col.astype(np.int64), A.shape)
+        low = sp.tril(A, format="csc")  # CHOLMOD reads only the lower triangle
+        low.sort_indices()
+        # column-sorted triplets as cvxopt matrices (buffer copies): cvxopt's own storage order, about
+        # half the time of building it from numpy arrays in COO order at 50k unknowns
+        cols = np.repeat(np.arange(A.shape[0], dtype=np.int64), np.diff(low.indptr))
+        M = cvxopt.spmatrix(cvxopt.matrix(low.data), cvxopt.matrix(low.indices.astype(np.int64)),
+                            cvxopt.matrix(cols), A.shape)
         with _CVXOPT_LOCK:
             try:
                 self._factor = cholmod.symbolic(M)

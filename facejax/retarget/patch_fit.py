@@ -236,7 +236,8 @@ def prepare_fit(model: PatchModel, gamma=None, *, lam_fit: float = 1.0, lam_reg:
     A = (sp.block_diag(list(lam_fit * G), format="csr") + lam_reg * sp.eye(P * M)
          + sp.kron(2.0 * lam_o * _patches.patch_laplacian(model.layout), sp.eye(M)))
     try:
-        factor = _sparse.factorize(sp.csr_matrix(A))
+        # cholespy: slower to factorise than the default, faster to solve, and every frame solves with it
+        factor = _sparse.factorize(sp.csr_matrix(A), method="cholespy")
     except ValueError:
         raise ValueError("the patch-fit normal matrix is not positive definite: with lam_reg = 0 every "
                          "shape needs gamma > 0 and linearly independent deltas") from None
