@@ -1,14 +1,16 @@
-"""Geometry fits two ways (issue 22): the optimistix problems of :mod:`facejax.geometry.problems` vs
-the hand-written fast paths, in one process, on the same inputs.
+"""Geometry fits two ways (issue 22): the optimistix problems of :mod:`facejax.geometry.problems` and
+:mod:`facejax.retarget.problems` vs the hand-written fast paths, in one process, on the same inputs.
 
 Every row times the optimistix path (``median_s``) against the fast path (``peer``), ratio =
 optimistix / fast, and gives ``iterations`` (optimistix's ``num_steps``; the fast path's own count,
-or ``"closed form"``), the solutions' difference (``max_abs_mm``: largest position difference, and
-for blendshapes ``max_weight_diff``) and ``verdict``: ``"within 1.5x"`` when ratio <= 1.5 (the
-issue's rule: the optimistix path then becomes the only one), else ``"fast path stays"``.
+or ``"closed form"``), the solutions' difference (``max_abs_mm``: largest position difference;
+for blendshapes also ``max_weight_diff``, for the retargeting fits see below) and ``verdict``:
+``"within 1.5x"`` when ratio <= 1.5 (the issue's rule: the optimistix path then becomes the only
+one), else ``"fast path stays"``.
 ``first_call_s``: each path's first, untimed call (compilation included), whose result is compared.
 
-Cases (SynthFaceDB, float64 throughout; one identity's neutral and smile, 68 landmark vertices):
+Cases (SynthFaceDB, float64 throughout; the geometry fits on one identity's neutral and smile, 68
+landmark vertices):
 
 * ``rigid`` / ``similarity``: ``jit(solve_rigid)`` vs ``jit(kabsch)`` / ``jit(umeyama)``, from the
   neutral to the smile turned 0.4 rad, moved (and for similarity scaled 1.1) with 0.5 mm noise, on
@@ -21,7 +23,20 @@ Cases (SynthFaceDB, float64 throughout; one identity's neutral and smile, 68 lan
   the smile (soft handles, weight 100, Laplacian weight 100, registration stage 2's), ``_hard`` with
   the mesh rim as hard handles; ``solve_laplacian`` vs ``laplacian.apply`` / ``deform``;
 * ``icp_point_to_point`` / ``icp_point_to_plane``: one non-rigid ICP step towards the smile (0.3 mm
-  noise, 10% of the matches rejected, landmarks); ``solve_icp_step`` vs ``icp.nonrigid_step``.
+  noise, 10% of the matches rejected, landmarks); ``solve_icp_step`` vs ``icp.nonrigid_step``;
+* ``patch_fit`` / ``alm``: the retargeting fits of :mod:`facejax.retarget.problems` on what
+  :func:`facejax.retarget.pipeline.prepare` builds for two SynthFaceDB identities (rigs of the first
+  20 expressions and patches grown by 6 rings, as ``benchmarks/retargeting.py``), the models cast to
+  float64; the frame: the source's ``frown`` (not in the rig) turned 0.4 rad and moved, with 0.1 mm
+  noise; the 50k grid with 100 patches (``--quick``: 5k; 400 patches, the retargeting benchmark's,
+  cost too much: see :data:`RETARGET`). ``patch_fit``: ``jit(solve_patch_fit)`` vs
+  ``jit(patch_fit.fit_frame)`` with its default 5 rounds (see :func:`patch_fit_cases`),
+  ``max_coeff_diff``: the coefficients' difference, ``max_abs_mm``: the fitted patches'
+  ``R X_p + t``. ``alm``: ``jit(solve_alm)`` vs ``jit(alm.fit_alm)`` on the patch targets the pipeline
+  makes of that frame (patch fit, transfer, target patches), the fast path stopped by the thesis rule
+  alone at a relative decrease of 1e-10 (see :func:`alm_cases`); ``energy`` of both,
+  ``energy_rel_gap`` (fast minus optimistix, relative), ``max_abs_mm`` of the patches and
+  ``max_stitched_mm`` of the stitched meshes.
 
 The sparse fits come in two modes (``sizes["mode"]``). ``cached``: the solve with a prepared system,
 both jitted, with the one-off setup timed apart (once) in ``setup`` (optimistix: ``laplacian_system``
@@ -32,8 +47,7 @@ matrix pays it (for the optimistix path that includes compiling its solve again:
 static argument of the jitted solve). ``--quick``: the smallest sizes, and the cached mode only (the
 fresh rows, compiling on every call, would double its time).
 
-A new fit (e.g. issue 22's patch and ALM fits of ``facejax.retarget.problems``) is one more case
-builder in :data:`CASES`: a function ``(quick) -> iterable of Case``.
+A new fit is one more case builder in :data:`CASES`: a function ``(quick) -> iterable of Case``.
 """
 
 from __future__ import annotations
@@ -58,6 +72,11 @@ RULE = 1.5          # issue 22: within 1.5x of the fast path, the optimistix pat
 # the solvers' float64 default (problems._tolerances), recorded for the benchmark's test
 RTOL = ATOL = 1e-8
 FAST_TOL = 1e-8     # fit_to_landmarks' stopping tolerance (mm of RMS change), see blendshape_cases
+# (grid, patches) of the retargeting fits (benchmarks/retargeting: 95k, 400); at 50k, 400 patches make one
+# optimistix ALM solve about a minute on 2 (busy) cores and the ALM case 5 minutes; 100 patches: 18 s, 2.3 minutes
+RETARGET, QUICK_RETARGET = ("50k", 100), ("5k", 100)
+PATCH_ROUNDS = 5                                       # fit_frame's default rounds, see patch_fit_cases
+ALM_FAST_RTOL, ALM_FAST_MAX_ITERS = 1e-10, 500         # fit_alm's stopping rule, see alm_cases
 
 
 class Path(NamedTuple):
@@ -120,6 +139,51 @@ def synthetic_shapes(neutral, seed: int = 0, n_bumps: int = N_SHAPES - 2):
     fall = np.exp(-((neutral[None] - centres[:, None]) ** 2).sum(-1) / (2 * 20.0 ** 2))
     d = rng.normal(size=(n_bumps, 3))
     return 8.0 * fall[..., None] * (d / np.linalg.norm(d, axis=1, keepdims=True))[:, None]
+
+
+def as64(tree):
+    """A pytree's float leaves in float64 (index and mask arrays kept)."""
+    return jax.tree.map(lambda a: a.astype(jnp.float64) if jnp.issubdtype(a.dtype, jnp.floating) else a, tree)
+
+
+class Retarget(NamedTuple):
+    """The retargeting fits' inputs, float64: the ``source`` / ``target`` patch models, the patch-fit
+    ``system``, the target's ``alm`` and one source ``frame (V, 3)`` mm."""
+    source: Any
+    target: Any
+    system: Any
+    alm: Any
+    frame: np.ndarray
+
+
+@functools.lru_cache(maxsize=1)
+def retarget_setup(resolution: str, n_patches: int) -> Retarget:
+    """:func:`facejax.retarget.pipeline.prepare` for two SynthFaceDB identities as in
+    ``benchmarks/retargeting.py`` (rigs of the first N_RIG expressions, 6 overlap rings), its models
+    cast to float64, and a source frame of an expression the rig lacks; cached: both retargeting
+    cases share it."""
+    from benchmarks.retargeting import N_RIG
+    from facejax.data import synthfaces as sf
+    from facejax.retarget import patch_fit as pf
+    from facejax.retarget import pipeline
+    from facejax.synth.regions import skull_mesh
+
+    top = sf.topology.grid_for(resolution)
+    ids = sf.sample_identities(jax.random.PRNGKey(0), 2)
+    b = jnp.concatenate([jnp.eye(sf.N_EXPRESSIONS)[:N_RIG], sf.one_hot("frown")[None]])     # frown: index 22
+    shapes = np.asarray(sf.faces_for(ids, top.uv, b), np.float32)                           # (2, N_RIG + 1, V, 3)
+    skull = skull_mesh(jax.tree.map(lambda a: a[1], ids), top)
+    rt = pipeline.prepare(shapes[0, :N_RIG], shapes[1, :N_RIG], top.faces, skull=skull, uv=top.uv,
+                          n_patches=n_patches, overlap_rings=6)
+    # prepare's system again in float64 (same gamma and weights): its precomputed solves then carry no
+    # float32 rounding, so fit_frame converges to the float64 minimiser (see prepare_fit)
+    lam_fit, lam_reg, lam_o = (float(x) for x in rt.system.lam)
+    system = pf.prepare_fit(rt.source, rt.system.gamma, lam_fit=lam_fit, lam_reg=lam_reg, lam_o=lam_o,
+                            dtype=jnp.float64)
+    R, t = pose(3)
+    noise = np.random.default_rng(3).normal(0, 0.1, shapes.shape[2:])       # as benchmarks/retargeting
+    frame = shapes[0, N_RIG].astype(np.float64) @ R.T + t + noise
+    return Retarget(as64(rt.source), as64(rt.target), system, as64(rt.alm), frame)
 
 
 # ---------------------------------------------------------------------------------------- cases
@@ -286,8 +350,73 @@ def icp_cases(quick: bool) -> Iterable[Case]:
                        linear_compare, scale)
 
 
-# Builders of the cases, in order; issue 22's patch fit and ALM fit (facejax.retarget.problems) join here.
-CASES: list[Callable[[bool], Iterable[Case]]] = [rigid_cases, blendshape_cases, laplacian_cases, icp_cases]
+def patch_fit_cases(quick: bool) -> Iterable[Case]:
+    from facejax.retarget import patch_fit as pf
+    from facejax.retarget import problems as RP
+
+    d = retarget_setup(*(QUICK_RETARGET if quick else RETARGET))
+    model, system, X = d.source, d.system, jnp.asarray(d.frame)
+    opt = jax.jit(RP.solve_patch_fit)
+    # fit_frame's default rounds, as the pipeline runs it: its joint rounds contract the error ~1e-3-fold
+    # each, so 5 reach float64 rounding (on the --quick case 3 leave 3e-10 in the coefficients, 5 7e-13)
+    fast = jax.jit(functools.partial(pf.fit_frame, n_alt=PATCH_ROUNDS))
+    mask = np.asarray(model.layout.mask)[..., None]
+
+    def patches(fit):                           # the fitted patches R X_p + t (P, K, 3), 0 on padding
+        Z = np.asarray(pf.evaluate_patches(model, system.gamma * fit.alpha))
+        return (Z @ np.asarray(fit.R).T + np.asarray(fit.t)) * mask
+
+    def compare(o, f):
+        return {"iterations": {"optimistix": int(o.steps), "fast": PATCH_ROUNDS}, "converged": bool(o.converged),
+                "max_abs_mm": max_abs(patches(o), patches(f)), "max_coeff_diff": max_abs(o.alpha, f.alpha),
+                "max_abs_coeff": float(np.abs(np.asarray(o.alpha)).max())}
+
+    # what a position error scales with: the rotation's lever arm, twice (in R X_p and in t = c - R c_model),
+    # plus the most a vertex moves per unit of every coefficient
+    scale = 2 * float(np.abs(np.asarray(model.neutral)).max()) + float(np.abs(np.asarray(model.deltas)).sum(1).max())
+    sizes = {"vertices": X.shape[0], "patches": system.gamma.shape[0], "shapes": model.n_shapes}
+    yield Case("patch_fit", sizes, Path("solve_patch_fit", lambda _: opt(model, system, X)),
+               Path("fit_frame", lambda _: fast(model, system, X)), compare, scale)
+
+
+def alm_cases(quick: bool) -> Iterable[Case]:
+    from facejax.retarget import alm as am
+    from facejax.retarget import patch_fit as pf
+    from facejax.retarget import problems as RP
+
+    d = retarget_setup(*(QUICK_RETARGET if quick else RETARGET))
+    # the frame's patch targets as pipeline.retarget makes them: patch fit, transfer, target patches
+    fit = pf.fit_patch_blendshapes(d.source, d.frame, system=d.system)
+    Y = pf.evaluate_patches(d.target, pf.transfer_coefficients(fit.alpha, d.system.gamma))
+    Y = jnp.asarray(np.asarray(Y, np.float32), jnp.float64)     # fit_alm casts them to float32: both get those
+    alm, layout = d.alm, d.alm.layout
+    # solve_alm colors the layout on the host, so the layout is a constant; the other arrays (hundreds
+    # of MB at 50k vertices) are arguments rather than constants in the compiled program
+    opt = jax.jit(lambda a, y: RP.solve_alm(a._replace(layout=layout), y))
+    # The thesis rule alone at a tight rtol: the pipeline's stop (a relative decrease of 1e-6, or no vertex
+    # moving 1e-3 mm) leaves the linearly converging fast path short of the minimiser (on the --quick case
+    # after 17 steps by 3e-5 of the energy and 0.01 mm; rtol 1e-10 takes 93 steps).
+    fast = jax.jit(functools.partial(am.fit_alm, max_iters=ALM_FAST_MAX_ITERS, rtol=ALM_FAST_RTOL, xtol_mm=0.0,
+                                     check=False))
+    rest = alm._replace(layout=None)
+
+    def compare(o, f):
+        e, e_fast = float(o.energy), float(f.energy)
+        return {"iterations": {"optimistix": int(o.steps), "fast": int(f.iterations)}, "converged": bool(o.converged),
+                "energy": {"optimistix": e, "fast": e_fast}, "energy_rel_gap": (e_fast - e) / e,
+                "max_abs_mm": max_abs(am.evaluate_alm(alm, o.params), am.evaluate_alm(alm, f.params)),
+                "max_stitched_mm": max_abs(am.stitch(alm, o.params), am.stitch(alm, f.params)),
+                "lam_d": float(alm.lam[0]),
+                "fast_rule": {"rtol": ALM_FAST_RTOL, "max_iters": ALM_FAST_MAX_ITERS, "xtol_mm": 0.0}}
+
+    sizes = {"vertices": layout.n_verts, "patches": Y.shape[0], "shapes": alm.n_components + 1}
+    yield Case("alm", sizes, Path("solve_alm", lambda _: opt(rest, Y)), Path("fit_alm", lambda _: fast(alm, Y)),
+               compare, float(np.abs(np.asarray(Y)).max()))
+
+
+# Builders of the cases, in order.
+CASES: list[Callable[[bool], Iterable[Case]]] = [rigid_cases, blendshape_cases, laplacian_cases, icp_cases,
+                                                 patch_fit_cases, alm_cases]
 
 
 # ------------------------------------------------------------------------------------------ runner
@@ -321,7 +450,8 @@ def print_row(r: dict) -> None:
     setup_txt = f"{ms(setup['optimistix']['seconds'])}/{ms(setup['fast']['seconds'])}" if setup else "-"
     first = f"{r['first_call_s']['optimistix']:.2g}/{r['first_call_s']['fast']:.2g}"
     it = r["iterations"]
-    diff = f"{r['max_abs_mm']:.1e}" + (f" w {r['max_weight_diff']:.1e}" if "max_weight_diff" in r else "")
+    tags = {"max_weight_diff": "w", "max_coeff_diff": "a", "energy_rel_gap": "dE"}     # the other differences
+    diff = f"{r['max_abs_mm']:.1e}" + "".join(f" {tag} {r[k]:.1e}" for k, tag in tags.items() if k in r)
     print(f"{r['name']:<19} {size:<34} {r['sizes'].get('mode', '-'):<6} "
           f"{ms(r['median_s']):>8} ±{ms(r['spread']['iqr_s']):<6} {ms(r['peer']['median_s']):>8} "
           f"±{ms(r['peer']['spread']['iqr_s']):<6} {r['ratio']:>7.2f} {setup_txt:>13} {first:>10} "
@@ -349,6 +479,7 @@ def main(argv: list[str] | None = None):
                 "warmup": "one untimed call per path, whose result is compared (first_call_s)",
                 "dtype": "float64", "rtol": RTOL, "atol": ATOL, "rule": f"ratio <= {RULE}: within {RULE}x",
                 "points": QUICK_POINTS if args.quick else POINTS, "meshes": QUICK_MESHES if args.quick else MESHES,
+                "retarget": dict(zip(("grid", "patches"), QUICK_RETARGET if args.quick else RETARGET)),
                 "shapes": N_SHAPES, "data": "SynthFaceDB identity PRNGKey(0), neutral -> smile",
                 # XLA's CPU thread pool on an oversubscribed machine slows the many small ops of the
                 # optimistix loops far more than the fast paths: keep the load with the numbers

@@ -127,20 +127,23 @@ def test_shape_transformer_cli_quick(tmp_path):
     assert len(rec["settings"]["loadavg_start"]) == 3
 
 
-@pytest.mark.slow   # about a minute; the problems' agreement with the fast paths is tests/geometry/test_problems.py's
+@pytest.mark.slow   # four to six minutes; the problems' agreement with the fast paths is tests/*/test_problems.py's
 def test_geometry_problems_cli_quick(tmp_path):
     # --quick: 68 points / landmarks and the 10k-vertex mesh, the sparse fits with a cached system
-    # only, one timed call per path after the compiling one: about a minute on 2 idle cores, a quarter
-    # of it making the SynthFaceDB faces (the generous timeout is for a loaded machine).
+    # only, the retargeting fits on the 5k grid with 100 patches, one timed call per path after the
+    # compiling one: 5.4 minutes on 2 cores at a load of 3-4, a minute of it making the SynthFaceDB faces
+    # and the retargeting models, another the ALM case (the generous timeout is for a loaded machine).
     cmd = [sys.executable, "-m", "benchmarks", "geometry_problems", "--quick", "--repeats", "1",
            "--out", str(tmp_path)]
     subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True, timeout=600)
     rec = json.loads((tmp_path / "geometry_problems.json").read_text())
     s, rows = rec["settings"], rec["rows"]
     assert s["quick"] and s["points"] == [68] and s["meshes"] == [10_000]
+    assert s["retarget"] == {"grid": "5k", "patches": 100}
     linear = {"laplacian_soft", "laplacian_hard", "icp_point_to_point", "icp_point_to_plane"}
     assert sorted((r["name"], r["sizes"].get("mode", "")) for r in rows) == sorted(
-        [("rigid", ""), ("similarity", ""), ("blendshapes", "")] + [(n, "cached") for n in linear])
+        [("rigid", ""), ("similarity", ""), ("blendshapes", ""), ("patch_fit", ""), ("alm", "")]
+        + [(n, "cached") for n in linear])
     # LM and Gauss-Newton stop once a step is below atol + rtol |y| per entry; the distance left to
     # the optimum is at most that step over (1 - contraction), and 100 allows a contraction of 0.99
     # per step. Positions gain the lever arm (rotation errors) or are themselves that large (mesh
@@ -155,7 +158,8 @@ def test_geometry_problems_cli_quick(tmp_path):
         assert r["converged"], r["name"]
         it = r["iterations"]
         assert it["optimistix"] >= 1 and (it["fast"] == "closed form" or it["fast"] >= 1)
-        assert r["max_abs_mm"] <= step * (1 + r["scale_mm"]), (r["name"], r["sizes"], r["max_abs_mm"])
+        if r["name"] != "alm":                    # the ALM's fast path converges linearly: below
+            assert r["max_abs_mm"] <= step * (1 + r["scale_mm"]), (r["name"], r["sizes"], r["max_abs_mm"])
         if r["name"] in linear:
             assert it["optimistix"] <= 3          # linear residuals: the first Gauss-Newton step is exact
             assert r["setup"]["optimistix"]["seconds"] > 0 and r["setup"]["fast"]["seconds"] > 0
@@ -164,3 +168,23 @@ def test_geometry_problems_cli_quick(tmp_path):
     (bs,) = [r for r in rows if r["name"] == "blendshapes"]
     assert bs["sizes"]["shapes"] == 53 and bs["sizes"]["landmarks"] == 68
     assert bs["max_weight_diff"] <= step and bs["weights_on_bound"] > 0
+    # The patch fit: Gauss-Newton's coefficients as above, their step bound atol + rtol |alpha| scaled by
+    # their size; fit_frame's 5 rounds reach float64 rounding (patch_fit_cases).
+    (patch,) = [r for r in rows if r["name"] == "patch_fit"]
+    assert patch["sizes"]["shapes"] == 20
+    assert patch["max_coeff_diff"] <= step * (1 + patch["max_abs_coeff"])
+    # The ALM: fit_alm stopped on its rule, not the cap, once a step lowered E by less than rtol E; its
+    # remaining decreases, shrinking by a contraction rho per step, sum to at most rtol E rho / (1 - rho):
+    # 100 rtol E allows rho up to 0.99. Gauss-Newton's own excess is second order in its last step
+    # (< 1e-8), far below that.
+    (alm,) = [r for r in rows if r["name"] == "alm"]
+    rule = alm["fast_rule"]
+    assert alm["sizes"]["shapes"] == 20
+    assert rule["xtol_mm"] == 0 and alm["iterations"]["fast"] < rule["max_iters"]
+    assert abs(alm["energy_rel_gap"]) <= 100 * rule["rtol"]
+    # Near the minimiser X*, lam_d sum |X - X*|^2 <= 2 (E - E*) (the data term's share of the Gauss-Newton
+    # matrix, 2x for the second order, as tests/retarget/test_problems.py): each path is within
+    # sqrt(2 * 100 rtol E / lam_d) of X*. A stitched vertex is a weighted mean of its patches' positions.
+    bound = 2 * (2 * 100 * rule["rtol"] * alm["energy"]["optimistix"] / alm["lam_d"]) ** 0.5
+    assert alm["max_abs_mm"] <= bound, (alm["max_abs_mm"], bound)
+    assert alm["max_stitched_mm"] <= alm["max_abs_mm"] * (1 + 1e-9) + 1e-12
