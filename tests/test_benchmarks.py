@@ -183,7 +183,7 @@ def test_geometry_problems_cli_quick(tmp_path):
     assert rule["xtol_mm"] == 0 and alm["iterations"]["fast"] < rule["max_iters"]
     assert abs(alm["energy_rel_gap"]) <= 100 * rule["rtol"]
     # Near the minimiser X*, lam_d sum |X - X*|^2 <= 2 (E - E*) (the data term's share of the Gauss-Newton
-    # matrix, 2x for the second order, as tests/retarget/test_problems.py): each path is within
+    # matrix, 2x for the second order, as tests/retarget/test_fit_problems.py): each path is within
     # sqrt(2 * 100 rtol E / lam_d) of X*. A stitched vertex is a weighted mean of its patches' positions.
     bound = 2 * (2 * 100 * rule["rtol"] * alm["energy"]["optimistix"] / alm["lam_d"]) ** 0.5
     assert alm["max_abs_mm"] <= bound, (alm["max_abs_mm"], bound)

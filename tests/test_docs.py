@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
-BLOCKS = {"synthfaces.md": 6, "sdfm.md": 3, "shape_transformer.md": 2, "ict.md": 2, "registration.md": 9, "solvers.md": 6}
+BLOCKS = {"synthfaces.md": 6, "sdfm.md": 3, "shape_transformer.md": 2, "ict.md": 2, "registration.md": 9, "solvers.md": 7}
 
 # Runs the blocks in a child process: it gets its own XLA flags (below) and none of the examples'
 # state (compiled functions, scan's topology cache) leaks into the rest of the test session.
