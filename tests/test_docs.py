@@ -39,8 +39,10 @@ def docs_env() -> dict:
     return env
 
 
-# registration.md's nine blocks register five scans (about a minute): a long end-to-end run, in `make test-slow`
-SLOW = {"registration.md"}
+# registration.md's nine blocks register five scans (about a minute) and solvers.md's seven compile every
+# optimistix problem (about two minutes; the problems themselves are tested in tests/geometry/test_problems.py
+# and tests/retarget/test_fit_problems.py): long end-to-end runs, in `make test-slow`
+SLOW = {"registration.md", "solvers.md"}
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW else n for n in sorted(BLOCKS)])
