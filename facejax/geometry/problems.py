@@ -82,6 +82,7 @@ from facejax.geometry import rigid as _rigid
 from facejax.geometry import sparse as _sparse
 
 __all__ = [
+    "tolerances", "converged",
     "TransformFit", "Correspondences", "Rigid", "Similarity", "correspondences", "rigid_init", "similarity_init",
     "rigid_residuals", "similarity_residuals", "rigid_transform", "similarity_transform", "solve_rigid",
     "BlendshapeFit", "Landmarks", "BlendshapeParams", "landmarks", "blendshape_init", "blendshape_residuals",
@@ -96,19 +97,26 @@ __all__ = [
 
 # ------------------------------------------------------------------------------------------- shared
 
-def _tolerances(dtype, rtol, atol):
-    """Cauchy termination tolerances (relative per entry of y and of the residuals): 1e-8 in float64;
-    1e-4 in float32, where rounding of residuals of ~100 mm points (~1e-5 mm) keeps a solver from
-    certifying smaller steps (as :func:`facejax.geometry.rigid.robust_rigid`)."""
+def tolerances(dtype, rtol=None, atol=None) -> tuple[float, float]:
+    """Cauchy termination tolerances (relative per entry of y and of the residuals), ``None`` for the
+    default: 1e-8 in float64; 1e-4 in float32, where rounding of residuals of ~100 mm points (~1e-5 mm)
+    keeps a solver from certifying smaller steps (as :func:`facejax.geometry.rigid.robust_rigid`).
+    Given values must be finite numbers >= 0 (ValueError)."""
     default = 1e-8 if jnp.dtype(dtype) == jnp.float64 else 1e-4
-    return (default if rtol is None else float(rtol)), (default if atol is None else float(atol))
+    out = []
+    for name, x in (("rtol", rtol), ("atol", atol)):
+        if x is not None and not (isinstance(x, numbers.Real) and np.isfinite(x) and x >= 0):
+            raise ValueError(f"{name} must be a finite number >= 0, got {x!r}")
+        out.append(default if x is None else float(x))
+    return out[0], out[1]
 
 
 def _max_steps(max_steps) -> int:
     return checks.integer(max_steps, "max_steps", lo=1)
 
 
-def _converged(sol) -> Bool[Array, ""]:
+def converged(sol) -> Bool[Array, ""]:
+    """Whether an optimistix solution ended successfully (a traced bool; solves run with throw=False)."""
     return sol.result == optx.RESULTS.successful
 
 
@@ -252,7 +260,7 @@ def solve_rigid(src: Float[Array, "n 3"], dst: Float[Array, "n 3"], weights: Flo
     if not isinstance(with_scale, bool):
         raise ValueError(f"with_scale must be a Python bool (it picks the residual function), got {with_scale!r}")
     args = correspondences(src, dst, weights, rotation=rotation)
-    rtol, atol = _tolerances(args.src.dtype, rtol, atol)
+    rtol, atol = tolerances(args.src.dtype, rtol, atol)
     solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol) if solver is None else solver
     if with_scale:
         fn, y0 = similarity_residuals, similarity_init(args)
@@ -264,7 +272,7 @@ def solve_rigid(src: Float[Array, "n 3"], dst: Float[Array, "n 3"], weights: Flo
     else:
         R, t = rigid_transform(sol.value, args)
         s = jnp.ones((), args.src.dtype)
-    return TransformFit(s, R, t, sol.stats["num_steps"], _converged(sol))
+    return TransformFit(s, R, t, sol.stats["num_steps"], converged(sol))
 
 
 # ------------------------------------------------------------------------------ blendshapes (Eq. 2.1)
@@ -583,7 +591,7 @@ def solve_blendshapes(target: Float[Array, "L 3"], neutral: Float[Array, "V 3"],
                      rotation=rotation)
     dtype = args.target.dtype
     y0 = blendshape_init(args, init_weights)
-    rtol, atol = _tolerances(dtype, rtol, atol)
+    rtol, atol = tolerances(dtype, rtol, atol)
     solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol) if solver is None else solver
     return _solve_blendshapes(args, y0, jnp.asarray(neutral, dtype), jnp.asarray(deltas, dtype), solver,
                               _max_steps(max_steps),
@@ -625,7 +633,7 @@ def _solve_blendshapes(args: Landmarks, y0: BlendshapeParams, neutral, deltas, s
     mesh = (neutral + jnp.einsum("b,bvc->vc", w, deltas)) @ R.T + t
     r, _ = _landmark_residuals(w, y.rotvec, y.shift, args)
     rms = jnp.sqrt(jnp.sum(r * r) / jnp.sum(args.sqrt_w ** 2))
-    return BlendshapeFit(w, R, t, mesh, rms, steps + n, _converged(sol) & _settled(y, args))
+    return BlendshapeFit(w, R, t, mesh, rms, steps + n, converged(sol) & _settled(y, args))
 
 
 # -------------------------------------------------------------------- sparse linear problems (shared)
@@ -647,7 +655,7 @@ def _dtype(dtype):
 
 
 def _gauss_newton(factor: _sparse.Factor, dtype, rtol, atol) -> optx.GaussNewton:
-    rtol, atol = _tolerances(dtype, rtol, atol)
+    rtol, atol = tolerances(dtype, rtol, atol)
     return optx.GaussNewton(rtol=rtol, atol=atol, linear_solver=lx.Normal(_sparse.CholmodSolver(factor)))
 
 
@@ -811,7 +819,7 @@ def solve_laplacian(system: LaplacianSystem, reference: Float[Array, "V 3"], *, 
     sol = optx.least_squares(laplacian_residuals, laplacian_solver(system, rtol=rtol, atol=atol), y0[ops.free],
                              args=(ops, tg), max_steps=_max_steps(max_steps), throw=False,
                              adjoint=laplacian_adjoint(system))
-    return LinearFit(laplacian_positions(sol.value, (ops, tg)), sol.stats["num_steps"], _converged(sol))
+    return LinearFit(laplacian_positions(sol.value, (ops, tg)), sol.stats["num_steps"], converged(sol))
 
 
 # --------------------------------------------------------------------------------- one ICP step
@@ -969,4 +977,4 @@ def solve_icp_step(X: Float[Array, "V 3"], matches, laplacian: sp.spmatrix, refe
     sol = optx.least_squares(icp_residuals, icp_solver(system, rtol=rtol, atol=atol), y0,
                              args=(system.operators, tg), max_steps=_max_steps(max_steps), throw=False,
                              adjoint=icp_adjoint(system))
-    return LinearFit(sol.value, sol.stats["num_steps"], _converged(sol))
+    return LinearFit(sol.value, sol.stats["num_steps"], converged(sol))

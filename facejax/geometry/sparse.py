@@ -395,6 +395,7 @@ class _Cvxopt:
         import cvxopt
         from cvxopt import cholmod
 
+        self._cvxopt = cvxopt           # kept: solve runs once per CG step in WarmSolver's loop
         low = sp.tril(A, format="csc")  # CHOLMOD reads only the lower triangle
         low.sort_indices()
         # column-sorted triplets as cvxopt matrices (buffer copies): cvxopt's own storage order, about
@@ -411,11 +412,8 @@ class _Cvxopt:
                                  f"pivot at column {e}") from e
 
     def solve(self, b: np.ndarray, x: np.ndarray) -> None:
-        import cvxopt
-        from cvxopt import cholmod
-
-        X = cvxopt.matrix(b)          # a column-major copy, solved in place
-        cholmod.solve(self._factor, X)
+        X = self._cvxopt.matrix(b)          # a column-major copy, solved in place
+        self._cvxopt.cholmod.solve(self._factor, X)
         x[...] = np.asarray(X)
 
 

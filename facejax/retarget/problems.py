@@ -80,6 +80,7 @@ import scipy.sparse as sp
 from jaxtyping import Array, Bool, Float
 
 from facejax import checks
+from facejax.geometry import problems as _gp
 from facejax.geometry import rigid as _rigid
 from facejax.geometry import sparse as _sparse
 from facejax.retarget import alm as _alm
@@ -101,22 +102,6 @@ def _dtype(dtype):
     if not jnp.issubdtype(d, jnp.floating):
         raise ValueError(f"dtype must be a float dtype, got {dtype!r}")
     return d
-
-
-def _tolerances(dtype, rtol, atol):
-    """Cauchy termination tolerances as :mod:`facejax.geometry.problems`: 1e-8 in float64, 1e-4 in
-    float32 (rounding of ~100 mm residuals keeps a solver from certifying smaller steps)."""
-    default = 1e-8 if jnp.dtype(dtype) == jnp.float64 else 1e-4
-    out = []
-    for name, x in (("rtol", rtol), ("atol", atol)):
-        if x is not None and not (isinstance(x, numbers.Real) and np.isfinite(x) and x >= 0):
-            raise ValueError(f"{name} must be a finite number >= 0, got {x!r}")
-        out.append(default if x is None else float(x))
-    return tuple(out)
-
-
-def _converged(sol) -> Bool[Array, ""]:
-    return sol.result == optx.RESULTS.successful
 
 
 def _rotations(R, shape, dtype, name="rotation"):
@@ -322,7 +307,7 @@ def patch_fit_solver(system: _pf.PatchFitSystem, *, rtol: float | None = None, a
     """``optimistix.GaussNewton`` whose steps solve through :class:`PatchSchurSolver` with the
     system's factor. Tolerances as :mod:`facejax.geometry.problems` (1e-8 in float64, 1e-4 in
     float32; ``dtype`` default JAX's default float)."""
-    rtol, atol = _tolerances(_dtype(dtype), rtol, atol)
+    rtol, atol = _gp.tolerances(_dtype(dtype), rtol, atol)
     return optx.GaussNewton(rtol=rtol, atol=atol, linear_solver=lx.Normal(PatchSchurSolver(system.factor)))
 
 
@@ -355,7 +340,7 @@ def solve_patch_fit(model: _pf.PatchModel, system: _pf.PatchFitSystem, X_src: Fl
     m = args.model.layout.mask.astype(dtype)[..., None]
     e_fit = jnp.sum((m * (args.target - _patch_moved(sol.value, args))) ** 2)
     return PatchProblemFit(alpha, R, t, energy, jnp.sqrt(e_fit / jnp.sum(m)), sol.stats["num_steps"],
-                           _converged(sol))
+                           _gp.converged(sol))
 
 
 # ------------------------------------------------------------------------------------ ALM (Eq. 4.12)
@@ -644,7 +629,7 @@ def alm_solver(alm: _alm.ALM, *, blocks: Float[Array, "P n n"] | None = None, rt
     ``solver=optx.LevenbergMarquardt(..., linear_solver=lineax.Normal(ALMBlockSolver(colors)))`` to
     :func:`solve_alm`."""
     dtype = _dtype(dtype)
-    rtol, atol = _tolerances(dtype, rtol, atol)
+    rtol, atol = _gp.tolerances(dtype, rtol, atol)
     g = jnp.diagonal(alm.gram, axis1=-2, axis2=-1).astype(dtype)
     motion = jnp.sqrt(g / jnp.maximum(jnp.max(g, -1, keepdims=True), jnp.finfo(dtype).tiny))
     return optx.GaussNewton(rtol=rtol, atol=atol, norm=_MotionNorm(motion),
@@ -667,7 +652,7 @@ def solve_alm(alm: _alm.ALM, patch_targets: Float[Array, "P Kp 3"], *, rotation:
     a constant (its layout is colored on the host); derivatives with respect to the targets by the
     implicit function theorem (:func:`alm_adjoint`). Returns an :class:`ALMProblemFit` (no error when
     not converged: see ``converged``)."""
-    tolerances = _tolerances(_dtype(dtype), rtol, atol)     # checked before the costly part
+    tolerances = _gp.tolerances(_dtype(dtype), rtol, atol)     # checked before the costly part
     max_steps = checks.integer(max_steps, "max_steps", lo=1)
     args = alm_args(alm, patch_targets, rotation=rotation, dtype=dtype)
     dtype = args.targets.dtype
@@ -682,4 +667,4 @@ def solve_alm(alm: _alm.ALM, patch_targets: Float[Array, "P Kp 3"], *, rotation:
                              adjoint=alm_adjoint(alm))
     r = alm_residuals(sol.value, args)
     return ALMProblemFit(alm_params(sol.value, args), sum(jnp.sum(v * v) for v in r.values()),
-                         sol.stats["num_steps"], _converged(sol))
+                         sol.stats["num_steps"], _gp.converged(sol))
